@@ -1,0 +1,29 @@
+# Two entry points for a fresh machine: `make demo` and `make test`. Both set up .venv first.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+DEMO ?= demo
+
+.PHONY: setup demo test clean-demo
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	# the CPU build of PyTorch first, so no dependency pulls a CUDA build
+	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: setup
+	rm -rf $(DEMO)
+	$(BIN)/mpi-data synth $(DEMO)/ego4d
+	$(BIN)/mpi-data ingest $(DEMO)/ego4d $(DEMO)/out --manifest-only
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+clean-demo:
+	rm -rf $(DEMO)

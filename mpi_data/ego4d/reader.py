@@ -1,0 +1,442 @@
+"""Ego4D FHO annotation reader: every action read ends as a `TripletRecord` candidate or a `Reject` with a reason.
+
+Files are streamed (`ijson`, one `videos[]` / `clips[]` row in memory at a time) and hashed while they are read.
+Decision order for one action, first failing rule wins:
+unsafe_id, schema_error (with keep_going), rejected, invalid_annotation, no_frames, missing_keyframe,
+inconsistent_frame_numbers, frame_out_of_range, missing_metadata, no_target_box, degenerate_box, duplicate_uid.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import ijson
+from pydantic import ValidationError
+
+from mpi_data.ego4d import layout
+from mpi_data.ego4d.layout import AnnotationError, VideoInfo
+from mpi_data.ego4d.models import InBox, Interval, NarratedAction, V1Clip, Video
+from mpi_data.ego4d.text import clean_narration, readable
+from mpi_data.records import (
+    Box,
+    Frame,
+    Geometry,
+    IngestConfig,
+    Reject,
+    RejectReason,
+    Source,
+    Text,
+    TripletRecord,
+)
+
+KEYFRAME_TYPES = {"init": "pre_frame", "trans": "pnr_frame", "final": "post_frame"}
+OBJECT_TYPES = ("left_hand", "right_hand", "object_of_change", "tool")
+DEFAULT_FPS = 30.0  # Ego4D canonical videos and clips are constant 30 fps
+R = RejectReason
+
+
+@dataclass(frozen=True)
+class SourceFile:
+    """One annotation file read: what it is and its checksum (computed while parsing)."""
+
+    file: str
+    format: str
+    dataset: str
+    sha256: str
+    bytes: int
+    version: str | None
+    date: str | None
+    split: str | None
+
+
+@dataclass
+class ReadStats:
+    items_read: int = 0
+    accepted: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    warnings: Counter = field(default_factory=Counter)
+
+    def check(self) -> None:
+        total = self.accepted + sum(self.rejected.values())
+        if total != self.items_read:
+            raise RuntimeError(f"accounting broken: read {self.items_read}, accepted + rejected = {total}")
+
+
+@dataclass
+class _KeyFrame:
+    frame_number: int
+    clip_frame_number: int
+    boxes: list[InBox]
+
+
+@dataclass
+class _Action:
+    """An action in a format-neutral shape, before the shared decision rules."""
+
+    json_path: str
+    video_uid: str
+    clip_uid: str
+    clip_id: str | None
+    action_uid: str
+    interval_offset: int
+    clip_end: int | None  # clip_parent_end_frame, when known
+    info: VideoInfo
+    split: str
+    keyframes: dict[str, _KeyFrame] = field(default_factory=dict)
+    offsets: list[tuple[str, int]] = field(default_factory=list)  # (frame type, frame_number - clip_frame_number)
+    narration: str | None = None
+    verb: str | None = None
+    freeform_verb: str | None = None
+
+
+def sample_id_for(tag: str, uid: str) -> str:
+    """`{tag}_{uid}` when the uid is made of [A-Za-z0-9-]; otherwise a slug plus a hash of the raw uid."""
+    slug = re.sub(r"[^A-Za-z0-9-]+", "-", uid).strip("-")
+    if slug != uid or not slug:
+        digest = hashlib.sha1(uid.encode()).hexdigest()[:10]
+        slug = f"{slug[:48]}-{digest}" if slug else digest
+    return f"{tag}_{slug}"
+
+
+def v2_split(video_uid: str, val_fraction: float) -> str:
+    """Deterministic split by a hash of the video uid, so one video never spans two splits."""
+    h = int.from_bytes(hashlib.sha256(video_uid.encode()).digest()[:8], "big") / 2**64
+    return "val" if h < val_fraction else "train"
+
+
+def _loc(loc: tuple) -> str:
+    return "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in loc)
+
+
+def _first_error(e: ValidationError) -> tuple[str, str]:
+    err = e.errors(include_url=False)[0]
+    return _loc(tuple(err["loc"])), f"{err['msg']} (got {err.get('input')!r:.80})"
+
+
+class Ego4DReader:
+    """Reads annotation files one after another, keeping duplicate-uid state and counts across them."""
+
+    def __init__(self, cfg: IngestConfig):
+        self.cfg = cfg
+        self.root = Path(cfg.root)
+        self.stats = ReadStats()
+        self.sources: list[SourceFile] = []
+        self._metadata: dict[str, VideoInfo] | None = None
+        self._seen: dict[tuple[str, str], dict[tuple, str]] = {}
+
+    # ---- files -------------------------------------------------------------------------------------------------
+    def read(self, path: Path, progress=None) -> Iterator[TripletRecord | Reject]:
+        """Yield a record or a reject for every item of one annotation file. `progress(bytes_read)` is optional."""
+        path = Path(path)
+        if not path.is_file():
+            raise AnnotationError(path, "", "file not found")
+        head = layout.read_head(path)
+        fmt = {"videos": "v2", "clips": "v1"}.get(head.list_key or "")
+        if fmt is None:
+            layout.detect_format(path)  # raises with the reason
+        rel = self._rel(path)
+        split = None
+        if fmt == "v1":
+            split = head.scalars.get("split")
+            if split not in ("train", "val"):
+                guess = "val" if "_val" in path.name else "train" if "_train" in path.name else None
+                if guess is None:
+                    raise AnnotationError(path, "split", f"v1 file without a train/val split (got {split!r})")
+                split = guess
+        with open(path, "rb") as f:
+            reader = layout.HashingReader(f)
+            rows = ijson.items(reader, f"{head.list_key}.item", use_float=True)
+            index = -1
+            try:
+                for index, row in enumerate(rows):
+                    jp = f"{head.list_key}[{index}]"
+                    if fmt == "v2":
+                        yield from self._v2_video(rel, jp, row)
+                    else:
+                        yield from self._v1_clip(rel, jp, row, split)
+                    if progress is not None:
+                        progress(reader.bytes_read)
+                while reader.read(1 << 20):  # hash any bytes past the array
+                    pass
+            except ijson.JSONError as e:
+                after = f"after {head.list_key}[{index}]" if index >= 0 else f"in {head.list_key}"
+                raise AnnotationError(path, after, f"not valid JSON (truncated or corrupt): {e}") from None
+        dataset = "ego4d-fho-v2" if fmt == "v2" else "ego4d-fho-v1"
+        self.sources.append(
+            SourceFile(rel, fmt, dataset, reader.sha256.hexdigest(), reader.bytes_read,
+                       _str(head.scalars.get("version")), _str(head.scalars.get("date")), split)
+        )
+
+    def _rel(self, path: Path) -> str:
+        try:
+            return path.resolve().relative_to(self.root.resolve()).as_posix()
+        except ValueError:
+            return str(path.resolve())
+
+    # ---- v2 ------------------------------------------------------------------------------------------------------
+    def _v2_video(self, rel: str, jp: str, row: object) -> Iterator[TripletRecord | Reject]:
+        base = {"dataset": "ego4d-fho-v2", "annotation_file": rel}
+        try:
+            video = Video.model_validate(row)
+        except ValidationError as e:
+            yield from self._schema_error(rel, jp, e, base, _count_actions(row))
+            return
+        md = video.video_metadata
+        info = VideoInfo(md.fps, md.width, md.height, md.num_frames) if md else VideoInfo(None, None, None, None)
+        if None in (info.fps, info.width, info.height, info.num_frames):
+            info = _merge(info, self._meta().get(video.video_uid))
+        split = v2_split(video.video_uid, self.cfg.val_fraction)
+        for i, irow in enumerate(video.annotated_intervals):
+            ijp = f"{jp}.annotated_intervals[{i}]"
+            try:
+                interval = Interval.model_validate(irow)
+            except ValidationError as e:
+                yield from self._schema_error(rel, ijp, e, {**base, "video_uid": video.video_uid}, _count_actions(irow, "narrated_actions"))
+                continue
+            ibase = {**base, "video_uid": video.video_uid, "clip_uid": interval.clip_uid}
+            if interval.redacted or not interval.narrated_actions:
+                if interval.redacted:
+                    n = max(1, len(interval.narrated_actions))
+                    for _ in range(n):
+                        yield self._reject(R.redacted_interval, "interval is redacted (test split): actions withheld",
+                                           json_path=ijp, **ibase)
+                continue
+            for k, arow in enumerate(interval.narrated_actions):
+                ajp = f"{ijp}.narrated_actions[{k}]"
+                yield self._v2_action(rel, ajp, video.video_uid, interval, info, split, arow, ibase)
+
+    def _v2_action(self, rel, ajp, video_uid, interval: Interval, info, split, arow, ibase) -> TripletRecord | Reject:
+        uid = arow.get("uid") if isinstance(arow, dict) else None
+        uid = uid if isinstance(uid, str) else None
+        for name, value in (("video_uid", video_uid), ("clip_uid", interval.clip_uid)):
+            if not layout.is_safe_uid(value):
+                return self._reject(R.unsafe_id, f"{name} {value!r} could name a path outside the root",
+                                    json_path=ajp, action_uid=uid, **ibase)
+        try:
+            a = NarratedAction.model_validate(arow)
+        except ValidationError as e:
+            where, msg = _first_error(e)
+            if not self.cfg.keep_going:
+                raise AnnotationError(rel, ajp + where, msg) from None
+            return self._reject(R.schema_error, f"{ajp + where}: {msg}", json_path=ajp, action_uid=uid, **ibase)
+        ibase = {**ibase, "action_uid": a.uid}
+        if a.is_rejected:
+            return self._reject(R.rejected, f"rejected by annotators: {a.reject_reason or 'no reason given'}",
+                                json_path=ajp, **ibase)
+        if a.is_invalid_annotation or not a.is_valid_action:
+            flag = "is_invalid_annotation" if a.is_invalid_annotation else "is_valid_action false"
+            return self._reject(R.invalid_annotation, flag, json_path=ajp, **ibase)
+        if not a.frames:
+            cf = "critical_frames set" if a.critical_frames else "critical_frames null"
+            return self._reject(R.no_frames, f"frames is {'empty' if a.frames == [] else 'null'} ({cf}, stage {a.stage})",
+                                json_path=ajp, **ibase)
+        act = _Action(
+            json_path=ajp, video_uid=video_uid, clip_uid=interval.clip_uid, clip_id=_str(interval.clip_id),
+            action_uid=a.uid, interval_offset=interval.clip_parent_start_frame,
+            clip_end=interval.clip_parent_end_frame, info=info, split=split,
+            narration=a.narration_text, verb=a.structured_verb, freeform_verb=a.freeform_verb,
+        )
+        for fr in a.frames:
+            act.offsets.append((fr.frame_type, fr.frame_number - fr.clip_frame_number))
+        for slot, ftype in KEYFRAME_TYPES.items():
+            fr = next((f for f in a.frames if f.frame_type == ftype), None)
+            if fr is not None:
+                act.keyframes[slot] = _KeyFrame(fr.frame_number, fr.clip_frame_number, list(fr.boxes or []))
+        return self._decide(act, "v2", rel)
+
+    # ---- v1 ------------------------------------------------------------------------------------------------------
+    def _v1_clip(self, rel: str, jp: str, row: object, split: str) -> Iterator[TripletRecord | Reject]:
+        base = {"dataset": "ego4d-fho-v1", "annotation_file": rel}
+        if isinstance(row, dict):
+            for key in ("video_uid", "clip_uid"):
+                v = row.get(key)
+                if isinstance(v, str) and not layout.is_safe_uid(v):
+                    yield self._reject(R.unsafe_id, f"{key} {v!r} could name a path outside the root", json_path=jp,
+                                       **base)
+                    return
+        try:
+            c = V1Clip.model_validate(row)
+        except ValidationError as e:
+            yield from self._schema_error(rel, jp, e, base, 1)
+            return
+        pnr = c.pnr_frame.clip_frame_number if c.pnr_frame else "none"
+        md = self._meta().get(c.video_uid) or VideoInfo(None, None, None, None)
+        sized = next((f for f in (c.pnr_frame, c.post_frame, c.pre_frame) if f and f.width and f.height), None)
+        info = VideoInfo(md.fps, sized.width if sized else md.width, sized.height if sized else md.height,
+                         md.num_frames)
+        act = _Action(
+            json_path=jp, video_uid=c.video_uid, clip_uid=c.clip_uid, clip_id=_str(c.clip_id),
+            action_uid=f"{c.clip_uid}@{pnr}", interval_offset=c.clip_parent_start_frame,
+            clip_end=c.clip_parent_end_frame, info=info, split=split,
+        )
+        for slot, ftype in KEYFRAME_TYPES.items():
+            fr = getattr(c, ftype)
+            if fr is not None:
+                act.keyframes[slot] = _KeyFrame(fr.frame_number, fr.clip_frame_number, list(fr.bbox or []))
+                act.offsets.append((ftype, fr.frame_number - fr.clip_frame_number))
+        yield self._decide(act, "v1", rel)
+
+    # ---- shared rules ----------------------------------------------------------------------------------------------
+    def _decide(self, a: _Action, version: str, rel: str) -> TripletRecord | Reject:
+        dataset = f"ego4d-fho-{version}"
+        base = {"dataset": dataset, "annotation_file": rel, "json_path": a.json_path, "video_uid": a.video_uid,
+                "clip_uid": a.clip_uid, "action_uid": a.action_uid}
+        missing = [KEYFRAME_TYPES[s] for s in KEYFRAME_TYPES if s not in a.keyframes]
+        if missing:
+            return self._reject(R.missing_keyframe, f"no {', '.join(missing)} entry", **base)
+        notes: list[str] = []
+        offsets = {o for _, o in a.offsets}
+        if len(offsets) > 1:
+            detail = ", ".join(f"{t}: {o}" for t, o in a.offsets)
+            return self._reject(R.inconsistent_frame_numbers,
+                                f"frame_number - clip_frame_number differs between frames ({detail})", **base)
+        offset = offsets.pop()
+        drift = offset - a.interval_offset
+        if abs(drift) > 1:
+            return self._reject(R.inconsistent_frame_numbers,
+                                f"clip offset {offset} is {drift:+d} frames from clip_parent_start_frame "
+                                f"{a.interval_offset}", **base)
+        if drift:
+            notes.append(f"clip offset {offset} is {drift:+d} frame from clip_parent_start_frame {a.interval_offset}"
+                         " (rounding in the source); frame numbers used as annotated")
+            self.stats.warnings["clip_offset_off_by_one"] += 1
+        clip_len = a.clip_end - a.interval_offset if a.clip_end is not None else None
+        for slot, kf in a.keyframes.items():
+            name = KEYFRAME_TYPES[slot]
+            if kf.frame_number < 0 or kf.clip_frame_number < 0:
+                return self._reject(R.frame_out_of_range, f"{name} has a negative frame number", **base)
+            if a.info.num_frames is not None and kf.frame_number >= a.info.num_frames:
+                return self._reject(R.frame_out_of_range, f"{name} frame_number {kf.frame_number} is past the end "
+                                    f"of the video ({a.info.num_frames} frames)", **base)
+            if clip_len is not None and kf.clip_frame_number > clip_len:
+                return self._reject(R.frame_out_of_range, f"{name} clip_frame_number {kf.clip_frame_number} is past "
+                                    f"the end of the clip ({clip_len} frames)", **base)
+        if a.info.width is None or a.info.height is None:
+            return self._reject(R.missing_metadata, "no width/height for the video in the annotations or ego4d.json",
+                                **base)
+        fps = a.info.fps
+        if fps is None:
+            fps = DEFAULT_FPS
+            notes.append(f"no fps in the metadata: assumed {DEFAULT_FPS:g} (Ego4D videos are constant 30 fps)")
+            self.stats.warnings["fps_assumed"] += 1
+        w, h = a.info.width, a.info.height
+        frames: dict[str, Frame] = {}
+        for slot, kf in a.keyframes.items():
+            name = KEYFRAME_TYPES[slot]
+            boxes = []
+            targets_seen = 0
+            for j, b in enumerate(kf.boxes):
+                targets_seen += b.object_type == "object_of_change"
+                box = _clamp(b, w, h)
+                if box is None:
+                    why = "unknown object_type" if b.object_type not in OBJECT_TYPES else "no area inside the frame"
+                    notes.append(f"dropped {b.object_type} box {j} of {name}: {why} ({_fmt_bbox(b)})")
+                    self.stats.warnings["box_dropped"] += 1
+                    continue
+                boxes.append(box)
+            if slot in ("trans", "final"):
+                if targets_seen == 0:
+                    return self._reject(R.no_target_box, f"{name} has no object_of_change box", **base)
+                if not any(bx.object_type == "object_of_change" for bx in boxes):
+                    return self._reject(R.degenerate_box, f"{name} object_of_change box has no area inside the "
+                                        f"{w}x{h} frame", **base)
+            frames[slot] = Frame(video_frame=kf.frame_number, clip_frame=kf.clip_frame_number, boxes=boxes)
+        tag = version
+        sample_id = sample_id_for(tag, a.action_uid)
+        signature = (a.clip_uid, *(frames[s].video_frame for s in KEYFRAME_TYPES))
+        seen = self._seen.setdefault((dataset, a.action_uid), {})
+        if signature in seen:
+            return self._reject(R.duplicate_uid, f"same uid and frames as {seen[signature]}", **base)
+        if seen:
+            first = next(iter(seen.values()))
+            sample_id = f"{sample_id}_dup{len(seen) + 1}"
+            notes.append(f"uid also used by {first} with other frames: this one is {sample_id}")
+            self.stats.warnings["duplicate_uid_different_frames"] += 1
+        seen[signature] = sample_id
+        caption, actor = clean_narration(a.narration)
+        target = frames["trans"].target_boxes()[0]
+        kind = self.cfg.videos
+        uid_for_file = a.clip_uid if kind == "clips" else a.video_uid
+        record = TripletRecord(
+            sample_id=sample_id,
+            split=a.split,
+            source=Source(
+                dataset=dataset, annotation_file=rel, video_uid=a.video_uid, clip_uid=a.clip_uid, clip_id=a.clip_id,
+                action_uid=a.action_uid, videos=kind, video_file=layout.video_file(self.root, version, kind,
+                                                                                   uid_for_file),
+                clip_offset=offset, fps=fps, width=w, height=h,
+            ),
+            **frames,
+            text=Text(
+                narration=a.narration, caption=caption, caption_source="human" if caption else None, actor=actor,
+                verb=a.verb or a.freeform_verb, verb_readable=readable(a.verb) or readable(a.freeform_verb),
+                noun=target.noun, noun_readable=target.noun_readable,
+            ),
+            geometry=Geometry(crop=(0, 0, w, h), size=(w, h)),
+            notes=notes,
+        )
+        self.stats.items_read += 1
+        self.stats.accepted += 1
+        return record
+
+    # ---- helpers -------------------------------------------------------------------------------------------------
+    def _reject(self, reason: RejectReason, detail: str, **fields) -> Reject:
+        self.stats.items_read += 1
+        self.stats.rejected[reason.value] += 1
+        return Reject(reason=reason, detail=detail, **fields)
+
+    def _schema_error(self, rel, jp, e: ValidationError, base: dict, count: int) -> Iterator[Reject]:
+        where, msg = _first_error(e)
+        if not self.cfg.keep_going:
+            raise AnnotationError(rel, jp + where, msg)
+        for _ in range(count):
+            yield self._reject(R.schema_error, f"{jp + where}: {msg}", json_path=jp, **base)
+
+    def _meta(self) -> dict[str, VideoInfo]:
+        if self._metadata is None:
+            self._metadata = layout.read_metadata(self.root)
+        return self._metadata
+
+
+def _clamp(b: InBox, w: int, h: int) -> Box | None:
+    if b.object_type not in OBJECT_TYPES:
+        return None
+    x0, x1 = sorted((min(max(b.bbox.x, 0.0), w), min(max(b.bbox.x + b.bbox.width, 0.0), w)))
+    y0, y1 = sorted((min(max(b.bbox.y, 0.0), h), min(max(b.bbox.y + b.bbox.height, 0.0), h)))
+    if b.bbox.width <= 0 or b.bbox.height <= 0 or x1 <= x0 or y1 <= y0:
+        return None
+    noun = b.structured_noun
+    return Box(object_type=b.object_type, noun=noun, noun_readable=readable(noun) or readable(b.freeform_noun),
+               instance_number=b.instance_number, x0=x0, y0=y0, x1=x1, y1=y1)
+
+
+def _fmt_bbox(b: InBox) -> str:
+    return f"x={b.bbox.x:g} y={b.bbox.y:g} w={b.bbox.width:g} h={b.bbox.height:g}"
+
+
+def _merge(a: VideoInfo, b: VideoInfo | None) -> VideoInfo:
+    if b is None:
+        return a
+    return VideoInfo(a.fps or b.fps, a.width or b.width, a.height or b.height,
+                     a.num_frames if a.num_frames is not None else b.num_frames)
+
+
+def _count_actions(row: object, key: str = "annotated_intervals") -> int:
+    """How many actions a malformed container holds, so each is accounted for (at least the container itself)."""
+    if not isinstance(row, dict) or not isinstance(row.get(key), list):
+        return 1
+    if key == "narrated_actions":
+        return max(1, len(row[key]))
+    n = 0
+    for iv in row[key]:
+        n += _count_actions(iv, "narrated_actions") if isinstance(iv, dict) else 1
+    return max(1, n)
+
+
+def _str(v: object) -> str | None:
+    return None if v is None else str(v)

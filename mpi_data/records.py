@@ -1,0 +1,179 @@
+"""Pydantic models shared by every stage: the triplet record, its parts, rejects and stage configs.
+
+Names follow the paper: `init`, `trans`, `final`. Ego4D's names (`pre_frame`, `pnr_frame`, `post_frame`) stay in
+`mpi_data.ego4d`.
+
+Coordinates: a box is `x0, y0, x1, y1` in pixels of the image it belongs to, drawn from (x0, y0) to (x1, y1), so its
+width is `x1 - x0`. In a manifest written by `ingest --manifest-only` the image is the source frame (`geometry.crop`
+is the whole frame and `geometry.size` the source size); after frame extraction it is the stored image.
+"""
+
+from __future__ import annotations
+
+import re
+from enum import StrEnum
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+SCHEMA_VERSION = "1"
+FRAME_SLOTS = ("init", "trans", "final")
+SAMPLE_ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+
+ObjectType = Literal["left_hand", "right_hand", "object_of_change", "tool"]
+VideoKind = Literal["clips", "full_scale"]
+Split = Literal["train", "val", "test"]
+
+
+class _Record(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Box(_Record):
+    """One annotated box of one frame, in pixels of the image the record describes."""
+
+    object_type: ObjectType
+    noun: str | None = Field(None, description="taxonomy noun as annotated, e.g. 'lid_(cap,_cover,_lid)'")
+    noun_readable: str | None = Field(None, description="readable noun, e.g. 'lid'")
+    instance_number: int | None = None
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+    visible: float = Field(1.0, ge=0.0, le=1.0, description="fraction of the in-frame box left inside the crop")
+
+    @model_validator(mode="after")
+    def _positive_area(self) -> Box:
+        if not (self.x1 > self.x0 and self.y1 > self.y0):
+            raise ValueError(f"box has no area: ({self.x0}, {self.y0}, {self.x1}, {self.y1})")
+        return self
+
+    @property
+    def area(self) -> float:
+        return (self.x1 - self.x0) * (self.y1 - self.y0)
+
+
+class Frame(_Record):
+    """One keyframe: where it is in the full video and in the clip, and its boxes."""
+
+    video_frame: int = Field(ge=0, description="frame number in the full-scale (canonical) video")
+    clip_frame: int = Field(ge=0, description="frame number in the clip")
+    boxes: list[Box] = Field(default_factory=list)
+
+    def number(self, videos: VideoKind) -> int:
+        """The frame number to decode from the video kind the build reads."""
+        return self.clip_frame if videos == "clips" else self.video_frame
+
+    def target_boxes(self) -> list[Box]:
+        return [b for b in self.boxes if b.object_type == "object_of_change"]
+
+
+class Source(_Record):
+    """Where a record came from."""
+
+    dataset: Literal["ego4d-fho-v2", "ego4d-fho-v1"]
+    annotation_file: str = Field(description="path of the annotation file, relative to the Ego4D root")
+    video_uid: str
+    clip_uid: str
+    clip_id: str | None = None
+    action_uid: str = Field(description="action uid (v2) or a uid derived from the clip and its pnr frame (v1)")
+    videos: VideoKind = Field(description="which video kind the frame numbers to decode refer to")
+    video_file: str = Field(description="video to decode, relative to the Ego4D root")
+    clip_offset: int = Field(description="frame_number - clip_frame_number of every frame of the action")
+    fps: float = Field(gt=0)
+    width: int = Field(gt=0, description="source frame width in pixels")
+    height: int = Field(gt=0, description="source frame height in pixels")
+
+
+class Text(_Record):
+    narration: str | None = Field(None, description="narration exactly as annotated")
+    caption: str | None = Field(None, description="cleaned caption the loader uses")
+    caption_source: str | None = Field(None, description="'human' or 'auto:<model>@<prompt-hash>'")
+    actor: Literal["camera_wearer", "other"] | None = Field(None, description="from the #C / #O narration tag")
+    verb: str | None = Field(None, description="taxonomy verb, e.g. 'take_(pick,_grab,_get)'")
+    verb_readable: str | None = None
+    noun: str | None = Field(None, description="taxonomy noun of the object of change")
+    noun_readable: str | None = None
+
+
+class Geometry(_Record):
+    """The crop applied to the source frame and the size of the image the boxes refer to."""
+
+    crop: tuple[int, int, int, int] = Field(description="x0, y0, x1, y1 of the crop in source pixels")
+    size: tuple[int, int] = Field(description="output width, height in pixels")
+
+
+class TripletRecord(_Record):
+    """One accepted action: three keyframes, their boxes, the text, and where it all came from."""
+
+    schema_version: Literal["1"] = SCHEMA_VERSION
+    sample_id: str = Field(description="stable id, only [A-Za-z0-9_-]: a WebDataset key and a file-name part")
+    split: Split
+    source: Source
+    init: Frame
+    trans: Frame
+    final: Frame
+    text: Text
+    geometry: Geometry
+    notes: list[str] = Field(default_factory=list, description="what the ingest changed or noticed, for the user")
+
+    @field_validator("sample_id")
+    @classmethod
+    def _safe_id(cls, v: str) -> str:
+        if not SAMPLE_ID_RE.match(v):
+            raise ValueError(f"sample_id {v!r} has characters outside [A-Za-z0-9_-]")
+        return v
+
+    def frames(self) -> dict[str, Frame]:
+        return {"init": self.init, "trans": self.trans, "final": self.final}
+
+
+class RejectReason(StrEnum):
+    """Closed list of reasons an input item is not accepted."""
+
+    # annotation stage
+    redacted_interval = "redacted_interval"  # an interval with its actions withheld (test split)
+    rejected = "rejected"  # the annotators rejected the action (`is_rejected`)
+    invalid_annotation = "invalid_annotation"  # `is_invalid_annotation` or `is_valid_action` false
+    no_frames = "no_frames"  # `frames` null or empty
+    missing_keyframe = "missing_keyframe"  # no pre, pnr or post entry in `frames`
+    no_target_box = "no_target_box"  # pnr or post frame without an object_of_change box
+    degenerate_box = "degenerate_box"  # target boxes present but none with positive area after clamping
+    inconsistent_frame_numbers = "inconsistent_frame_numbers"  # clip offset differs within the action / interval
+    frame_out_of_range = "frame_out_of_range"  # a keyframe outside the video or the clip
+    duplicate_uid = "duplicate_uid"  # the same action (uid and frames) seen before
+    unsafe_id = "unsafe_id"  # a uid that would name a path outside the Ego4D root
+    missing_metadata = "missing_metadata"  # no fps / width / height for the video
+    schema_error = "schema_error"  # a field of the wrong type or a required field missing (--keep-going)
+    # frame stage
+    video_missing = "video_missing"
+    video_unreadable = "video_unreadable"
+    frame_not_decoded = "frame_not_decoded"  # the video ends before the frame, or the frame cannot be decoded
+    target_box_cropped = "target_box_cropped"  # the crop leaves too little of a target box visible
+
+
+class Reject(_Record):
+    """One input item not accepted, with the reason."""
+
+    reason: RejectReason
+    detail: str
+    dataset: str
+    annotation_file: str
+    json_path: str = Field(description="where the item sits in the annotation file, e.g. videos[3].annotated_intervals[0]")
+    video_uid: str | None = None
+    clip_uid: str | None = None
+    action_uid: str | None = None
+    sample_id: str | None = Field(None, description="set when a candidate is rejected after it got an id")
+
+
+class IngestConfig(_Record):
+    """What `mpi-data ingest` reads and how it decides."""
+
+    root: Path = Field(description="Ego4D root as written by the Ego4D CLI")
+    annotations: list[Path] = Field(
+        default_factory=list, description="annotation files; empty = detect v2 fho_main.json and v1 fho_scod_*.json"
+    )
+    videos: VideoKind = Field("clips", description="decode clips (clip_frame_number) or full-scale videos")
+    val_fraction: float = Field(0.1, ge=0.0, le=1.0, description="share of v2 videos put in the val split")
+    keep_going: bool = Field(False, description="record malformed actions as schema_error rejects instead of failing")
