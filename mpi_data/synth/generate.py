@@ -1,0 +1,109 @@
+"""`generate`: write a synthetic Ego4D root (annotations, videos, clips, ground truth)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from mpi_data.synth import annotations as A
+from mpi_data.synth.config import SynthConfig
+from mpi_data.synth.plan import build_plan, draws_by_frame
+from mpi_data.synth.render import Rect, Renderer, encode
+
+
+def _write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part")
+    with open(tmp, "w", encoding="utf-8", newline="\n") as f:
+        f.write(text)
+    tmp.replace(path)
+
+
+def _dump(obj: Any) -> str:
+    return json.dumps(obj, ensure_ascii=False) + "\n"
+
+
+def _csv(rows: list[list[Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerows(rows)
+    return buf.getvalue()
+
+
+def _encode_job(job: tuple[Any, ...]) -> str:
+    path, width, height, seed, video_index, texture, draws, start, end, enc = job
+    renderer = Renderer(width, height, seed, video_index, texture, draws)
+    encode(Path(path), renderer, start, end, **enc)
+    return str(path)
+
+
+def generate(cfg: SynthConfig) -> Path:
+    """Write the synthetic root `cfg.root` and return the path of its truth file (`synth_truth.json`).
+
+    Same config, same bytes: the annotation files, `ego4d.json`, the manifests and the truth file are
+    byte-identical across runs. The mp4 files are byte-identical across runs with the same PyAV/FFmpeg/libx264
+    build (x264 runs with one thread, no scene-cut detection and a fixed GOP, frames are rendered from the seed);
+    another library build may encode different bytes with the same decoded-pixel truth (barcodes and boxes).
+    """
+    root = Path(cfg.root)
+    plan = build_plan(cfg)
+    root.mkdir(parents=True, exist_ok=True)
+
+    _write_text(root / A.V2_FILE, _dump(A.fho_main(cfg, plan)))
+    for split, name in A.V1_FILES.items():
+        _write_text(root / name, _dump(A.fho_scod(cfg, plan, split)))
+    _write_text(root / "ego4d.json", _dump(A.ego4d_json(cfg, plan)))
+    _write_text(
+        root / "v2/annotations/manifest.csv",
+        _csv([["file"], [Path(A.V2_FILE).name]]),
+    )
+    _write_text(
+        root / "v1/annotations/manifest.csv",
+        _csv([["file"], *[[Path(n).name] for n in A.V1_FILES.values()]]),
+    )
+
+    if cfg.videos:
+        _write_videos(cfg, plan, root)
+
+    truth = root / A.TRUTH_FILE
+    _write_text(truth, json.dumps(A.truth_json(cfg, plan), sort_keys=True, indent=1, ensure_ascii=False) + "\n")
+    return truth
+
+
+def _write_videos(cfg: SynthConfig, plan: Any, root: Path) -> None:
+    enc = {"fps": cfg.fps, "gop": cfg.gop, "bframes": cfg.bframes, "preset": cfg.preset, "crf": cfg.crf}
+    jobs = []
+    full_rows: list[list[Any]] = [["video_uid", "file", "num_frames", "fps", "width", "height"]]
+    clip_rows: list[list[Any]] = [
+        ["clip_uid", "video_uid", "file", "start_frame", "end_frame", "fps", "width", "height"]
+    ]
+    for v in plan.videos:
+        draws: dict[int, list[Rect]] = draws_by_frame(plan, cfg, v)
+        base = (cfg.width, cfg.height, cfg.seed, v.index, cfg.texture)
+        jobs.append((str(root / A.video_file(v.uid)), *base, draws, 0, v.num_frames, enc))
+        full_rows.append([v.uid, A.video_file(v.uid), v.num_frames, cfg.fps, cfg.width, cfg.height])
+        for c in v.clips:
+            sub = {f: r for f, r in draws.items() if c.start <= f < c.end}
+            jobs.append((str(root / A.clip_file(c.uid)), *base, sub, c.start, c.end, enc))
+            clip_rows.append([c.uid, v.uid, A.clip_file(c.uid), c.start, c.end, cfg.fps, cfg.width, cfg.height])
+    (root / "v2/full_scale").mkdir(parents=True, exist_ok=True)
+    (root / "v2/clips").mkdir(parents=True, exist_ok=True)
+    # longest first, so the pool finishes evenly
+    jobs.sort(key=lambda j: j[8] - j[7], reverse=True)
+    workers = cfg.workers or (os.cpu_count() or 1)
+    workers = max(1, min(workers, len(jobs)))
+    if workers == 1:
+        for job in jobs:
+            _encode_job(job)
+    else:
+        # x264 runs inside avcodec_send_frame, which PyAV calls without the GIL: threads encode in parallel
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            for _ in pool.map(_encode_job, jobs):
+                pass
+    _write_text(root / "v2/full_scale/manifest.csv", _csv(full_rows))
+    _write_text(root / "v2/clips/manifest.csv", _csv(clip_rows))

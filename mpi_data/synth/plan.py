@@ -1,0 +1,752 @@
+"""The layout of a synthetic root: videos, clips, intervals, actions with their frames, boxes, colours and edge cases.
+
+Everything here is pure and deterministic from the config; no file is written.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import random
+import uuid
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+from mpi_data.synth import text as T
+from mpi_data.synth.barcode import BAND_BOTTOM
+from mpi_data.synth.pixels import BASE_PALETTE, NUM_OFFSETS, action_color, pixel_span
+
+if TYPE_CHECKING:
+    from mpi_data.synth.config import SynthConfig
+
+FRAME_TYPES = ("pre_45", "pre_30", "pre_15", "pre_frame", "contact_frame", "pnr_frame", "post_frame")
+KEYFRAMES = {"init": "pre_frame", "trans": "pnr_frame", "final": "post_frame"}
+SLOTS = {
+    ("left_hand", 1): 0,
+    ("right_hand", 1): 1,
+    ("object_of_change", 1): 2,
+    ("object_of_change", 2): 3,
+    ("tool", 1): 4,
+    ("tool", 2): 5,
+}
+ACCEPTED = "accepted"
+
+# Edge-case groups: each group becomes one annotated interval, in this order.
+EDGE_GROUPS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("normal", ("plain_fractional", "duplicate_original", "duplicate_copy", "rejected", "invalid_annotation",
+                "no_frames", "narration_other_person")),
+    ("normal", ("missing_keyframe", "empty_boxes", "no_target_box", "degenerate_zero_width",
+                "narration_whitespace", "target_mostly_outside_crop")),
+    ("normal", ("degenerate_outside_frame", "clamped_hand", "zero_area_box_dropped", "multi_instance",
+                "not_valid_action", "narration_unsure", "inconsistent_frame_numbers")),
+    ("redacted", ()),
+    ("offset_off_by_one", ("offset_warning", "offset_warning")),
+    ("short", ("short_interval",)),
+    ("normal", ("contact_missing", "same_uid_different_action", "plain")),
+)
+END_GROUP = ("plain", "past_video_end")
+EXPECTED: dict[str, str] = {
+    "duplicate_copy": "duplicate_uid",
+    "rejected": "rejected",
+    "invalid_annotation": "invalid_annotation",
+    "not_valid_action": "invalid_annotation",
+    "no_frames": "no_frames",
+    "missing_keyframe": "missing_keyframe",
+    "no_target_box": "no_target_box",
+    "degenerate_zero_width": "degenerate_box",
+    "degenerate_outside_frame": "degenerate_box",
+    "inconsistent_frame_numbers": "inconsistent_frame_numbers",
+    "past_video_end": "frame_out_of_range",
+}
+V1_CASES = {
+    "train": ("good", "good", "good", "duplicate_copy", "missing_keyframe", "no_target_box", "degenerate_box",
+              "frame_out_of_range"),
+    "val": ("good", "good", "good", "missing_keyframe"),
+}
+V1_EXPECTED = {
+    "good": ACCEPTED,
+    "duplicate_copy": "duplicate_uid",
+    "missing_keyframe": "missing_keyframe",
+    "no_target_box": "no_target_box",
+    "degenerate_box": "degenerate_box",
+    "frame_out_of_range": "frame_out_of_range",
+}
+
+
+def make_uuid(seed: int, *parts: object) -> str:
+    """A UUID-looking string derived from the seed and the parts."""
+    digest = hashlib.sha256(("mpi-synth/%d/" % seed + "/".join(str(p) for p in parts)).encode()).digest()
+    return str(uuid.UUID(bytes=digest[:16], version=4))
+
+
+def make_rng(seed: int, *parts: object) -> random.Random:
+    return random.Random("mpi-synth/%d/" % seed + "/".join(str(p) for p in parts))
+
+
+@dataclass
+class BoxPlan:
+    object_type: str
+    instance: int
+    noun: str | None
+    freeform: str | None
+    x: float
+    y: float
+    w: float
+    h: float
+    color: tuple[int, int, int]
+    unsure: bool = False
+
+    def pixels(self, width: int, height: int) -> tuple[int, int, int, int]:
+        """Drawn pixel rectangle (x0, y0, x1, y1), exclusive ends, clamped to the frame."""
+        x0, x1 = pixel_span(self.x, self.w, width)
+        y0, y1 = pixel_span(self.y, self.h, height)
+        return x0, y0, x1, y1
+
+    def clamped(self, width: int, height: int) -> tuple[float, float, float, float]:
+        x0 = min(max(self.x, 0.0), float(width))
+        x1 = min(max(self.x + self.w, 0.0), float(width))
+        y0 = min(max(self.y, 0.0), float(height))
+        y1 = min(max(self.y + self.h, 0.0), float(height))
+        return x0, y0, x1, y1
+
+
+@dataclass
+class FramePlan:
+    frame_type: str
+    frame_number: int
+    clip_frame_number: int
+    boxes: list[BoxPlan]
+
+
+@dataclass
+class ActionPlan:
+    uid: str
+    case: str
+    expected: str
+    narration: T.Narration
+    narration_frame: int
+    window: tuple[int, int]
+    critical: dict[str, int] | None
+    clip_critical: dict[str, int] | None
+    frames: list[FramePlan] | None
+    color_index: int | None
+    is_rejected: bool = False
+    is_invalid_annotation: bool = False
+    is_valid_action: bool = True
+    reject_reason: str | None = None
+    stage: str = "post_period"
+    warnings: list[str] = field(default_factory=list)
+    offset_warning: bool = False
+    duplicate_uid_of_different_action: bool = False
+    is_copy: bool = False
+    json_path: str = ""
+
+    def frame(self, frame_type: str) -> FramePlan | None:
+        for f in self.frames or ():
+            if f.frame_type == frame_type:
+                return f
+        return None
+
+
+@dataclass
+class IntervalPlan:
+    start_frame: int
+    end_frame: int
+    kind: str
+    clip_parent_start_frame: int
+    clip_parent_start_sec: float
+    actions: list[ActionPlan]
+    json_path: str = ""
+
+    @property
+    def redacted(self) -> bool:
+        return self.kind == "redacted"
+
+
+@dataclass
+class ClipPlan:
+    uid: str
+    clip_id: str
+    video_uid: str
+    start: int
+    end: int  # exclusive
+    intervals: list[IntervalPlan] = field(default_factory=list)
+
+
+@dataclass
+class VideoPlan:
+    uid: str
+    index: int
+    num_frames: int
+    clips: list[ClipPlan]
+
+
+@dataclass
+class V1FramePlan:
+    frame_number: int
+    clip_frame_number: int
+    boxes: list[BoxPlan]
+
+
+@dataclass
+class V1EntryPlan:
+    uid: str
+    case: str
+    expected: str
+    video: VideoPlan
+    clip: ClipPlan
+    frames: dict[str, V1FramePlan | None]  # pre_frame, pnr_frame, post_frame
+    json_path: str = ""
+
+
+@dataclass
+class Plan:
+    videos: list[VideoPlan]
+    v1: dict[str, list[V1EntryPlan]]
+
+    def actions(self) -> list[tuple[VideoPlan, ClipPlan, IntervalPlan, ActionPlan]]:
+        out = []
+        for v in self.videos:
+            for c in v.clips:
+                for iv in c.intervals:
+                    for a in iv.actions:
+                        out.append((v, c, iv, a))
+        return out
+
+    def intervals(self) -> list[tuple[VideoPlan, ClipPlan, IntervalPlan]]:
+        return [(v, c, iv) for v in self.videos for c in v.clips for iv in c.intervals]
+
+
+class CapacityError(ValueError):
+    pass
+
+
+class _Builder:
+    """Places intervals and actions on the timeline of each video and fills in their boxes."""
+
+    def __init__(self, cfg: SynthConfig) -> None:
+        self.cfg = cfg
+        self.W, self.H = cfg.width, cfg.height
+        self.N = cfg.num_frames
+        self.sx = cfg.square_x0
+        self.band_limit = int(round((BAND_BOTTOM + 0.035) * self.H))
+        self.margin = max(2, int(round(0.02 * self.H)))
+        self.gap = max(4, int(round(0.04 * self.H)))
+        self.rng = make_rng(cfg.seed, "layout")
+        self.action_count = 0
+        self.color_count = 0
+        self.uid_by_case: dict[str, str] = {}
+
+    # ---- timeline -------------------------------------------------------------------------------------------
+    def _spacing(self, rng: random.Random) -> tuple[int, int, int]:
+        total = min(80, self.cfg.gop - 47)
+        d1 = rng.randint(10, min(40, total - 10))
+        d2 = rng.randint(10, min(40, total - d1))
+        c = rng.randint(max(1, d1 // 3), d1 - 1)
+        return d1, d2, c
+
+    def _fit(self, rng: random.Random, occ: set[int], lo: int, hi: int, contact: bool) -> dict[str, int] | None:
+        d1, d2, c = self._spacing(rng)
+        offsets = {"pre_45": -45, "pre_30": -30, "pre_15": -15, "pre_frame": 0, "contact_frame": c,
+                   "pnr_frame": d1, "post_frame": d1 + d2}
+        if not contact:
+            del offsets["contact_frame"]
+        for pre in range(lo + 45, hi - (d1 + d2)):
+            fr = {k: pre + o for k, o in offsets.items()}
+            if not any(f in occ for f in fr.values()):
+                return fr
+        return None
+
+    def _fit_past_end(self, rng: random.Random, occ: set[int]) -> dict[str, int] | None:
+        d1, d2, c = self._spacing(rng)
+        for k in range(3, 9):
+            pnr = self.N - k
+            pre = pnr - d1
+            fr = {"pre_45": pre - 45, "pre_30": pre - 30, "pre_15": pre - 15, "pre_frame": pre,
+                  "contact_frame": pre + c, "pnr_frame": pnr, "post_frame": pnr + max(d2, k + 2)}
+            if not any(f in occ for f in fr.values()):
+                return fr
+        return None
+
+    def _place_group(
+        self, video: VideoPlan, clip: ClipPlan, kind: str, cases: tuple[str, ...], occ: set[int], lo: int, hi: int,
+        greedy: bool = False,
+    ) -> tuple[IntervalPlan, set[int]] | None:
+        """Try to place one interval holding `cases` in [lo, hi); return it and the new occupancy, or None.
+
+        With `greedy`, `cases` is ignored and as many plain actions as fit are placed.
+        """
+        rng = make_rng(self.cfg.seed, "group", video.index, clip.uid, lo, kind, greedy, *cases)
+        occ = set(occ)
+        start = lo + rng.randint(3, 15)
+        if kind == "redacted":
+            end = start + rng.randint(60, 150)
+            if end >= hi:
+                return None
+            return self._interval(clip, start, end, kind, []), occ
+        past_end = "past_video_end" in cases
+        fr_end = None
+        if past_end:
+            fr_end = self._fit_past_end(rng, occ)
+            if fr_end is None:
+                return None
+            occ.update(f for f in fr_end.values() if f < self.N)
+        cursor = start
+        placed: list[tuple[str, dict[str, int] | None, int]] = []
+        todo = list(cases)
+        while todo or greedy:
+            case = todo.pop(0) if todo else "plain"
+            if case == "duplicate_copy":
+                prev = placed[-1]
+                placed.append((case, prev[1], prev[2]))
+                continue
+            if case == "rejected":
+                narr = cursor + rng.randint(20, 60)
+                if narr >= hi:
+                    return None
+                placed.append((case, None, narr))
+                cursor += rng.randint(5, 15)
+                continue
+            if case == "past_video_end":
+                fr = fr_end
+            else:
+                fr = self._fit(rng, occ, cursor, hi, contact=case != "contact_missing")
+            if fr is None:
+                if greedy and placed:
+                    break
+                return None
+            occ.update(f for f in fr.values() if f < self.N)
+            placed.append((case, fr, fr["pnr_frame"]))
+            cursor = fr["pre_45"] + rng.randint(15, 45)
+        last = max((max(fr.values()) if fr else narr) for _, fr, narr in placed)
+        end = self.N - 1 if past_end else min(last + rng.randint(5, 30), hi - 1, self.N - 1)
+        if kind == "short" and end - start >= 240:
+            return None
+        iv = self._interval(clip, start, end, kind, [])
+        for case, fr, narr in placed:
+            iv.actions.append(self._action(video, clip, iv, case, fr, narr, rng))
+        return iv, occ
+
+    def _interval(self, clip: ClipPlan, start: int, end: int, kind: str, actions: list[ActionPlan]) -> IntervalPlan:
+        fps = self.cfg.fps
+        if kind == "offset_off_by_one":
+            cps_frame = clip.start + 1
+            cps_sec = (clip.start + 0.6) / fps
+        else:
+            cps_frame = clip.start
+            cps_sec = clip.start / fps
+        return IntervalPlan(start, end, kind, cps_frame, cps_sec, actions)
+
+    # ---- actions --------------------------------------------------------------------------------------------
+    def _action(
+        self, video: VideoPlan, clip: ClipPlan, iv: IntervalPlan, case: str, fr: dict[str, int] | None, narr: int,
+        rng: random.Random,
+    ) -> ActionPlan:
+        if case == "duplicate_copy":
+            prev = iv.actions[-1]
+            dup = copy.deepcopy(prev)
+            dup.case = case
+            dup.expected = EXPECTED[case]
+            dup.is_copy = True
+            return dup
+        self.action_count += 1
+        if case == "same_uid_different_action":
+            uid = self.uid_by_case["plain_fractional"]
+        else:
+            uid = make_uuid(self.cfg.seed, "action", self.action_count)
+        self.uid_by_case.setdefault(case, uid)
+        narration = self._narration(case, rng)
+        half = 4 * self.cfg.fps
+        window = (max(iv.start_frame, narr - half), min(iv.end_frame, narr + half))
+        a = ActionPlan(
+            uid=uid, case=case, expected=EXPECTED.get(case, ACCEPTED), narration=narration, narration_frame=narr,
+            window=window, critical=None, clip_critical=None, frames=None, color_index=None,
+        )
+        a.offset_warning = iv.kind == "offset_off_by_one"
+        a.duplicate_uid_of_different_action = case == "same_uid_different_action"
+        if case == "rejected":
+            a.is_rejected = True
+            a.reject_reason = rng.choice(T.REJECT_REASONS)
+            a.stage = "loc"
+            return a
+        assert fr is not None
+        a.critical = dict(fr)
+        a.clip_critical = {k: f - clip.start for k, f in fr.items()}
+        if case == "inconsistent_frame_numbers":
+            a.clip_critical["pnr_frame"] += 3
+        if case == "no_frames":
+            a.stage = "critical_frame"
+            return a
+        a.is_invalid_annotation = case == "invalid_annotation"
+        a.is_valid_action = case != "not_valid_action"
+        a.color_index = self.color_count
+        self.color_count += 1
+        a.frames = self._frames(a, rng)
+        return a
+
+    def _narration(self, case: str, rng: random.Random) -> T.Narration:
+        special = {
+            "narration_other_person": T.OTHER_PERSON,
+            "narration_unsure": T.UNSURE,
+            "narration_whitespace": T.WHITESPACE,
+            "multi_instance": T.MULTI,
+            "rejected": T.REJECTED,
+        }
+        if case in special:
+            return special[case]
+        return T.PLAIN[(self.action_count * 5 + self.cfg.seed) % len(T.PLAIN)]
+
+    def _objects(self, a: ActionPlan, rng: random.Random) -> list[tuple[str, int]]:
+        n = a.narration
+        if a.case == "multi_instance":
+            return [("left_hand", 1), ("right_hand", 1), ("object_of_change", 1), ("object_of_change", 2),
+                    ("tool", 1), ("tool", 2)]
+        if a.case in ("clamped_hand", "no_target_box", "zero_area_box_dropped"):
+            hands = [("left_hand", 1), ("right_hand", 1)]
+        else:
+            r = rng.random()
+            hands = [("left_hand", 1), ("right_hand", 1)] if r < 0.6 else [("right_hand", 1)] if r < 0.85 else [
+                ("left_hand", 1)]
+        objs = [*hands, ("object_of_change", 1)]
+        if n.tool_noun is not None:
+            objs.append(("tool", 1))
+        return objs
+
+    def _color(self, a: ActionPlan, key: tuple[str, int]) -> tuple[int, int, int]:
+        assert a.color_index is not None
+        slot = (SLOTS[key] + 3 * a.color_index) % len(BASE_PALETTE)
+        return action_color(a.color_index, slot, self.cfg.seed)
+
+    def _frames(self, a: ActionPlan, rng: random.Random) -> list[FramePlan]:
+        assert a.critical is not None and a.clip_critical is not None
+        objs = self._objects(a, rng)
+        n = a.narration
+        sizes = {}
+        for key in objs:
+            lo, hi = (0.12, 0.22) if key[0].endswith("hand") else (0.08, 0.18)
+            a0, a1 = int(lo * self.H), int(hi * self.H)
+            sizes[key] = (rng.randint(a0, a1), rng.randint(a0, a1))
+        frames = []
+        for ft in FRAME_TYPES:
+            if ft not in a.critical:
+                continue
+            if a.case == "missing_keyframe" and ft == "post_frame":
+                continue
+            rects = self._layout(a, ft, objs, sizes, rng)
+            boxes = []
+            for key, (x, y, w, h) in rects:
+                otype, inst = key
+                if otype == "object_of_change":
+                    noun, free = n.noun, n.freeform_noun
+                elif otype == "tool":
+                    noun, free = (n.tool_noun, n.tool_freeform) if n.tool_noun else ("knife_(knife,_machete)", "knife")
+                else:
+                    noun, free = None, None
+                boxes.append(BoxPlan(otype, inst, noun, free, x, y, w, h, self._color(a, key),
+                                     unsure=a.case == "narration_unsure" and otype == "object_of_change"))
+            frames.append(FramePlan(ft, a.critical[ft], a.clip_critical[ft], boxes))
+        return frames
+
+    def _fractional(self, a: ActionPlan, key: tuple[str, int], rng: random.Random) -> bool:
+        if a.case == "plain_fractional":
+            return key[0] == "object_of_change"
+        return rng.random() < 0.08
+
+    def _layout(
+        self, a: ActionPlan, ft: str, objs: list[tuple[str, int]], sizes: dict[tuple[str, int], tuple[int, int]],
+        rng: random.Random,
+    ) -> list[tuple[tuple[str, int], tuple[float, float, float, float]]]:
+        """Boxes of one frame: (key, (x, y, w, h)) as annotated. Pixel rectangles never overlap (with a gap)."""
+        W, H, sx = self.W, self.H, self.sx
+        case = a.case
+        if case == "empty_boxes" and ft in ("pre_45", "pre_frame"):
+            return []
+        keys = list(objs)
+        if case == "no_target_box" and ft == "pnr_frame":
+            keys = [k for k in keys if k[0].endswith("hand")]
+        elif not case.startswith(("multi", "clamped", "no_target", "zero_area", "target_mostly")) and ft in (
+            "pre_45", "pre_30"
+        ) and len(keys) > 2 and rng.random() < 0.3:
+            keys = [k for k in keys if k != ("left_hand", 1)]
+        fixed: dict[tuple[str, int], tuple[float, float, float, float]] = {}
+        ylo = self.band_limit
+        if case == "target_mostly_outside_crop":
+            w = int(min(0.12 * H, 0.8 * sx))
+            h = sizes[("object_of_change", 1)][1]
+            x = sx - int(round(0.85 * w))
+            y = rng.randint(ylo, H - self.margin - h)
+            fixed[("object_of_change", 1)] = (float(x), float(y), float(w), float(h))
+        if case == "clamped_hand":
+            wl, hl = sizes[("left_hand", 1)]
+            wr, hr = sizes[("right_hand", 1)]
+            wl = min(wl, sx - self.gap)
+            wr = min(wr, sx - self.gap)
+            if ft == "pre_frame":
+                fixed[("left_hand", 1)] = (-3.5, float(rng.randint(ylo, H - self.margin - hl)), float(wl), float(hl))
+            elif ft == "pnr_frame":
+                fixed[("right_hand", 1)] = (float(W - wr + 6), float(rng.randint(ylo, H - self.margin - hr)), float(wr),
+                                            float(hr))
+            elif ft == "post_frame":
+                fixed[("left_hand", 1)] = (float(rng.randint(sx + self.margin, sx + H - self.margin - wl)),
+                                           float(H - hl + 4), float(wl), float(hl))
+        placed: list[tuple[tuple[str, int], tuple[float, float, float, float]]] = []
+        pix: list[tuple[int, int, int, int]] = []
+        for key, r in fixed.items():
+            placed.append((key, r))
+            pix.append(self._pix(r))
+        for key in keys:
+            if key in fixed:
+                continue
+            w, h = sizes[key]
+            frac = self._fractional(a, key, rng)
+            for attempt in range(400):
+                scale = 1.0 if attempt < 200 else 0.6
+                ww, hh = max(8, int(w * scale)), max(8, int(h * scale))
+                xlo, xhi = sx + self.margin, sx + H - self.margin - ww
+                if key[0].endswith("hand") and case not in ("multi_instance", "clamped_hand") and rng.random() < 0.15:
+                    xlo, xhi = max(0, sx - ww // 3), min(W - ww, sx + H - 2 * ww // 3)
+                x = float(rng.randint(xlo, xhi))
+                y = float(rng.randint(ylo, H - self.margin - hh))
+                if frac:
+                    r = self._fractional_box(int(x), int(y), ww, hh, rng)
+                else:
+                    r = (x, y, float(ww), float(hh))
+                p = self._pix(r)
+                if all(self._apart(p, q) for q in pix):
+                    placed.append((key, r))
+                    pix.append(p)
+                    break
+            else:
+                raise CapacityError(f"could not place {len(keys)} boxes without overlap in a {W}x{H} frame")
+        # degenerate boxes (drawn as nothing) are added after placement
+        if ft == "post_frame" and case == "degenerate_zero_width":
+            placed = [(k, (r[0], r[1], 0.0, r[3]) if k == ("object_of_change", 1) else r) for k, r in placed]
+        if ft == "post_frame" and case == "degenerate_outside_frame":
+            placed = [(k, (float(W + 15), r[1], r[2], r[3]) if k == ("object_of_change", 1) else r) for k, r in placed]
+        if case == "zero_area_box_dropped":
+            if ft == "pnr_frame":
+                tool = ("tool", 2) if ("tool", 1) in objs else ("tool", 1)
+                placed.append((tool, (float(sx + H // 2), float(ylo + 10), 40.0, 0.0)))
+            if ft == "post_frame":
+                placed.append((("object_of_change", 2), (float(sx + H // 3), float(ylo + 20), 0.0, 30.0)))
+        order = {k: i for i, k in enumerate(SLOTS)}
+        placed.sort(key=lambda kr: order[kr[0]])
+        return placed
+
+    @staticmethod
+    def _fractional_box(x: int, y: int, w: int, h: int, rng: random.Random) -> tuple[float, float, float, float]:
+        """Fractional (x, y, w, h) whose drawn pixels start and end on even columns and rows.
+
+        Whole 2x2 chroma blocks are then inside or outside the box, so the decoded colour edge sits exactly at
+        ceil(x), ceil(x + w) (within 1 px of the fractional values); integer boxes may lose 1 px at an odd edge.
+        """
+        p0, q0 = x + (x & 1), y + (y & 1)
+        p1, q1 = p0 + w - (w & 1), q0 + h - (h & 1)
+        fx0, fy0, fx1, fy1 = (rng.randint(5, 95) / 100 for _ in range(4))
+        bx, by = round(p0 - fx0, 2), round(q0 - fy0, 2)
+        return bx, by, round(p1 - fx1 - bx, 2), round(q1 - fy1 - by, 2)
+
+    def _pix(self, r: tuple[float, float, float, float]) -> tuple[int, int, int, int]:
+        x0, x1 = pixel_span(r[0], r[2], self.W)
+        y0, y1 = pixel_span(r[1], r[3], self.H)
+        return x0, y0, x1, y1
+
+    def _apart(self, p: tuple[int, int, int, int], q: tuple[int, int, int, int]) -> bool:
+        g = self.gap
+        return p[2] + g <= q[0] or q[2] + g <= p[0] or p[3] + g <= q[1] or q[3] + g <= p[1]
+
+    # ---- whole root -----------------------------------------------------------------------------------------
+    def build(self) -> Plan:
+        cfg = self.cfg
+        videos = []
+        for vi in range(cfg.num_videos):
+            vuid = make_uuid(cfg.seed, "video", vi)
+            rng = make_rng(cfg.seed, "clips", vi)
+            s0 = rng.randint(5, 30)
+            base = (self.N - s0) / cfg.clips_per_video
+            if base < 150:
+                raise CapacityError(
+                    f"video of {self.N} frames too short for {cfg.clips_per_video} clips: "
+                    "each needs at least 150 frames"
+                )
+            pad = min(2 * cfg.fps, int(base // 10))
+            clips = []
+            for ci in range(cfg.clips_per_video):
+                start = s0 + int(round(ci * base)) - (pad if ci else 0)
+                end = self.N if ci == cfg.clips_per_video - 1 else s0 + int(round((ci + 1) * base))
+                cuid = make_uuid(cfg.seed, "clip", vi, ci)
+                clips.append(ClipPlan(cuid, str(1000 * (cfg.seed % 1000) + 10 * vi + ci + 1), vuid, start, end))
+            videos.append(VideoPlan(vuid, vi, self.N, clips))
+
+        pending = list(EDGE_GROUPS)
+        end_clip = videos[0].clips[-1]
+        reserve = 200
+        for video in videos:
+            occ: set[int] = set()
+            cursor = 0
+            for clip in video.clips:
+                is_end = clip is end_clip
+                hi = clip.end - reserve if is_end else clip.end
+                cursor = max(cursor, clip.start)
+                while pending:
+                    kind, cases = pending[0]
+                    got = self._place_group(video, clip, kind, cases, occ, cursor, hi)
+                    if got is None:
+                        break
+                    iv, occ = got
+                    clip.intervals.append(iv)
+                    cursor = iv.end_frame + 1
+                    pending.pop(0)
+                fill = 0
+                while hi - cursor >= 150:
+                    length = make_rng(cfg.seed, "fill", video.index, clip.uid, fill).randint(300, 900)
+                    top = min(hi, cursor + length)
+                    if hi - top < 150:
+                        top = hi
+                    got = self._place_group(video, clip, "normal", (), occ, cursor, top, greedy=True)
+                    if got is None:
+                        break
+                    iv, occ = got
+                    clip.intervals.append(iv)
+                    cursor = iv.end_frame + 1
+                    fill += 1
+                if is_end:
+                    got = self._place_group(video, clip, "normal", END_GROUP, occ, max(cursor, self.N - reserve),
+                                            self.N)
+                    if got is None:
+                        raise CapacityError("could not place the action that runs past the end of the video")
+                    iv, occ = got
+                    clip.intervals.append(iv)
+                    cursor = iv.end_frame + 1
+        if pending:
+            raise CapacityError(
+                f"videos too short to hold the edge cases: {len(pending)} of {len(EDGE_GROUPS)} edge-case intervals "
+                f"left over with num_videos={cfg.num_videos}, video_seconds={cfg.video_seconds}, "
+                f"clips_per_video={cfg.clips_per_video}; use longer or more videos"
+            )
+        if self.color_count > NUM_OFFSETS:
+            raise CapacityError(f"{self.color_count} actions with boxes; at most {NUM_OFFSETS} get unique colours")
+        plan = Plan(videos, {})
+        self._json_paths(plan)
+        plan.v1 = self._v1(plan)
+        return plan
+
+    def _json_paths(self, plan: Plan) -> None:
+        for vi, v in enumerate(plan.videos):
+            k = 0
+            for c in v.clips:
+                for iv in c.intervals:
+                    iv.json_path = f"videos[{vi}].annotated_intervals[{k}]"
+                    for ai, a in enumerate(iv.actions):
+                        a.json_path = f"{iv.json_path}.narrated_actions[{ai}]"
+                    k += 1
+
+    def _v1(self, plan: Plan) -> dict[str, list[V1EntryPlan]]:
+        preferred = ("plain", "plain_fractional", "duplicate_original", "narration_other_person", "narration_unsure",
+                     "narration_whitespace", "contact_missing", "short_interval", "multi_instance")
+        pool = [
+            (v, c, a) for v, c, iv, a in plan.actions()
+            if a.expected == ACCEPTED and not a.is_copy and a.case in preferred
+            and not a.duplicate_uid_of_different_action
+            and all(a.frame(t) for t in ("pre_frame", "pnr_frame", "post_frame"))
+        ]
+        pool.sort(key=lambda vca: (preferred.index(vca[2].case), vca[0].index, _pnr(vca[2])))
+        last = plan.videos[-1]
+        val_pool = [p for p in pool if p[0] is last] if len(plan.videos) > 1 else pool[1::2]
+        train_pool = [p for p in pool if p[0] is not last] if len(plan.videos) > 1 else pool[0::2]
+        out: dict[str, list[V1EntryPlan]] = {}
+        for split, cases in V1_CASES.items():
+            src = train_pool if split == "train" else val_pool
+            need = sum(1 for c in cases if c != "duplicate_copy")
+            if len(src) < need:
+                raise CapacityError(
+                    f"too few plain actions for the v1 {split} file ({len(src)} of {need}); use longer or more videos"
+                )
+            src = sorted(src[:need], key=lambda vca: (vca[0].index, _pnr(vca[2])))
+            entries: list[V1EntryPlan] = []
+            it = iter(src)
+            for case in cases:
+                if case == "duplicate_copy":
+                    prev = entries[-1]
+                    entries.append(V1EntryPlan(prev.uid, case, V1_EXPECTED[case], prev.video, prev.clip,
+                                               copy.deepcopy(prev.frames)))
+                    continue
+                v, c, a = next(it)
+                entries.append(self._v1_entry(v, c, a, case))
+            for i, e in enumerate(entries):
+                e.json_path = f"clips[{i}]"
+            out[split] = entries
+        return out
+
+    def _v1_entry(self, v: VideoPlan, c: ClipPlan, a: ActionPlan, case: str) -> V1EntryPlan:
+        frames: dict[str, V1FramePlan | None] = {}
+        for ft in ("pre_frame", "pnr_frame", "post_frame"):
+            f = a.frame(ft)
+            assert f is not None
+            frames[ft] = V1FramePlan(f.frame_number, f.clip_frame_number, [copy.copy(b) for b in f.boxes])
+        pnr = frames["pnr_frame"]
+        assert pnr is not None
+        if case == "missing_keyframe":
+            frames["post_frame"] = None
+        elif case == "no_target_box":
+            pnr.boxes = [b for b in pnr.boxes if b.object_type != "object_of_change"]
+        elif case == "degenerate_box":
+            post = frames["post_frame"]
+            assert post is not None
+            post.boxes = [b for b in post.boxes if b.object_type != "object_of_change" or b.instance == 1]
+            for b in post.boxes:
+                if b.object_type == "object_of_change":
+                    b.h = 0.0
+        elif case == "frame_out_of_range":
+            post = frames["post_frame"]
+            assert post is not None
+            post.frame_number = self.N + 7
+            post.clip_frame_number = self.N + 7 - c.start
+        uid = f"{c.uid}@{pnr.clip_frame_number}"
+        return V1EntryPlan(uid, case, V1_EXPECTED[case], v, c, frames)
+
+
+_CACHE: dict[tuple[object, ...], Plan] = {}
+
+
+def _plan_key(cfg: SynthConfig) -> tuple[object, ...]:
+    return (cfg.seed, cfg.width, cfg.height, cfg.fps, cfg.num_videos, cfg.num_frames, cfg.gop, cfg.clips_per_video)
+
+
+def build_plan(cfg: SynthConfig) -> Plan:
+    """The complete, deterministic layout of the root `cfg` describes (cached; treat it as read-only)."""
+    key = _plan_key(cfg)
+    plan = _CACHE.get(key)
+    if plan is None:
+        plan = _Builder(cfg).build()
+        if len(_CACHE) >= 4:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = plan
+    return plan
+
+
+def check_capacity(cfg: SynthConfig) -> None:
+    """Raise ValueError when the config cannot hold every edge case."""
+    build_plan(cfg)
+
+
+def _pnr(a: ActionPlan) -> int:
+    return a.critical["pnr_frame"] if a.critical else -1
+
+
+def draws_by_frame(
+    plan: Plan, cfg: SynthConfig, video: VideoPlan
+) -> dict[int, list[tuple[int, int, int, int, tuple[int, int, int]]]]:
+    """Solid rectangles to draw in each frame of a video: frame -> [(x0, y0, x1, y1, rgb)], exclusive ends."""
+    out: dict[int, list[tuple[int, int, int, int, tuple[int, int, int]]]] = {}
+    for v, _, _, a in plan.actions():
+        if v is not video or a.is_copy or not a.frames:
+            continue
+        for f in a.frames:
+            if not 0 <= f.frame_number < video.num_frames:
+                continue
+            for b in f.boxes:
+                x0, y0, x1, y1 = b.pixels(cfg.width, cfg.height)
+                if x1 > x0 and y1 > y0:
+                    out.setdefault(f.frame_number, []).append((x0, y0, x1, y1, b.color))
+    return out

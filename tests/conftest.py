@@ -1,0 +1,53 @@
+"""Session fixtures shared by the test folders: one synthetic Ego4D root and builds made from it."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mpi_data.synth import SynthConfig, generate
+
+SMALL = {"num_videos": 2, "video_seconds": 40}
+VAL_FRACTION = 0.3  # puts one of the two synthetic videos (seed 0) in val
+
+
+@dataclass
+class SynthRoot:
+    cfg: SynthConfig
+    root: Path
+    truth_path: Path
+    truth: dict[str, Any]
+
+    def load(self, rel: str) -> Any:
+        return json.loads((self.root / rel).read_text())
+
+
+@pytest.fixture(scope="session")
+def synth(tmp_path_factory: pytest.TempPathFactory) -> SynthRoot:
+    root = tmp_path_factory.mktemp("synth_root")
+    cfg = SynthConfig(root=root, **SMALL)
+    truth_path = generate(cfg)
+    return SynthRoot(cfg, root, truth_path, json.loads(truth_path.read_text()))
+
+
+@pytest.fixture(scope="session")
+def builds(synth: SynthRoot, tmp_path_factory: pytest.TempPathFactory):
+    """Full builds of the synthetic root, one per video kind, made on first use."""
+    from mpi_data.ingest import ingest
+    from mpi_data.records import IngestConfig, Recipe
+
+    made: dict[str, Path] = {}
+
+    def get(videos: str = "clips") -> Path:
+        if videos not in made:
+            out = tmp_path_factory.mktemp(f"build_{videos}")
+            recipe = Recipe(ingest=IngestConfig(root=synth.root, videos=videos, val_fraction=VAL_FRACTION))
+            ingest(recipe, out, workers=2)
+            made[videos] = out
+        return made[videos]
+
+    return get
