@@ -1,80 +1,427 @@
-"""The `ingest` stage: annotations -> manifest and rejects (and, in later steps, frames and shards).
+"""The `ingest` stage: annotations -> candidates -> per-video frames -> shards, manifest, rejects, index, card.
 
-`ingest(cfg, out)` reads every annotation file, writes `OUT/manifest.parquet`, `OUT/rejects.parquet` and
-`OUT/index.json`, and returns the counts. Nothing appears under a final name unless the whole read succeeded.
+Phases hand over files under `OUT/.work/`, each written atomically, so a build killed at any point and rerun picks
+up where it stopped and ends byte-identical to an uninterrupted one:
+
+1. annotations  `.work/candidates.parquet`, `.work/annotation_rejects.parquet`, `.work/annotations.json` (last)
+2. frames       `.work/frames/<video key>.parquet`: one file per video, its samples (one row group each) and, in the
+                file metadata, its rejects; videos already staged are skipped; one video per task in a process pool
+3. shards       samples in a seeded global order (a hash of seed and sample_id, so videos mix) cut per split into
+                `parquet/` and `wds/` shards; a shard already on disk is kept
+4. finish       `manifest.parquet`, `rejects.parquet`, `README.md` + contact sheet, and `index.json` last
+
+`index.json` records a build key (the recipe plus the annotation files); a rerun with the same key does nothing.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import shutil
+from collections import Counter, defaultdict
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
 from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from mpi_data import __version__
 from mpi_data.ego4d.layout import find_annotations
-from mpi_data.ego4d.reader import Ego4DReader, ReadStats, SourceFile
-from mpi_data.io import write_json_atomic
-from mpi_data.records import SCHEMA_VERSION, IngestConfig, Reject, TripletRecord
-from mpi_data.shards.tables import ParquetRecordWriter
+from mpi_data.ego4d.reader import Ego4DReader, ReadStats
+from mpi_data.frames.extract import VideoResult, extract_video
+from mpi_data.frames.variants import expand, samples_per_action
+from mpi_data.io import commit, sha256_file, temp_path, write_json_atomic
+from mpi_data.records import SCHEMA_VERSION, FramesConfig, Recipe, Reject, TripletRecord
+from mpi_data.report.card import write_card
+from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
+from mpi_data.shards.writer import Sample, ShardInfo, parquet_name, wds_name, write_parquet_shard, write_wds_shard
 
 MANIFEST = "manifest.parquet"
 REJECTS = "rejects.parquet"
 INDEX = "index.json"
+WORK = ".work"
+SPLIT_ORDER = ("train", "val", "test")
+OUTPUTS = (INDEX, MANIFEST, REJECTS, "README.md", "contact_sheet.png", "parquet", "wds", WORK)
+
+Progress = Callable[[str, int, int], None]  # (phase, done, total)
+
+
+class BuildExists(RuntimeError):
+    """OUT already holds something this build must not overwrite."""
 
 
 @dataclass
 class IngestResult:
     out: Path
-    stats: ReadStats
-    sources: list[SourceFile]
-    notes: list[str]
+    up_to_date: bool
+    annotations: ReadStats
+    accepted: int
+    rejected_by_reason: dict[str, int]
+    shards: list[ShardInfo] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def rejected(self) -> int:
+        return sum(self.rejected_by_reason.values())
 
 
-def annotation_files(cfg: IngestConfig) -> tuple[list[Path], list[str]]:
+def annotation_files(recipe: Recipe) -> tuple[list[Path], list[str]]:
+    cfg = recipe.ingest
     if cfg.annotations:
         return [Path(p) for p in cfg.annotations], []
     files, note = find_annotations(Path(cfg.root))
     return files, [note] if note else []
 
 
-def ingest(cfg: IngestConfig, out: Path, progress: Callable[[str, int, int], None] | None = None) -> IngestResult:
-    """Read the annotations of `cfg` and write the manifest, the rejects and the index to `out`.
+def build_key(recipe: Recipe, files: list[Path], manifest_only: bool) -> dict:
+    root = Path(recipe.ingest.root).resolve()
+    names = []
+    for p in files:
+        p = Path(p).resolve()
+        rel = p.relative_to(root).as_posix() if p.is_relative_to(root) else str(p)
+        names.append({"file": rel, "bytes": p.stat().st_size if p.exists() else None})
+    return {"recipe": recipe.fingerprint(), "annotations": names, "manifest_only": manifest_only}
 
-    `progress(file, bytes_read, file_size)` is called as files are read.
-    """
+
+def ingest(
+    recipe: Recipe,
+    out: Path,
+    *,
+    manifest_only: bool = False,
+    workers: int | None = None,
+    overwrite: bool = False,
+    progress: Progress | None = None,
+) -> IngestResult:
+    """Build OUT from the recipe; see the module docstring for the phases and what a rerun does."""
     out = Path(out)
-    files, notes = annotation_files(cfg)
-    reader = Ego4DReader(cfg)
-    manifest = ParquetRecordWriter(out / MANIFEST, TripletRecord)
-    rejects = ParquetRecordWriter(out / REJECTS, Reject)
-    try:
-        for path in files:
-            size = path.stat().st_size if path.exists() else 0
-            cb = (lambda n, p=path, s=size: progress(str(p), n, s)) if progress else None
-            for item in reader.read(path, progress=cb):
-                (manifest if isinstance(item, TripletRecord) else rejects).write(item)
-        reader.stats.check()
-    except BaseException:
-        manifest.abort()
-        rejects.abort()
-        raise
-    manifest.close()
-    rejects.close()
-    stats = reader.stats
-    index = {
+    progress = progress or (lambda phase, done, total: None)
+    files, notes = annotation_files(recipe)
+    key = build_key(recipe, files, manifest_only)
+    done = _check_out(out, key, overwrite)
+    if done is not None:
+        return done
+    work = out / WORK
+    write_json_atomic(work / "key.json", key)
+
+    stats, sources, read_notes = _phase_annotations(recipe, files, work, progress)
+    notes += read_notes
+    if manifest_only:
+        _copy_atomic(work / "candidates.parquet", out / MANIFEST)
+        _copy_atomic(work / "annotation_rejects.parquet", out / REJECTS)
+        by_reason = dict(sorted(stats.rejected.items()))
+        index = _index(key, sources, stats, stats.accepted, by_reason, [], stats.accepted)
+        write_json_atomic(out / INDEX, index)
+        shutil.rmtree(work)
+        return IngestResult(out, False, stats, stats.accepted, by_reason, [], notes)
+
+    staged = _phase_frames(recipe, work, workers, progress)
+    plan, frame_rejects = _plan_shards(staged, recipe)
+    shards = _phase_shards(out, plan, recipe, progress)
+
+    # finish: manifest in shard order, every reject, card, index last
+    records = [TripletRecord.model_validate_json(row["record"]) for split in plan for shard in plan[split]
+               for row in shard]
+    write_records(out / MANIFEST, TripletRecord, records)
+    annotation_rejects = list(read_records(work / "annotation_rejects.parquet", Reject))
+    write_records(out / REJECTS, Reject, annotation_rejects + frame_rejects)
+    by_reason = Counter(stats.rejected)
+    by_reason.update(r.reason.value for r in frame_rejects)
+    by_reason = dict(sorted(by_reason.items()))
+    candidates = stats.accepted * samples_per_action(recipe.frames)
+    if candidates != len(records) + len(frame_rejects):
+        raise RuntimeError(f"accounting broken: {candidates} candidates from the annotations, {len(records)} "
+                           f"accepted + {len(frame_rejects)} rejected by the frame stage")
+    index = _index(key, sources, stats, len(records), by_reason, shards, candidates)
+    write_card(out, index, _sheet_samples(out, shards))
+    write_json_atomic(out / INDEX, index)
+    shutil.rmtree(work)
+    return IngestResult(out, False, stats, len(records), by_reason, shards, notes)
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    tmp = temp_path(dst)
+    shutil.copyfile(src, tmp)
+    commit(tmp, dst)
+
+
+# ---- OUT state -----------------------------------------------------------------------------------------------------
+
+def _check_out(out: Path, key: dict, overwrite: bool) -> IngestResult | None:
+    index_path = out / INDEX
+    if index_path.exists():
+        index = json.loads(index_path.read_text())
+        if index.get("build_key") == key and not overwrite:
+            return _result_from_index(out, index)
+        if not overwrite:
+            raise BuildExists(f"{out} holds a build of another recipe or other annotations; "
+                              "pass --overwrite to replace it, or choose another OUT")
+        _clear(out)
+        return None
+    key_path = out / WORK / "key.json"
+    if key_path.exists():
+        if json.loads(key_path.read_text()) == key:
+            return None  # an interrupted build of the same recipe: resume it
+        if not overwrite:
+            raise BuildExists(f"{out} holds an unfinished build of another recipe; "
+                              "pass --overwrite to discard it, or choose another OUT")
+        _clear(out)
+        return None
+    if out.exists() and any(out.iterdir()):
+        ours = [p.name for p in out.iterdir() if p.name in OUTPUTS]
+        if not overwrite:
+            raise BuildExists(f"{out} is not empty and holds no mpi-data build; choose an empty or new folder")
+        if ours:
+            _clear(out)
+    return None
+
+
+def _clear(out: Path) -> None:
+    for name in OUTPUTS:
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+def _result_from_index(out: Path, index: dict) -> IngestResult:
+    t = index["totals"]
+    stats = ReadStats(items_read=t["actions_read"], accepted=t["annotations_accepted"],
+                      rejected=Counter(t["annotation_rejected_by_reason"]), warnings=Counter(t["warnings"]))
+    shards = [ShardInfo(**s) for s in index["shards"]]
+    return IngestResult(out, True, stats, t["accepted"], t["rejected_by_reason"], shards, [])
+
+
+def _index(key, sources, stats: ReadStats, accepted: int, by_reason: dict, shards: list[ShardInfo],
+           candidates: int) -> dict:
+    """The build's index. Invariants: actions_read = annotations_accepted + annotation rejects, and
+    candidates (annotations_accepted x samples per action) = accepted + frame-stage rejects; for the keyframes
+    variant both mean actions_read = accepted + rejected."""
+    return {
         "schema_version": SCHEMA_VERSION,
         "created_by": f"mpi-data {__version__}",
-        "recipe": {"ingest": cfg.model_dump(mode="json", exclude={"root", "annotations"})},
-        "sources": [asdict(s) for s in reader.sources],
+        "build_key": key,
+        "recipe": key["recipe"],
+        "sources": sources,
         "totals": {
             "actions_read": stats.items_read,
-            "accepted": stats.accepted,
-            "rejected": sum(stats.rejected.values()),
-            "rejected_by_reason": dict(sorted(stats.rejected.items())),
+            "accepted": accepted,
+            "rejected": sum(by_reason.values()),
+            "rejected_by_reason": by_reason,
+            "annotations_accepted": stats.accepted,
+            "candidates": candidates,
+            "annotation_rejected_by_reason": dict(sorted(stats.rejected.items())),
             "warnings": dict(sorted(stats.warnings.items())),
+            "by_split": _by_split(shards),
         },
         "files": {"manifest": MANIFEST, "rejects": REJECTS},
-        "shards": [],
+        "shards": [s.to_json() for s in shards],
     }
-    write_json_atomic(out / INDEX, index)
-    return IngestResult(out, stats, reader.sources, notes)
+
+
+def _by_split(shards: list[ShardInfo]) -> dict[str, int]:
+    fmt = sorted({s.format for s in shards})
+    counts: dict[str, int] = defaultdict(int)
+    for s in shards:
+        if fmt and s.format == fmt[0]:
+            counts[s.split] += s.samples
+    return dict(sorted(counts.items()))
+
+
+# ---- phase 1: annotations ------------------------------------------------------------------------------------------
+
+def _phase_annotations(recipe: Recipe, files: list[Path], work: Path, progress: Progress):
+    done = work / "annotations.json"
+    if done.exists():
+        d = json.loads(done.read_text())
+        stats = ReadStats(d["items_read"], d["accepted"], Counter(d["rejected"]), Counter(d["warnings"]))
+        return stats, d["sources"], d["notes"]
+    reader = Ego4DReader(recipe.ingest)
+    candidates = ParquetRecordWriter(work / "candidates.parquet", TripletRecord)
+    rejects = ParquetRecordWriter(work / "annotation_rejects.parquet", Reject)
+    total = sum(p.stat().st_size for p in files if p.exists())
+    offset = 0
+    try:
+        for path in files:
+            cb = (lambda n, base=offset: progress("annotations", base + n, total))
+            for item in reader.read(path, progress=cb):
+                (candidates if isinstance(item, TripletRecord) else rejects).write(item)
+            offset += path.stat().st_size
+        reader.stats.check()
+    except BaseException:
+        # nothing of a failed read is left behind
+        candidates.abort()
+        rejects.abort()
+        shutil.rmtree(work, ignore_errors=True)
+        if not any(work.parent.iterdir()):
+            work.parent.rmdir()
+        raise
+    candidates.close()
+    rejects.close()
+    s = reader.stats
+    sources = [asdict(x) for x in reader.sources]
+    write_json_atomic(done, {"items_read": s.items_read, "accepted": s.accepted, "rejected": dict(s.rejected),
+                             "warnings": dict(s.warnings), "sources": sources, "notes": []})
+    return s, sources, []
+
+
+# ---- phase 2: frames -----------------------------------------------------------------------------------------------
+
+def video_key(video_file: str) -> str:
+    return hashlib.sha1(video_file.encode()).hexdigest()[:16]
+
+
+def order_key(seed: int, sample_id: str) -> str:
+    return hashlib.sha256(f"{seed}:{sample_id}".encode()).hexdigest()[:16]
+
+
+STAGE_SCHEMA = pa.schema([
+    ("sample_id", pa.string()), ("split", pa.string()), ("order", pa.string()), ("record", pa.string()),
+    ("init", pa.binary()), ("trans", pa.binary()), ("final", pa.binary()), ("nbytes", pa.int64()),
+])
+
+
+def stage_video(root: str, video_file: str, records_json: list[str], frames: dict, seed: int, dest: str) -> int:
+    """Worker task: extract one video and write its staging file. Returns the peak RSS of the worker in bytes."""
+    import resource
+
+    cfg = FramesConfig.model_validate(frames)
+    expanded = [x for r in records_json for x in expand(TripletRecord.model_validate_json(r), cfg)]
+    records = [x for x in expanded if isinstance(x, TripletRecord)]
+    result = extract_video(Path(root), video_file, records, cfg) if records else VideoResult(video_file)
+    result.rejects[:0] = [x for x in expanded if isinstance(x, Reject)]
+    rows = []
+    for rec, images in result.samples:
+        rows.append({"sample_id": rec.sample_id, "split": rec.split, "order": order_key(seed, rec.sample_id),
+                     "record": rec.model_dump_json(), **images, "nbytes": sum(len(b) for b in images.values())})
+    table = pa.Table.from_pylist(rows, schema=STAGE_SCHEMA)
+    meta = {"video_file": video_file, "rejects": [r.model_dump(mode="json") for r in result.rejects]}
+    table = table.replace_schema_metadata({"mpi_data": json.dumps(meta, sort_keys=True)})
+    tmp = temp_path(Path(dest))
+    pq.write_table(table, tmp, row_group_size=1, compression="none")
+    commit(tmp, Path(dest))
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress) -> list[Path]:
+    by_video: dict[str, list[str]] = defaultdict(list)
+    for rec in read_records(work / "candidates.parquet", TripletRecord):
+        by_video[rec.source.video_file].append(rec.model_dump_json())
+    staged = {v: work / "frames" / f"{video_key(v)}.parquet" for v in sorted(by_video)}
+    todo = [v for v, p in staged.items() if not p.exists()]
+    total = len(staged)
+    progress("frames", total - len(todo), total)
+    args = [(str(recipe.ingest.root), v, by_video[v], recipe.frames.model_dump(mode="json"), recipe.shards.seed,
+             str(staged[v])) for v in todo]
+    workers = workers or os.cpu_count() or 1
+    if workers == 1 or len(todo) <= 1:
+        for i, a in enumerate(args):
+            stage_video(*a)
+            progress("frames", total - len(todo) + i + 1, total)
+    else:
+        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(stage_video, *a): a[1] for a in args}
+            for i, fut in enumerate(as_completed(futures)):
+                try:
+                    fut.result()
+                except Exception as e:
+                    raise RuntimeError(f"frame extraction of {futures[fut]} failed: {e!r}; "
+                                       "rerun to resume the build") from e
+                progress("frames", total - len(todo) + i + 1, total)
+    return list(staged.values())
+
+
+# ---- phase 3: shards -----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Ref:
+    order: str
+    sample_id: str
+    nbytes: int
+    file: Path
+    row_group: int
+
+
+def _plan_shards(staged: list[Path], recipe: Recipe) -> tuple[dict[str, list[list[dict]]], list[Reject]]:
+    """Global order and the cut into shards: {split: [[row ref, ...] per shard]}, plus every frame-stage reject."""
+    refs: dict[str, list[_Ref]] = defaultdict(list)
+    rejects: list[Reject] = []
+    for path in staged:
+        pf = pq.ParquetFile(path)
+        meta = json.loads(pf.schema_arrow.metadata[b"mpi_data"])
+        rejects += [Reject.model_validate(r) for r in meta["rejects"]]
+        cols = pf.read(columns=["sample_id", "split", "order", "nbytes"]).to_pylist()
+        for i, row in enumerate(cols):
+            refs[row["split"]].append(_Ref(row["order"], row["sample_id"], row["nbytes"], path, i))
+    cfg = recipe.shards
+    plan: dict[str, list[list[dict]]] = {}
+    for split in sorted(refs, key=SPLIT_ORDER.index):
+        items = sorted(refs[split], key=lambda r: (r.order, r.sample_id))
+        shards: list[list[_Ref]] = [[]]
+        size = 0
+        for r in items:
+            full = len(shards[-1]) >= cfg.shard_samples or (
+                cfg.shard_bytes is not None and shards[-1] and size + r.nbytes > cfg.shard_bytes)
+            if full:
+                shards.append([])
+                size = 0
+            shards[-1].append(r)
+            size += r.nbytes
+        plan[split] = [[{"ref": r} for r in s] for s in shards]
+    return plan, rejects
+
+
+def _load_rows(shard: list[dict]) -> None:
+    """Fill each planned row with its staged columns, reading each file's row groups once."""
+    by_file: dict[Path, list[dict]] = defaultdict(list)
+    for row in shard:
+        by_file[row["ref"].file].append(row)
+    for path, rows in by_file.items():
+        pf = pq.ParquetFile(path)
+        table = pf.read_row_groups([r["ref"].row_group for r in rows])
+        for row, data in zip(rows, table.to_pylist(), strict=True):
+            row.update(data)
+
+
+def _phase_shards(out: Path, plan: dict[str, list[list[dict]]], recipe: Recipe, progress: Progress) -> list[ShardInfo]:
+    formats = recipe.shards.formats
+    ext = "jpg" if recipe.frames.image_format == "jpeg" else "png"
+    total = sum(len(s) for s in plan.values())
+    infos: list[ShardInfo] = []
+    done = 0
+    for split, shards in plan.items():
+        n = len(shards)
+        for i, shard in enumerate(shards):
+            _load_rows(shard)
+            samples = None
+            for fmt in formats:
+                rel = parquet_name(split, i, n) if fmt == "parquet" else wds_name(split, i)
+                path = out / rel
+                if path.exists():
+                    infos.append(ShardInfo(rel, fmt, split, len(shard), path.stat().st_size, sha256_file(path)))
+                    continue
+                if samples is None:
+                    samples = [Sample(TripletRecord.model_validate_json(r["record"]),
+                                      {s: r[s] for s in ("init", "trans", "final")}, ext) for r in shard]
+                write = write_parquet_shard if fmt == "parquet" else write_wds_shard
+                infos.append(write(out, rel, split, samples))
+            for row in shard:  # keep the record for the manifest, drop the image bytes
+                for s in ("init", "trans", "final"):
+                    row.pop(s, None)
+            done += 1
+            progress("shards", done, total)
+    return infos
+
+
+def _sheet_samples(out: Path, shards: list[ShardInfo], n: int = 8):
+    from mpi_data.shards.writer import read_parquet_shard, read_wds_shard
+
+    first = next((s for s in shards if s.format == "parquet"), None) or next(iter(shards), None)
+    if first is None:
+        return []
+    read = read_parquet_shard if first.format == "parquet" else read_wds_shard
+    return read(out / first.file)[:n]

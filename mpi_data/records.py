@@ -42,6 +42,8 @@ class Box(_Record):
     x1: float
     y1: float
     visible: float = Field(1.0, ge=0.0, le=1.0, description="fraction of the in-frame box left inside the crop")
+    source: str = Field("human", description="'human' (annotated) or 'auto:<detector>' (auto-labelled)")
+    score: float | None = Field(None, ge=0.0, le=1.0, description="detector score of an auto-labelled box")
 
     @model_validator(mode="after")
     def _positive_area(self) -> Box:
@@ -87,9 +89,14 @@ class Source(_Record):
 
 
 class Text(_Record):
+    """The narration and captions. `caption` is the active one; both human and automatic captions are kept."""
+
     narration: str | None = Field(None, description="narration exactly as annotated")
-    caption: str | None = Field(None, description="cleaned caption the loader uses")
-    caption_source: str | None = Field(None, description="'human' or 'auto:<model>@<prompt-hash>'")
+    caption: str | None = Field(None, description="the active caption: the one the loader uses by default")
+    caption_source: str | None = Field(None, description="source of `caption`: 'human' or 'auto:<model>@<prompt-hash>'")
+    human_caption: str | None = Field(None, description="the cleaned narration")
+    auto_caption: str | None = Field(None, description="a caption written by a captioning model")
+    auto_caption_source: str | None = Field(None, description="'auto:<model>@<prompt-hash>' of `auto_caption`")
     actor: Literal["camera_wearer", "other"] | None = Field(None, description="from the #C / #O narration tag")
     verb: str | None = Field(None, description="taxonomy verb, e.g. 'take_(pick,_grab,_get)'")
     verb_readable: str | None = None
@@ -177,3 +184,55 @@ class IngestConfig(_Record):
     videos: VideoKind = Field("clips", description="decode clips (clip_frame_number) or full-scale videos")
     val_fraction: float = Field(0.1, ge=0.0, le=1.0, description="share of v2 videos put in the val split")
     keep_going: bool = Field(False, description="record malformed actions as schema_error rejects instead of failing")
+
+
+class FramesConfig(_Record):
+    """How keyframes become stored images."""
+
+    image_size: int = Field(224, ge=16, le=4096, description="output side (crop=center) or short side (crop=full)")
+    crop: Literal["center", "full"] = Field(
+        "center", description="center: crop the longer side to the shorter; full: keep the whole frame"
+    )
+    image_format: Literal["jpeg", "png"] = Field("jpeg", description="encoding of the stored images")
+    quality: int = Field(95, ge=1, le=100, description="JPEG quality")
+    min_visible: float = Field(
+        0.5, ge=0.0, le=1.0, description="reject when a trans/final target box keeps less than this fraction visible"
+    )
+    variant: Literal["keyframes", "sequential"] = Field(
+        "keyframes",
+        description="keyframes: init/trans/final = pre/pnr/post; sequential: two samples per action, frames "
+        "t-2D, t-D, t around t = the pnr and the post frame, boxes of frame t (the paper's sequential-frames ablation)",
+    )
+    stride: int = Field(1, ge=1, le=300, description="D of the sequential variant, in frames")
+
+
+class ShardConfig(_Record):
+    """How accepted samples are cut into shard files."""
+
+    formats: list[Literal["parquet", "wds"]] = Field(["parquet", "wds"], min_length=1, description="shard formats")
+    shard_samples: int = Field(1000, ge=1, description="at most this many samples per shard")
+    shard_bytes: int | None = Field(None, ge=1, description="at most about this many image bytes per shard")
+    seed: int = Field(0, description="seed of the deterministic global order that mixes videos across shards")
+
+    @field_validator("formats")
+    @classmethod
+    def _unique(cls, v: list[str]) -> list[str]:
+        if len(set(v)) != len(v):
+            raise ValueError(f"formats lists a format twice: {v}")
+        return sorted(v)
+
+
+class Recipe(_Record):
+    """Everything that decides the bytes of a build (paths and worker counts do not)."""
+
+    ingest: IngestConfig
+    frames: FramesConfig = FramesConfig()
+    shards: ShardConfig = ShardConfig()
+
+    def fingerprint(self) -> dict:
+        """The recipe as stored in index.json: without machine-specific paths."""
+        return {
+            "ingest": self.ingest.model_dump(mode="json", exclude={"root", "annotations"}),
+            "frames": self.frames.model_dump(mode="json"),
+            "shards": self.shards.model_dump(mode="json"),
+        }

@@ -8,7 +8,7 @@ from pathlib import Path
 from pydantic import BaseModel
 
 from mpi_data.ego4d import models as ego4d
-from mpi_data.records import Box, Frame, IngestConfig, Reject, TripletRecord
+from mpi_data.records import Box, Frame, FramesConfig, IngestConfig, Recipe, Reject, ShardConfig, TripletRecord
 
 PUBLIC_MODELS: dict[str, type[BaseModel]] = {
     "triplet_record": TripletRecord,
@@ -16,6 +16,9 @@ PUBLIC_MODELS: dict[str, type[BaseModel]] = {
     "frame": Frame,
     "reject": Reject,
     "ingest_config": IngestConfig,
+    "frames_config": FramesConfig,
+    "shard_config": ShardConfig,
+    "recipe": Recipe,
     "ego4d_v2_video": ego4d.Video,
     "ego4d_v2_interval": ego4d.Interval,
     "ego4d_v2_narrated_action": ego4d.NarratedAction,

@@ -373,7 +373,8 @@ class Ego4DReader:
             ),
             **frames,
             text=Text(
-                narration=a.narration, caption=caption, caption_source="human" if caption else None, actor=actor,
+                narration=a.narration, caption=caption, caption_source="human" if caption else None,
+                human_caption=caption, actor=actor,
                 verb=a.verb or a.freeform_verb, verb_readable=readable(a.verb) or readable(a.freeform_verb),
                 noun=target.noun, noun_readable=target.noun_readable,
             ),

@@ -10,7 +10,7 @@ import pytest
 from mpi_data.ego4d.layout import AnnotationError
 from mpi_data.ego4d.reader import Ego4DReader, sample_id_for, v2_split
 from mpi_data.ingest import ingest
-from mpi_data.records import SAMPLE_ID_RE, IngestConfig, Reject, TripletRecord
+from mpi_data.records import SAMPLE_ID_RE, IngestConfig, Recipe, Reject, TripletRecord
 from tests.ego4d import factory as F
 
 
@@ -262,10 +262,10 @@ def test_hostile_clip_uid_never_escapes_nor_leaks_into_sample_id(tmp_path, uid):
     out = tmp_path / "out"
     iv = F.interval([F.action(uid)], clip_uid=uid)
     F.write(tmp_path / "root/v2/annotations/fho_main.json", F.v2_file([F.video([iv], video_uid=uid)]))
-    result = ingest(IngestConfig(root=tmp_path / "root"), out)
+    result = ingest(Recipe(ingest=IngestConfig(root=tmp_path / "root")), out, manifest_only=True)
     rows = pq.read_table(out / "manifest.parquet").to_pylist()
     rejects = pq.read_table(out / "rejects.parquet").to_pylist()
-    assert result.stats.items_read == 1 == len(rows) + len(rejects)
+    assert result.annotations.items_read == 1 == len(rows) + len(rejects)
     for r in rows:
         assert SAMPLE_ID_RE.match(r["sample_id"])
         assert uid not in r["sample_id"]
@@ -289,7 +289,8 @@ def _ingest_file(tmp_path, text: str, **cfg):
     path = tmp_path / "root/v2/annotations/fho_main.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
-    return path, ingest(IngestConfig(root=tmp_path / "root", **cfg), tmp_path / "out")
+    return path, ingest(Recipe(ingest=IngestConfig(root=tmp_path / "root", **cfg)), tmp_path / "out",
+                        manifest_only=True)
 
 
 def _good_text():
@@ -350,9 +351,9 @@ def test_wrong_types_name_the_json_path_and_write_nothing(tmp_path, edit, json_p
 def test_keep_going_turns_wrong_types_into_rejects(tmp_path, edit, json_path):
     _, result = _ingest_file(tmp_path, _broken(edit), keep_going=True)
     rejects = pq.read_table(tmp_path / "out/rejects.parquet").to_pylist()
-    assert result.stats.items_read == result.stats.accepted + len(rejects)
+    assert result.annotations.items_read == result.annotations.accepted + len(rejects)
     # a container that lost its action list is accounted for as one item
-    assert result.stats.items_read == (1 if json_path.endswith("annotated_intervals") else 2)
+    assert result.annotations.items_read == (1 if json_path.endswith("annotated_intervals") else 2)
     assert rejects and all(r["reason"] == "schema_error" for r in rejects)
     assert json_path in rejects[0]["detail"]
 
@@ -363,4 +364,4 @@ def test_unknown_extra_fields_are_tolerated(tmp_path):
         o["videos"][0]["annotated_intervals"][0]["narrated_actions"][0]["frames"][0]["boxes"] = [
             {**F.box(), "score": 0.3}]
     _, result = _ingest_file(tmp_path, _broken(edit))
-    assert result.stats.accepted == 2
+    assert result.annotations.accepted == 2

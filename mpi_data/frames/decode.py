@@ -1,0 +1,451 @@
+"""Frame-exact decoding of chosen frames from a video with PyAV.
+
+Frame ``f`` of a video is the frame whose presentation time is ``start_time + f / fps`` (``start_time`` of the video
+stream, or its first timestamp where the container gives none). A decoded frame's number is found from its own
+timestamp, rounded to the nearest frame; frames are never counted.
+
+How a video is read (see ``decode_frames``):
+
+1. ``probe_video`` opens the file and makes one demux-only pass over the video packets (no decoding): it records every
+   packet's presentation timestamp and decode-order position and which packets are keyframes. On a 1080p H.264 file
+   this costs well under 1 ms per second of video, against tens of ms per second for decoding, and it gives what
+   seek-probing cannot: the exact set of frames the file holds (so a frame past the end is known before decoding), the
+   keyframe before every frame by presentation time, and a check that the file is complete.
+2. The requested frames are sorted, deduplicated and grouped by the keyframe (group of pictures) they belong to.
+   For each group the decoder seeks once, to that keyframe, feeds packets forward in decode order until the packet of
+   the group's last requested frame has gone in, then drains the decoder. Nothing after the last needed packet is
+   decoded, the rest of the group of pictures is skipped, and frames of one group are decoded once however many of
+   them are requested. Non-reference frames that are not requested are not decoded at all (``skip_nonref``).
+   Only requested frames are converted to RGB.
+"""
+
+from __future__ import annotations
+
+import bisect
+import os
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from fractions import Fraction
+from typing import Any, Literal
+
+import av
+import numpy as np
+
+from mpi_data.records import RejectReason
+
+__all__ = [
+    "DecodeStats",
+    "FrameFailure",
+    "FrameResult",
+    "VideoError",
+    "VideoInfo",
+    "decode_frames",
+    "probe_video",
+]
+
+FailureCause = Literal["before_start", "past_end", "missing_timestamp", "decode_error"]
+
+
+class VideoError(Exception):
+    """The video as a whole cannot be read.
+
+    ``reason`` is ``RejectReason.video_missing`` (no file at ``path``) or ``RejectReason.video_unreadable`` (not a
+    video FFmpeg can open, no video stream, no packets, or truncated / corrupt data found by the index pass);
+    ``detail`` says what went wrong.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], reason: RejectReason, detail: str) -> None:
+        self.path = os.fspath(path)
+        self.reason = RejectReason(reason)
+        self.detail = detail
+        super().__init__(f"{self.reason.value}: {self.path}: {detail}")
+
+
+@dataclass(frozen=True)
+class FrameFailure:
+    """A requested frame that could not be produced; the caller writes a ``frame_not_decoded`` reject for it.
+
+    ``cause``: ``before_start`` (negative frame number), ``past_end`` (at or after ``VideoInfo.num_frames``),
+    ``missing_timestamp`` (inside the video but no frame has that presentation time, e.g. a dropped frame), or
+    ``decode_error`` (the decoder did not produce it).
+    """
+
+    frame: int
+    cause: FailureCause
+    detail: str
+
+    @property
+    def reason(self) -> RejectReason:
+        return RejectReason.frame_not_decoded
+
+
+@dataclass
+class DecodeStats:
+    """Counters of one ``decode_frames`` call (pass an instance to fill it)."""
+
+    seeks: int = 0
+    packets_fed: int = 0
+    frames_decoded: int = 0
+    frames_converted: int = 0
+    decode_errors: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class _Index:
+    pts_of_frame: dict[int, int]  # frame number -> presentation timestamp
+    frame_of_pts: dict[int, int]  # presentation timestamp -> frame number (frames before start excluded)
+    position: dict[int, int]  # presentation timestamp -> position of its packet in decode order
+    keyframe_pts: list[int]  # sorted presentation timestamps of keyframe packets
+
+
+@dataclass(frozen=True, eq=False)
+class VideoInfo:
+    """Stream facts of a video, and the packet index ``decode_frames`` plans with.
+
+    ``fps`` is the frame rate frame numbers are counted in; ``time_base`` and ``start_pts`` are the stream's;
+    ``num_frames`` is one past the highest frame number present (frame numbers ``0 .. num_frames - 1``);
+    ``keyframes`` are the frame numbers of the keyframes.
+    """
+
+    path: str
+    width: int
+    height: int
+    fps: Fraction
+    time_base: Fraction
+    start_pts: int
+    num_frames: int
+    num_packets: int
+    keyframes: tuple[int, ...]
+    codec: str
+    _index: _Index = field(repr=False)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.num_frames / self.fps)
+
+    def has_frame(self, frame: int) -> bool:
+        return frame in self._index.pts_of_frame
+
+
+FrameResult = tuple[int, Any]
+"""What ``decode_frames`` yields: ``(frame_number, image)`` or ``(frame_number, FrameFailure)``."""
+
+
+def _check_path(path: str) -> None:
+    if not os.path.exists(path):
+        raise VideoError(path, RejectReason.video_missing, "no such file")
+    if not os.path.isfile(path):
+        raise VideoError(path, RejectReason.video_unreadable, "not a regular file")
+
+
+def _open(path: str) -> tuple[Any, Any]:
+    _check_path(path)
+    try:
+        container = av.open(path, mode="r")
+    except FileNotFoundError as e:
+        raise VideoError(path, RejectReason.video_missing, str(e)) from e
+    except (av.FFmpegError, OSError, ValueError) as e:
+        raise VideoError(path, RejectReason.video_unreadable, f"cannot open: {e}") from e
+    if not container.streams.video:
+        container.close()
+        raise VideoError(path, RejectReason.video_unreadable, "no video stream")
+    return container, container.streams.video[0]
+
+
+def _stream_fps(stream: Any) -> Fraction | None:
+    for rate in (stream.base_rate, stream.average_rate, stream.guessed_rate):
+        if rate:
+            return Fraction(rate)
+    return None
+
+
+def _build_info(path: str, container: Any, stream: Any, fps: float | Fraction | None) -> VideoInfo:
+    if stream.time_base is None:
+        raise VideoError(path, RejectReason.video_unreadable, "video stream has no time base")
+    time_base = Fraction(stream.time_base)
+    rate = Fraction(fps).limit_denominator(1_000_000) if fps is not None else _stream_fps(stream)
+    if not rate or rate <= 0:
+        raise VideoError(path, RejectReason.video_unreadable, "video stream has no frame rate")
+
+    pts_list: list[int] = []
+    keyframes: list[int] = []
+    n_packets = 0
+    try:
+        for packet in container.demux(stream):
+            if packet.size == 0 and packet.pts is None:
+                continue  # the flush packet at the end
+            n_packets += 1
+            if packet.is_corrupt:
+                raise VideoError(
+                    path, RejectReason.video_unreadable, f"truncated or corrupt: video packet {n_packets} is incomplete"
+                )
+            if packet.pts is None:
+                continue
+            pts_list.append(packet.pts)
+            if packet.is_keyframe:
+                keyframes.append(packet.pts)
+    except (av.FFmpegError, OSError) as e:
+        raise VideoError(path, RejectReason.video_unreadable, f"corrupt data after {n_packets} packets: {e}") from e
+    if not pts_list:
+        raise VideoError(path, RejectReason.video_unreadable, "no video packets with timestamps")
+    declared = stream.frames or 0
+    if declared and n_packets < declared:
+        raise VideoError(
+            path, RejectReason.video_unreadable, f"truncated: {n_packets} of {declared} video packets readable"
+        )
+    if not keyframes:
+        raise VideoError(path, RejectReason.video_unreadable, "no keyframe in the video stream")
+
+    start = stream.start_time if stream.start_time is not None else min(pts_list)
+    # frame = round((pts - start) * time_base * fps) in integers, rounding halves up
+    num = time_base.numerator * rate.numerator
+    den = time_base.denominator * rate.denominator
+    pts_of_frame: dict[int, int] = {}
+    best_err: dict[int, int] = {}
+    position: dict[int, int] = {}
+    for pos, pts in enumerate(pts_list):
+        position.setdefault(pts, pos)
+        scaled = 2 * (pts - start) * num
+        f = (scaled + den) // (2 * den)
+        if f < 0:
+            continue
+        err = abs(scaled - 2 * f * den)
+        if f not in best_err or err < best_err[f] or (err == best_err[f] and pts < pts_of_frame[f]):
+            best_err[f] = err
+            pts_of_frame[f] = pts
+    if not pts_of_frame:
+        raise VideoError(path, RejectReason.video_unreadable, "no frame at or after the stream start")
+    frame_of_pts = {p: f for f, p in pts_of_frame.items()}
+    keyframe_pts = sorted(set(keyframes))
+    ctx = stream.codec_context
+    width, height = int(ctx.width or stream.width or 0), int(ctx.height or stream.height or 0)
+    if width <= 0 or height <= 0:
+        raise VideoError(path, RejectReason.video_unreadable, "video stream has no frame size")
+    return VideoInfo(
+        path=path,
+        width=width,
+        height=height,
+        fps=rate,
+        time_base=time_base,
+        start_pts=int(start),
+        num_frames=max(pts_of_frame) + 1,
+        num_packets=n_packets,
+        keyframes=tuple(sorted(frame_of_pts[p] for p in keyframe_pts if p in frame_of_pts)),
+        codec=str(ctx.name),
+        _index=_Index(pts_of_frame, frame_of_pts, position, keyframe_pts),
+    )
+
+
+def probe_video(path: str | os.PathLike[str], *, fps: float | Fraction | None = None) -> VideoInfo:
+    """Open ``path``, index its video packets (demux only) and return its ``VideoInfo``.
+
+    ``fps`` overrides the stream's frame rate (e.g. the rate the annotations count frames in).
+    Raises ``VideoError`` (``video_missing`` / ``video_unreadable``).
+    """
+    path = os.fspath(path)
+    container, stream = _open(path)
+    try:
+        return _build_info(path, container, stream, fps)
+    finally:
+        container.close()
+
+
+@dataclass
+class _Group:
+    keyframe: int  # index into _Index.keyframe_pts
+    frames: list[int]  # requested frame numbers, increasing
+    pts: list[int]
+
+
+def _plan(targets: list[int], info: VideoInfo) -> tuple[list[_Group], dict[int, FrameFailure]]:
+    idx = info._index
+    failures: dict[int, FrameFailure] = {}
+    groups: list[_Group] = []
+    for f in targets:
+        if f < 0:
+            failures[f] = FrameFailure(f, "before_start", "negative frame number")
+            continue
+        if f >= info.num_frames:
+            failures[f] = FrameFailure(f, "past_end", f"the video has {info.num_frames} frames")
+            continue
+        pts = idx.pts_of_frame.get(f)
+        if pts is None:
+            failures[f] = FrameFailure(f, "missing_timestamp", "no frame has this presentation time")
+            continue
+        k = max(bisect.bisect_right(idx.keyframe_pts, pts) - 1, 0)
+        if groups and groups[-1].keyframe == k:
+            groups[-1].frames.append(f)
+            groups[-1].pts.append(pts)
+        else:
+            groups.append(_Group(k, [f], [pts]))
+    return groups, failures
+
+
+def decode_frames(
+    path: str | os.PathLike[str],
+    frame_numbers: Iterable[int],
+    *,
+    keep: Callable[[np.ndarray], Any] | None = None,
+    threads: int = 0,
+    thread_type: Literal["AUTO", "FRAME", "SLICE", "NONE"] = "AUTO",
+    skip_nonref: bool = True,
+    info: VideoInfo | None = None,
+    stats: DecodeStats | None = None,
+) -> Iterator[FrameResult]:
+    """Decode the requested frames of one video.
+
+    Yields ``(frame_number, image)`` for each distinct requested frame, in increasing frame order; ``image`` is an
+    RGB ``uint8`` array of shape ``(height, width, 3)``, or ``keep(rgb)`` when ``keep`` is given (called on each frame
+    as soon as it is decoded, e.g. a crop+resize, so full-size frames are never held). A frame that cannot be produced
+    is yielded as ``(frame_number, FrameFailure)`` at its place in the order. ``dict(decode_frames(...))`` gives a
+    dict.
+
+    ``threads`` is the decoder's thread count (0: FFmpeg's choice), ``thread_type`` its threading mode; frames are
+    the same whatever the threading. ``skip_nonref`` lets the decoder drop non-reference frames (e.g. the
+    non-reference B-frames of H.264) that are not requested: nothing refers to them, so the requested frames are
+    bit-identical, and on a stream with B-frames a fifth or more of the decoding work goes. ``info`` reuses a
+    ``probe_video`` result (the video is then not indexed again). ``stats``, if given, is filled with counters.
+
+    The video is opened and indexed before this returns, so ``VideoError`` (``video_missing`` /
+    ``video_unreadable``) is raised by the call itself, not by the iteration.
+    """
+    path = os.fspath(path)
+    targets = sorted({int(f) for f in frame_numbers})
+    container, stream = _open(path)
+    try:
+        if info is None:
+            info = _build_info(path, container, stream, None)
+        stream.codec_context.thread_type = thread_type
+        stream.codec_context.thread_count = threads
+    except BaseException:
+        container.close()
+        raise
+    return _decode(container, stream, info, targets, keep, skip_nonref, stats if stats is not None else DecodeStats())
+
+
+def _decode(
+    container: Any,
+    stream: Any,
+    info: VideoInfo,
+    targets: list[int],
+    keep: Callable[[np.ndarray], Any] | None,
+    skip_nonref: bool,
+    stats: DecodeStats,
+) -> Iterator[FrameResult]:
+    idx = info._index
+    groups, failures = _plan(targets, info)
+    results: dict[int, Any] = {}
+    ti = 0  # next target to yield
+
+    def ready() -> Iterator[FrameResult]:
+        nonlocal ti
+        while ti < len(targets):
+            f = targets[ti]
+            if f in failures:
+                yield f, failures.pop(f)
+            elif f in results:
+                yield f, results.pop(f)
+            else:
+                return
+            ti += 1
+
+    try:
+        yield from ready()
+        for group in groups:
+            for failure in _decode_group(container, stream, idx, group, keep, skip_nonref, stats, results):
+                failures[failure.frame] = failure
+            yield from ready()
+        yield from ready()
+    finally:
+        container.close()
+
+
+def _decode_group(
+    container: Any,
+    stream: Any,
+    idx: _Index,
+    group: _Group,
+    keep: Callable[[np.ndarray], Any] | None,
+    skip_nonref: bool,
+    stats: DecodeStats,
+    results: dict[int, Any],
+) -> list[FrameFailure]:
+    """Decode one group of pictures up to its last requested frame, storing images in ``results``.
+
+    Returns failures for requested frames of the group the decoder did not output.
+    """
+    wanted = {p: f for f, p in zip(group.frames, group.pts)}
+    first_needed = min(idx.position[p] for p in group.pts)
+    last_needed = max(idx.position[p] for p in group.pts)
+    ctx = stream.codec_context
+    errors: list[str] = []
+    skipping = ctx.skip_frame
+    k = group.keyframe
+    reached = False
+    try:
+        while True:
+            container.seek(idx.keyframe_pts[k], stream=stream, backward=True, any_frame=False)
+            stats.seeks += 1
+            first, landed_late = True, False
+            for packet in container.demux(stream):
+                if packet.size == 0 and packet.pts is None:
+                    break  # end of stream
+                position = idx.position.get(packet.pts, -1) if packet.pts is not None else -1
+                if first:
+                    first = False
+                    if position > first_needed:
+                        landed_late = True
+                        break
+                if skip_nonref:
+                    skip = "DEFAULT" if packet.pts in wanted else "NONREF"
+                    if skip != skipping:
+                        ctx.skip_frame = skipping = skip
+                stats.packets_fed += 1
+                _feed(ctx, packet, wanted, keep, stats, results, errors)
+                if position >= last_needed:
+                    reached = True
+                    break
+            if landed_late and k > 0:
+                k -= 1  # the demuxer started after the keyframe: start from the one before
+                continue
+            break
+        _feed(ctx, None, wanted, keep, stats, results, errors)
+    except av.FFmpegError as e:
+        errors.append(f"demuxing failed: {e}")
+    missing = [f for f in group.frames if f not in results]
+    if not missing:
+        return []
+    if errors:
+        detail = f"decode error: {errors[-1]}"
+    elif not reached:
+        detail = "the demuxer did not deliver the frame's packet"
+    else:
+        detail = "the decoder did not output this frame"
+    return [FrameFailure(f, "decode_error", detail) for f in missing]
+
+
+def _feed(
+    ctx: Any,
+    packet: Any,
+    wanted: dict[int, int],
+    keep: Callable[[np.ndarray], Any] | None,
+    stats: DecodeStats,
+    results: dict[int, Any],
+    errors: list[str],
+) -> None:
+    try:
+        frames = ctx.decode(packet)
+    except av.EOFError:
+        return
+    except av.FFmpegError as e:
+        stats.decode_errors += 1
+        errors.append(str(e))
+        return
+    for frame in frames:
+        stats.frames_decoded += 1
+        f = wanted.get(frame.pts)
+        if f is None or f in results:
+            continue
+        rgb = frame.to_ndarray(format="rgb24")
+        stats.frames_converted += 1
+        results[f] = keep(rgb) if keep is not None else rgb

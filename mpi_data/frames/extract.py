@@ -1,0 +1,110 @@
+"""One video's work: decode its keyframes once, crop/resize them, move every box, encode the images.
+
+`extract_video` is pure per-item work (no shared state), so the stage can map it over processes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mpi_data.frames.decode import FrameFailure, VideoError, decode_frames, probe_video
+from mpi_data.frames.encode import encode_image
+from mpi_data.frames.geometry import crop_resize, output_size, plan_crop, transform_record_box
+from mpi_data.records import (
+    FRAME_SLOTS,
+    FramesConfig,
+    Geometry,
+    Reject,
+    RejectReason,
+    TripletRecord,
+)
+
+
+@dataclass
+class VideoResult:
+    video_file: str
+    samples: list[tuple[TripletRecord, dict[str, bytes]]] = field(default_factory=list)
+    rejects: list[Reject] = field(default_factory=list)
+
+
+def _reject(rec: TripletRecord, reason: RejectReason, detail: str) -> Reject:
+    s = rec.source
+    return Reject(reason=reason, detail=detail, dataset=s.dataset, annotation_file=s.annotation_file,
+                  json_path=f"sample {rec.sample_id}", video_uid=s.video_uid, clip_uid=s.clip_uid,
+                  action_uid=s.action_uid, sample_id=rec.sample_id)
+
+
+def extract_video(root: Path, video_file: str, records: list[TripletRecord], cfg: FramesConfig) -> VideoResult:
+    """Decode the keyframes of `records` (all from `video_file`) and return stored samples and rejects."""
+    result = VideoResult(video_file)
+    path = Path(root) / video_file
+    kind = records[0].source.videos
+    try:
+        info = probe_video(path, fps=records[0].source.fps)
+    except VideoError as e:
+        result.rejects = [_reject(r, e.reason, f"{video_file}: {e.detail}") for r in records]
+        return result
+    w, h = info.width, info.height
+    crop = plan_crop(w, h, cfg.crop)
+    size = output_size(crop, cfg.image_size, cfg.crop)
+    wanted = sorted({r.frames()[slot].number(kind) for r in records for slot in FRAME_SLOTS})
+
+    def keep(rgb: np.ndarray) -> bytes:
+        return encode_image(crop_resize(rgb, crop, size), cfg.image_format, cfg.quality)
+
+    images: dict[int, bytes | FrameFailure] = {}
+    try:
+        for number, item in decode_frames(path, wanted, keep=keep, info=info):
+            images[number] = item
+    except VideoError as e:
+        result.rejects = [_reject(r, e.reason, f"{video_file}: {e.detail}") for r in records]
+        return result
+    for rec in records:
+        outcome = _finish(rec, images, kind, crop, size, (w, h), cfg)
+        if isinstance(outcome, Reject):
+            result.rejects.append(outcome)
+        else:
+            result.samples.append(outcome)
+    return result
+
+
+def _finish(rec, images, kind, crop, size, decoded_wh, cfg: FramesConfig):
+    for slot in FRAME_SLOTS:
+        n = rec.frames()[slot].number(kind)
+        item = images.get(n)
+        if not isinstance(item, bytes):
+            why = item.detail if isinstance(item, FrameFailure) else "not produced by the decoder"
+            cause = f" ({item.cause})" if isinstance(item, FrameFailure) else ""
+            return _reject(rec, RejectReason.frame_not_decoded,
+                           f"{slot} frame {n} of {rec.source.video_file}{cause}: {why}")
+    notes = list(rec.notes)
+    sx = decoded_wh[0] / rec.source.width
+    sy = decoded_wh[1] / rec.source.height
+    if (sx, sy) != (1.0, 1.0):
+        notes.append(f"video is {decoded_wh[0]}x{decoded_wh[1]}, annotations {rec.source.width}x{rec.source.height}:"
+                     " boxes scaled")
+    frames = {}
+    for slot in FRAME_SLOTS:
+        fr = rec.frames()[slot]
+        boxes = []
+        for b in fr.boxes:
+            scaled = b.model_copy(update={"x0": b.x0 * sx, "x1": b.x1 * sx, "y0": b.y0 * sy, "y1": b.y1 * sy})
+            moved = transform_record_box(scaled, crop, size)
+            if moved is None:
+                notes.append(f"{b.object_type} box of {slot} lies outside the crop: dropped")
+                continue
+            boxes.append(moved)
+        targets = [b for b in fr.boxes if b.object_type == "object_of_change"]
+        if slot != "init" and targets:
+            best = max((b.visible for b in boxes if b.object_type == "object_of_change"), default=0.0)
+            if best < cfg.min_visible:
+                return _reject(rec, RejectReason.target_box_cropped,
+                               f"{slot} object_of_change keeps {best:.2f} visible after the {cfg.crop} crop "
+                               f"(min_visible {cfg.min_visible}; {len(targets)} target box(es))")
+        frames[slot] = fr.model_copy(update={"boxes": boxes})
+    out = rec.model_copy(update={**frames, "geometry": Geometry(crop=crop, size=size), "notes": notes})
+    return TripletRecord.model_validate(out.model_dump()), {slot: images[rec.frames()[slot].number(kind)]
+                                                          for slot in FRAME_SLOTS}

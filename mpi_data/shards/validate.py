@@ -1,0 +1,232 @@
+"""`mpi-data validate OUT`: check a build against its index, the schema, its images and itself.
+
+Checks, each reported with the items that fail it:
+  index      index.json present, parseable, totals consistent (read = accepted + rejected)
+  files      every listed shard present with its size, sha256 and sample count; no unlisted shard files
+  schema     every row of every shard is a valid TripletRecord
+  images     every image decodes, at the size the record gives
+  boxes      every box lies inside its image with positive area and a visible fraction in [0, 1]
+  ids        sample_ids unique within each format
+  formats    Parquet and WebDataset shards hold the same records and image bytes, shard by shard
+  manifest   manifest.parquet holds exactly the shards' records; rejects.parquet holds the rejected count
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+
+from mpi_data.io import sha256_file
+from mpi_data.records import FRAME_SLOTS, TripletRecord
+
+CHECKS = ("index", "files", "schema", "images", "boxes", "ids", "formats", "manifest")
+MAX_LISTED = 20
+
+
+@dataclass
+class Report:
+    out: Path
+    errors: dict[str, list[str]] = field(default_factory=lambda: defaultdict(list))
+    checked: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+
+    def fail(self, check: str, message: str) -> None:
+        self.errors[check].append(message)
+
+    @property
+    def ok(self) -> bool:
+        return not any(self.errors.values())
+
+
+def _read_shard(report: Report, path: Path, fmt: str):
+    """Rows of a shard as (record or None, images); unreadable content is reported, not raised."""
+    from mpi_data.shards.writer import image_column
+
+    rows = []
+    if fmt == "parquet":
+        try:
+            table = pq.read_table(path)
+        except Exception as e:  # noqa: BLE001 - any reader failure is a finding
+            report.fail("files", f"{path.name}: unreadable Parquet: {e}")
+            return None
+        for i, row in enumerate(table.to_pylist()):
+            images = {s: (row.pop(image_column(s), None) or {}).get("bytes") for s in FRAME_SLOTS}
+            rows.append((_record(report, f"{path.name} row {i}", row), images))
+        return rows
+    from mpi_data.shards.writer import iter_wds
+
+    try:
+        for sample in iter_wds(path):
+            key = sample["__key__"]
+            images = {s: next((v for k, v in sample.items() if k.startswith(f"{s}.")), None) for s in FRAME_SLOTS}
+            raw = sample.get("json")
+            rec = None
+            if raw is None:
+                report.fail("schema", f"{path.name} key {key}: no json member")
+            else:
+                try:
+                    rec = _record(report, f"{path.name} key {key}", json.loads(raw))
+                except json.JSONDecodeError as e:
+                    report.fail("schema", f"{path.name} key {key}: json member does not parse: {e}")
+            if rec is not None and rec.sample_id != key:
+                report.fail("ids", f"{path.name}: key {key} holds record {rec.sample_id}")
+            rows.append((rec, images))
+    except Exception as e:  # noqa: BLE001 - a truncated or corrupt tar is a finding
+        report.fail("files", f"{path.name}: unreadable tar: {e}")
+        return None
+    return rows
+
+
+def _record(report: Report, where: str, row: dict) -> TripletRecord | None:
+    report.checked["schema"] += 1
+    try:
+        return TripletRecord.model_validate(row)
+    except ValueError as e:
+        first = str(e).splitlines()
+        report.fail("schema", f"{where}: {' '.join(first[:3])}")
+        return None
+
+
+def _check_sample(report: Report, where: str, rec: TripletRecord, images: dict) -> None:
+    w, h = rec.geometry.size
+    for slot in FRAME_SLOTS:
+        report.checked["images"] += 1
+        data = images.get(slot)
+        img = None if not data else cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            report.fail("images", f"{where} {slot}: image missing or does not decode")
+        elif (img.shape[1], img.shape[0]) != (w, h):
+            report.fail("images", f"{where} {slot}: image is {img.shape[1]}x{img.shape[0]}, record says {w}x{h}")
+        for b in rec.frames()[slot].boxes:
+            report.checked["boxes"] += 1
+            if not (0 <= b.x0 < b.x1 <= w and 0 <= b.y0 < b.y1 <= h):
+                report.fail("boxes", f"{where} {slot}: {b.object_type} box ({b.x0:.1f}, {b.y0:.1f}, {b.x1:.1f}, "
+                                     f"{b.y1:.1f}) is not inside the {w}x{h} image")
+
+
+def validate(out: Path) -> Report:
+    out = Path(out)
+    report = Report(out)
+    index_path = out / "index.json"
+    try:
+        index = json.loads(index_path.read_text())
+        shards = index["shards"]
+        totals = index["totals"]
+    except (OSError, ValueError, KeyError) as e:
+        report.fail("index", f"{index_path}: missing or unreadable: {e}")
+        return report
+    report.checked["index"] += 1
+    _check_accounting(report, totals)
+    if sum(totals["rejected_by_reason"].values()) != totals["rejected"]:
+        report.fail("index", "rejected_by_reason does not add up to rejected")
+
+    listed = {s["file"] for s in shards}
+    for folder, suffix in (("parquet", ".parquet"), ("wds", ".tar")):
+        for p in sorted((out / folder).glob(f"*{suffix}")) if (out / folder).exists() else []:
+            if f"{folder}/{p.name}" not in listed:
+                report.fail("files", f"{folder}/{p.name} is not listed in index.json")
+
+    by_format: dict[str, list[tuple]] = defaultdict(list)  # fmt -> [(shard, rows)]
+    for s in shards:
+        path = out / s["file"]
+        report.checked["files"] += 1
+        if not path.exists():
+            report.fail("files", f"{s['file']}: listed in index.json but missing")
+            continue
+        size = path.stat().st_size
+        if size != s["bytes"]:
+            report.fail("files", f"{s['file']}: {size} bytes, index says {s['bytes']}")
+        if sha256_file(path) != s["sha256"]:
+            report.fail("files", f"{s['file']}: sha256 differs from index.json")
+        rows = _read_shard(report, path, s["format"])
+        if rows is None:
+            continue
+        if len(rows) != s["samples"]:
+            report.fail("files", f"{s['file']}: {len(rows)} samples, index says {s['samples']}")
+        for rec, images in rows:
+            if rec is not None:
+                _check_sample(report, f"{s['file']} {rec.sample_id}", rec, images)
+                if rec.split != s["split"]:
+                    report.fail("schema", f"{s['file']} {rec.sample_id}: split {rec.split} in a {s['split']} shard")
+        by_format[s["format"]].append((s, rows))
+
+    for fmt, items in by_format.items():
+        seen: dict[str, str] = {}
+        for s, rows in items:
+            for rec, _ in rows:
+                report.checked["ids"] += 1
+                if rec is None:
+                    continue
+                if rec.sample_id in seen:
+                    report.fail("ids", f"{rec.sample_id} appears in {seen[rec.sample_id]} and {s['file']}")
+                seen.setdefault(rec.sample_id, s["file"])
+        if sum(len(r) for _, r in items) != totals["accepted"]:
+            report.fail("index", f"{fmt} shards hold {sum(len(r) for _, r in items)} samples, index says "
+                                 f"{totals['accepted']} accepted")
+
+    _compare_formats(report, by_format)
+    _check_manifest(report, out, by_format, totals)
+    return report
+
+
+def _check_accounting(report: Report, t: dict) -> None:
+    """actions read = accepted + rejected (keyframes); with several samples per action, the two halves of it."""
+    if "candidates" not in t:
+        if t["actions_read"] != t["accepted"] + t["rejected"]:
+            report.fail("index", f"actions read {t['actions_read']} != accepted {t['accepted']} + rejected "
+                                 f"{t['rejected']}")
+        return
+    ann_rejected = sum(t["annotation_rejected_by_reason"].values())
+    if t["actions_read"] != t["annotations_accepted"] + ann_rejected:
+        report.fail("index", f"actions read {t['actions_read']} != {t['annotations_accepted']} accepted + "
+                             f"{ann_rejected} rejected by the annotation stage")
+    if t["candidates"] != t["accepted"] + t["rejected"] - ann_rejected:
+        report.fail("index", f"{t['candidates']} candidates != accepted {t['accepted']} + "
+                             f"{t['rejected'] - ann_rejected} rejected by the frame stage")
+
+
+def _flat(items) -> list[tuple]:
+    return [(rec, images) for _, rows in items for rec, images in rows]
+
+
+def _compare_formats(report: Report, by_format: dict) -> None:
+    if len(by_format) < 2:
+        return
+    (fa, a), (fb, b) = sorted(by_format.items())[:2]
+    ra, rb = _flat(a), _flat(b)
+    report.checked["formats"] += 1
+    if len(ra) != len(rb):
+        report.fail("formats", f"{fa} holds {len(ra)} samples, {fb} {len(rb)}")
+    for (x, xi), (y, yi) in zip(ra, rb, strict=False):
+        if x is None or y is None:
+            continue
+        if x != y:
+            report.fail("formats", f"{x.sample_id} ({fa}) and {y.sample_id} ({fb}) differ")
+        elif xi != yi:
+            report.fail("formats", f"{x.sample_id}: image bytes differ between {fa} and {fb}")
+
+
+def _check_manifest(report: Report, out: Path, by_format: dict, totals: dict) -> None:
+    report.checked["manifest"] += 1
+    try:
+        manifest = [TripletRecord.model_validate(r) for r in pq.read_table(out / "manifest.parquet").to_pylist()]
+        rejected = pq.read_metadata(out / "rejects.parquet").num_rows
+    except Exception as e:  # noqa: BLE001
+        report.fail("manifest", f"manifest.parquet / rejects.parquet unreadable: {e}")
+        return
+    if rejected != totals["rejected"]:
+        report.fail("manifest", f"rejects.parquet has {rejected} rows, index says {totals['rejected']} rejected")
+    if by_format:
+        shard_records = {r.sample_id: r for r, _ in _flat(next(iter(sorted(by_format.items())))[1]) if r}
+        mine = {r.sample_id: r for r in manifest}
+        for sid in sorted(set(mine) ^ set(shard_records))[:MAX_LISTED]:
+            where = "manifest only" if sid in mine else "shards only"
+            report.fail("manifest", f"{sid}: {where}")
+        for sid in sorted(set(mine) & set(shard_records)):
+            if mine[sid] != shard_records[sid]:
+                report.fail("manifest", f"{sid}: manifest row differs from the shard record")

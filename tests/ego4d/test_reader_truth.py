@@ -1,0 +1,68 @@
+"""The reader on the synthetic root equals the generator's ground truth, exactly, for v2 and v1."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import pyarrow.parquet as pq
+import pytest
+
+from mpi_data.ingest import ingest
+from mpi_data.records import IngestConfig, Recipe
+
+FILES = ["v2/annotations/fho_main.json", "v1/annotations/fho_scod_train.json", "v1/annotations/fho_scod_val.json"]
+
+
+@pytest.fixture(scope="module")
+def manifests(synth, tmp_path_factory):
+    out = {}
+    for rel in FILES:
+        dest = tmp_path_factory.mktemp("manifest")
+        recipe = Recipe(ingest=IngestConfig(root=synth.root, annotations=[synth.root / rel]))
+        result = ingest(recipe, dest, manifest_only=True)
+        out[rel] = (result, pq.read_table(dest / "manifest.parquet").to_pylist(),
+                    pq.read_table(dest / "rejects.parquet").to_pylist())
+    return out
+
+
+@pytest.mark.parametrize("rel", FILES)
+def test_counts_and_reasons_equal_the_truth(synth, manifests, rel):
+    truth = synth.truth["annotation_files"][rel]
+    result, rows, rejects = manifests[rel]
+    assert result.annotations.items_read == len(truth["accepted"]) + len(truth["rejected"])
+    assert Counter(r["source"]["action_uid"] for r in rows) == Counter(a["action_uid"] for a in truth["accepted"])
+    assert Counter((r["action_uid"], r["reason"]) for r in rejects) == \
+        Counter((t["action_uid"], t["reason"]) for t in truth["rejected"])
+    assert result.rejected_by_reason == dict(sorted(Counter(t["reason"] for t in truth["rejected"]).items()))
+
+
+@pytest.mark.parametrize("rel", FILES)
+def test_frames_boxes_and_captions_equal_the_truth(synth, manifests, rel):
+    truth = synth.truth["annotation_files"][rel]
+    _, rows, _ = manifests[rel]
+    by_key = {}
+    for r in rows:
+        by_key[(r["source"]["action_uid"], r["trans"]["video_frame"])] = r
+    for t in truth["accepted"]:
+        r = by_key[(t["action_uid"], t["frames"]["trans"]["video_frame"])]
+        assert r["text"]["caption"] == t["caption"]
+        assert r["source"]["clip_uid"] == t["clip_uid"]
+        assert bool([n for n in r["notes"] if "clip offset" in n]) == t["offset_warning"]
+        assert r["sample_id"].endswith("_dup2") == t["duplicate_uid_of_different_action"]
+        for slot in ("init", "trans", "final"):
+            tf, rf = t["frames"][slot], r[slot]
+            assert (rf["video_frame"], rf["clip_frame"]) == (tf["video_frame"], tf["clip_frame"])
+            got = sorted(_box_key(b) for b in rf["boxes"])
+            want = sorted(_box_key(b) for b in tf["boxes"])
+            assert got == want
+
+
+def _box_key(b: dict) -> tuple:
+    return (b["object_type"], b["instance_number"], *(round(b[k], 6) for k in ("x0", "y0", "x1", "y1")))
+
+
+def test_each_v2_edge_case_is_present(synth):
+    reasons = {t["reason"] for t in synth.truth["annotation_files"][FILES[0]]["rejected"]}
+    assert reasons >= {"rejected", "invalid_annotation", "no_frames", "missing_keyframe", "no_target_box",
+                       "degenerate_box", "duplicate_uid", "redacted_interval", "frame_out_of_range",
+                       "inconsistent_frame_numbers"}

@@ -1,0 +1,193 @@
+"""Full builds of the synthetic root: ground truth read back from the pixels of both shard formats, determinism,
+resume after SIGKILL, rerun and recipe checks."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mpi_data.ingest import BuildExists, ingest
+from mpi_data.records import IngestConfig, Recipe
+from mpi_data.shards.validate import validate
+from mpi_data.shards.writer import read_parquet_shard, read_wds_shard
+from mpi_data.synth import find_box, read_barcode
+from tests.conftest import VAL_FRACTION
+
+ROOT = Path(__file__).resolve().parents[1]
+V2 = "v2/annotations/fho_main.json"
+SLOTS = ("init", "trans", "final")
+
+
+def decode(data: bytes) -> np.ndarray:
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def samples_of(out: Path, fmt: str):
+    index = json.loads((out / "index.json").read_text())
+    read = read_parquet_shard if fmt == "parquet" else read_wds_shard
+    return [s for sh in index["shards"] if sh["format"] == fmt for s in read(out / sh["file"])]
+
+
+def truth_boxes(synth) -> dict:
+    """(action_uid, trans video frame) -> truth action."""
+    return {(a["action_uid"], a["frames"]["trans"]["video_frame"]): a
+            for a in synth.truth["annotation_files"][V2]["accepted"]}
+
+
+def expected_center_box(b: dict, w: int, h: int, size: int = 224) -> tuple[float, ...]:
+    """The truth box (source px) through an independent centre crop + resize."""
+    side = min(w, h)
+    x_off, y_off = (w - side) / 2, (h - side) / 2
+    s = size / side
+    x0, x1 = max(b["x0"] - x_off, 0) * s, min(b["x1"] - x_off, side) * s
+    y0, y1 = max(b["y0"] - y_off, 0) * s, min(b["y1"] - y_off, side) * s
+    return x0, y0, x1, y1
+
+
+@pytest.mark.parametrize("videos", ["clips", "full_scale"])
+@pytest.mark.parametrize("fmt", ["parquet", "wds"])
+def test_pixels_carry_the_recorded_frames_and_boxes(synth, builds, videos, fmt):
+    out = builds(videos)
+    truth = truth_boxes(synth)
+    samples = samples_of(out, fmt)
+    assert samples
+    for rec, images in samples:
+        t = truth[(rec.source.action_uid, rec.trans.video_frame)]
+        assert rec.source.videos == videos
+        for slot in SLOTS:
+            img = decode(images[slot])
+            assert img.shape == (224, 224, 3)
+            assert read_barcode(img) == rec.frames()[slot].video_frame, (rec.sample_id, slot)
+            tboxes = {(b["object_type"], b["instance_number"]): b for b in t["frames"][slot]["boxes"]}
+            for b in rec.frames()[slot].boxes:
+                tb = tboxes[(b.object_type, b.instance_number)]
+                want = expected_center_box(tb, rec.source.width, rec.source.height)
+                assert (b.x0, b.y0, b.x1, b.y1) == pytest.approx(want, abs=1e-6)
+                assert b.visible == pytest.approx(tb["visible_center_crop"], abs=1e-3)
+                if b.visible < 0.99:
+                    continue  # a rectangle cut by the crop edge is still checked by the geometry above
+                drawn = find_box(img, tb["color"])
+                assert drawn is not None, (rec.sample_id, slot, b.object_type)
+                assert np.abs(np.subtract(drawn, (b.x0, b.y0, b.x1, b.y1))).max() <= 2, (rec.sample_id, slot)
+
+
+def test_frame_stage_rejects_equal_the_truth(synth, builds):
+    out = builds("clips")
+    index = json.loads((out / "index.json").read_text())
+    accepted = synth.truth["annotation_files"][V2]["accepted"]
+    cropped = [a for a in accepted if any(
+        max((b["visible_center_crop"] for b in a["frames"][s]["boxes"] if b["object_type"] == "object_of_change"),
+            default=0) < 0.5 for s in ("trans", "final"))]
+    assert cropped, "the generator places one target box outside the centre crop"
+    assert index["totals"]["rejected_by_reason"].get("target_box_cropped") == len(cropped)
+    assert index["totals"]["accepted"] == len(accepted) - len(cropped)
+    assert index["totals"]["actions_read"] == index["totals"]["accepted"] + index["totals"]["rejected"]
+
+
+def test_both_formats_same_records_and_validate_passes(builds):
+    out = builds("clips")
+    assert samples_of(out, "parquet") == samples_of(out, "wds")
+    report = validate(out)
+    assert report.ok, dict(report.errors)
+
+
+def test_shards_mix_videos_and_hold_both_splits(builds):
+    out = builds("clips")
+    index = json.loads((out / "index.json").read_text())
+    assert set(index["totals"]["by_split"]) == {"train", "val"}
+    recs = [r for r, _ in samples_of(out, "parquet")]
+    videos = [r.source.clip_uid for r in recs if r.split == "train"]
+    runs = sum(1 for a, b in zip(videos, videos[1:]) if a != b)
+    assert runs > len(set(videos))  # not grouped by clip
+
+
+def tree_digest(out: Path) -> dict[str, str]:
+    return {p.relative_to(out).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(out.rglob("*")) if p.is_file() and p.name != "inspect.png"}
+
+
+def test_same_bytes_whatever_the_worker_count(synth, builds, tmp_path):
+    ref = builds("clips")
+    recipe = Recipe(ingest=IngestConfig(root=synth.root, videos="clips", val_fraction=VAL_FRACTION))
+    ingest(recipe, tmp_path / "one", workers=1)
+    assert tree_digest(tmp_path / "one") == tree_digest(ref)
+
+
+def test_rerun_does_nothing_and_other_recipe_is_refused(synth, builds, tmp_path):
+    out = builds("clips")
+    before = tree_digest(out)
+    again = ingest(Recipe(ingest=IngestConfig(root=synth.root, videos="clips", val_fraction=VAL_FRACTION)), out)
+    assert again.up_to_date and tree_digest(out) == before
+    with pytest.raises(BuildExists, match="--overwrite"):
+        ingest(Recipe(ingest=IngestConfig(root=synth.root, videos="clips", val_fraction=0.5)), out)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(BuildExists, match="not empty"):
+        ingest(Recipe(ingest=IngestConfig(root=synth.root)), tmp_path / "mine")
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-c", "import sys; from cli import app; sys.exit(app())", *args]
+
+
+def _wait_for(out: Path, pattern: str, proc, timeout: float = 120) -> bool:
+    t = time.time()
+    while time.time() - t < timeout:
+        if list(out.glob(pattern)):
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.005)
+    return False
+
+
+@pytest.mark.parametrize("point", [".work/key.json", ".work/frames/*.parquet", "parquet/*.parquet", "manifest.parquet"])
+def test_sigkill_at_any_point_then_rerun_gives_identical_bytes(synth, builds, tmp_path, point):
+    ref = builds("clips")
+    out = tmp_path / "out"
+    args = _cli("ingest", str(synth.root), str(out), "--val-fraction", str(VAL_FRACTION), "--workers", "2")
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    reached = _wait_for(out, point, proc)
+    os.killpg(proc.pid, signal.SIGKILL)  # the whole group: workers die too
+    proc.wait()
+    for p in out.rglob("*"):  # no final name is ever a partial file
+        if p.is_file() and not p.name.startswith(".") and p.suffix in (".parquet", ".tar"):
+            assert p.stat().st_size > 0
+    res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert tree_digest(out) == tree_digest(ref), f"killed at {point} (reached: {reached})"
+
+
+def test_missing_and_corrupt_videos_become_rejects_and_the_build_goes_on(synth, tmp_path):
+    root = tmp_path / "root"
+    os.symlink(synth.root / "v2", tmp_path / "v2-real")
+    (root / "v2" / "clips").mkdir(parents=True)
+    (root / "v2" / "annotations").symlink_to(synth.root / "v2" / "annotations")
+    clips = sorted((synth.root / "v2" / "clips").glob("*.mp4"))
+    (root / "v2" / "clips" / clips[0].name).write_bytes(b"not a video at all")
+    data = clips[1].read_bytes()
+    (root / "v2" / "clips" / clips[1].name).write_bytes(data[: len(data) // 3])  # truncated
+    for c in clips[2:]:
+        (root / "v2" / "clips" / c.name).symlink_to(c)
+    # clip 3 is missing entirely
+    if len(clips) > 3:
+        (root / "v2" / "clips" / clips[3].name).unlink()
+    result = ingest(Recipe(ingest=IngestConfig(root=root, val_fraction=VAL_FRACTION)), tmp_path / "out", workers=2)
+    reasons = Counter(result.rejected_by_reason)
+    assert reasons["video_unreadable"] >= 1
+    assert reasons["video_missing"] + reasons["video_unreadable"] + reasons["frame_not_decoded"] >= 2
+    assert result.accepted > 0
+    assert result.annotations.items_read == result.accepted + result.rejected
+    assert validate(tmp_path / "out").ok
