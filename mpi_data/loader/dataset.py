@@ -1,0 +1,312 @@
+"""A streaming torch dataset over our shards, and a loader that resumes mid-epoch exactly.
+
+Per sample (see `make_sample`): alpha ~ Bernoulli(p) picks the target. alpha = 0: inputs [init, trans], target final;
+alpha = 1: inputs [init, final], target trans. The box is the target frame's object_of_change box (or the seen
+frame's, for the `seen` ablation) as normalised (cx, cy, w, h). Images stay uint8 [3, H, W]: normalisation happens on
+the device, inside the model. Shards holding uncropped frames get a random square crop that keeps the target boxes.
+
+Every random choice is a function of (seed, epoch, sample_id) or (seed, epoch, consumer), never of a global RNG, so a
+run repeats exactly and a resumed run yields exactly the remaining samples.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import random
+from collections.abc import Callable, Iterator
+from typing import Literal
+
+import cv2
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from mpi_data.loader.plan import ShardRef, consumer_sizes, epoch_pieces, list_shards, sample_ids, select_rows
+from mpi_data.records import FRAME_SLOTS
+from mpi_data.shards.writer import image_column, iter_wds
+
+SLOT_INDEX = {"init": 0, "trans": 1, "final": 2}
+RECORD_COLUMNS = ["sample_id", "init", "trans", "final", "text", "geometry"]
+
+
+class LoaderConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    batch_size: int = Field(64, ge=1, description="samples per batch per rank")
+    p: float = Field(0.5, ge=0.0, le=1.0, description="P(alpha = 1): the target is trans and final is seen")
+    det_target: Literal["unseen", "seen"] = Field("unseen", description="box of the target frame or of the seen one")
+    caption_source: Literal["active", "human", "auto"] = Field(
+        "active", description="which caption feeds the language branch: the active one, the human or the auto one"
+    )
+    text_max_len: int = Field(20, ge=2, le=512, description="tokens per caption, padded and truncated")
+    image_size: int = Field(224, ge=16, description="side of the square images handed to the model")
+    shuffle_buffer: int = Field(256, ge=1, description="samples in each consumer's shuffle buffer (1: no shuffle)")
+    data_fraction: float = Field(1.0, gt=0.0, le=1.0, description="deterministic share of the split's samples")
+    seed: int = Field(21, description="seed of shard order, shuffle, alpha and crops")
+    format: Literal["auto", "parquet", "wds"] = Field("auto", description="shard format to read")
+    drop_last: bool = Field(False, description="drop each consumer's last partial batch")
+
+
+def _rng(*parts: object) -> random.Random:
+    return random.Random(hashlib.sha256(":".join(map(str, parts)).encode()).digest())
+
+
+# ---- reading ---------------------------------------------------------------------------------------------------------
+
+def _read_piece(shard: ShardRef, rows: tuple[int, ...]) -> Iterator[dict]:
+    """Raw samples ({record fields..., images: {slot: bytes}}) of some rows of one shard, in row order."""
+    wanted = set(rows)
+    if shard.format == "parquet":
+        import pyarrow.parquet as pq
+
+        pf = pq.ParquetFile(shard.file)
+        columns = RECORD_COLUMNS + [image_column(s) for s in FRAME_SLOTS]
+        start = 0
+        for g in range(pf.num_row_groups):
+            n = pf.metadata.row_group(g).num_rows
+            if any(start <= r < start + n for r in rows):
+                for i, row in enumerate(pf.read_row_group(g, columns=columns).to_pylist()):
+                    if start + i in wanted:
+                        row["images"] = {s: row.pop(image_column(s))["bytes"] for s in FRAME_SLOTS}
+                        yield row
+            start += n
+        return
+    import json
+
+    for i, sample in enumerate(iter_wds(shard.file)):
+        if i in wanted:
+            row = json.loads(sample["json"])
+            row["images"] = {s: next(v for k, v in sample.items() if k.startswith(f"{s}.")) for s in FRAME_SLOTS}
+            yield row
+
+
+def _shuffled(items: Iterator[dict], buffer: int, rng: random.Random) -> Iterator[dict]:
+    """Reservoir-style buffer shuffle with a seeded RNG."""
+    buf: list[dict] = []
+    for item in items:
+        buf.append(item)
+        if len(buf) >= buffer:
+            j = rng.randrange(len(buf))
+            buf[j], buf[-1] = buf[-1], buf[j]
+            yield buf.pop()
+    rng.shuffle(buf)
+    yield from buf
+
+
+# ---- per-sample transform ----------------------------------------------------------------------------------------------
+
+def decode_rgb(data: bytes) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("image does not decode")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _target_box(frame: dict) -> tuple[float, float, float, float] | None:
+    boxes = [b for b in frame["boxes"] if b["object_type"] == "object_of_change"]
+    if not boxes:
+        return None
+    b = max(boxes, key=lambda b: (b["x1"] - b["x0"]) * (b["y1"] - b["y0"]))
+    return b["x0"], b["y0"], b["x1"], b["y1"]
+
+
+def _box_safe_square(w: int, h: int, boxes: list[tuple], rng: random.Random) -> tuple[int, int, int]:
+    """(x0, y0, side) of a random square crop of side min(w, h) that keeps the union of `boxes` when it can."""
+    side = min(w, h)
+    if not boxes:
+        return rng.randint(0, w - side), rng.randint(0, h - side), side
+    ux0, uy0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
+    ux1, uy1 = max(b[2] for b in boxes), max(b[3] for b in boxes)
+
+    def pick(lo_edge: float, hi_edge: float, extent: int) -> int:
+        lo, hi = max(0, int(np.ceil(hi_edge)) - side), min(extent - side, int(lo_edge))
+        if lo > hi:  # the boxes are wider than the crop: centre on them
+            return int(np.clip(round((lo_edge + hi_edge) / 2 - side / 2), 0, extent - side))
+        return rng.randint(lo, hi)
+
+    return pick(ux0, ux1, w), pick(uy0, uy1, h), side
+
+
+def make_sample(raw: dict, cfg: LoaderConfig, epoch: int) -> dict:
+    """One raw shard row -> model inputs (uint8 images, target, slots, box, caption)."""
+    rng = _rng(cfg.seed, epoch, raw["sample_id"])
+    alpha = rng.random() < cfg.p
+    seen, target = ("final", "trans") if alpha else ("trans", "final")
+    images = {s: decode_rgb(raw["images"][s]) for s in ("init", seen, target)}
+    h, w = images["init"].shape[:2]
+    x0 = y0 = 0
+    side = w
+    if w != h:
+        boxes = [b for b in (_target_box(raw[seen]), _target_box(raw[target])) if b]
+        x0, y0, side = _box_safe_square(w, h, boxes, rng)
+    size = cfg.image_size
+
+    def prep(img: np.ndarray) -> torch.Tensor:
+        img = img[y0:y0 + side, x0:x0 + side]
+        if side != size:
+            img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+        return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
+
+    box_frame = raw[target] if cfg.det_target == "unseen" else raw[seen]
+    b = _target_box(box_frame)
+    if b is None:
+        raise ValueError(f"{raw['sample_id']}: no object_of_change box in the {cfg.det_target} frame")
+    bx0, by0 = np.clip(b[0] - x0, 0, side), np.clip(b[1] - y0, 0, side)
+    bx1, by1 = np.clip(b[2] - x0, 0, side), np.clip(b[3] - y0, 0, side)
+    box = torch.tensor([(bx0 + bx1) / 2 / side, (by0 + by1) / 2 / side, (bx1 - bx0) / side, (by1 - by0) / side],
+                       dtype=torch.float32)
+    text = raw["text"]
+    caption = {"active": text.get("caption"), "human": text.get("human_caption"),
+               "auto": text.get("auto_caption")}[cfg.caption_source]
+    return {
+        "sample_id": raw["sample_id"],
+        "inputs": torch.stack([prep(images["init"]), prep(images[seen])]),
+        "target": prep(images[target]),
+        "seen_slot": SLOT_INDEX[seen],
+        "target_slot": SLOT_INDEX[target],
+        "box": box,
+        "caption": caption or "",
+    }
+
+
+def collate(samples: list[dict], tokenizer: Callable | None, max_len: int) -> dict:
+    batch = {
+        "sample_id": [s["sample_id"] for s in samples],
+        "inputs": torch.stack([s["inputs"] for s in samples]),
+        "target": torch.stack([s["target"] for s in samples]),
+        "seen_slot": torch.tensor([s["seen_slot"] for s in samples], dtype=torch.long),
+        "target_slot": torch.tensor([s["target_slot"] for s in samples], dtype=torch.long),
+        "box": torch.stack([s["box"] for s in samples]),
+        "caption": [s["caption"] for s in samples],
+    }
+    if tokenizer is not None:
+        tok = tokenizer(batch["caption"], padding="max_length", truncation=True, max_length=max_len,
+                        return_tensors="pt")
+        batch["input_ids"] = tok["input_ids"].long()
+        batch["attention_mask"] = tok["attention_mask"].long()
+    return batch
+
+
+# ---- the dataset ---------------------------------------------------------------------------------------------------------
+
+class TripletStream(IterableDataset):
+    """Batches of one split for one DDP rank; DataLoader workers split the rank's share further.
+
+    Worker `w` reads the share of role `roles[w]` and passes over its first `skip[role]` batches without decoding;
+    `TripletLoader` sets both on resume so that the resumed batches come in the original order.
+    """
+
+    def __init__(self, out, split: str, cfg: LoaderConfig, tokenizer: Callable | None = None, rank: int = 0,
+                 world_size: int = 1):
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} outside world size {world_size}")
+        self.cfg, self.split, self.tokenizer = cfg, split, tokenizer
+        self.rank, self.world_size = rank, world_size
+        self.shards = list_shards(out, split, cfg.format)
+        ids = sample_ids(out, split) if cfg.data_fraction < 1 else None
+        self.rows = select_rows(self.shards, ids, cfg.data_fraction, cfg.seed)
+        self.epoch = 0
+        self.num_workers = 1  # set by TripletLoader before workers start
+        self.roles: list[int] = [0]
+        self.skip: dict[int, int] = {}
+
+    def consumers(self) -> int:
+        return self.world_size * max(1, self.num_workers)
+
+    def worker_batches(self) -> list[int]:
+        """Batches each of this rank's workers yields in an epoch."""
+        sizes = consumer_sizes(self.rows, self.consumers())
+        mine = sizes[self.rank * max(1, self.num_workers):(self.rank + 1) * max(1, self.num_workers)]
+        bs = self.cfg.batch_size
+        return [n // bs if self.cfg.drop_last else -(-n // bs) for n in mine]
+
+    def __len__(self) -> int:
+        return sum(self.worker_batches())
+
+    def __iter__(self) -> Iterator[dict]:
+        info = get_worker_info()
+        wid = info.id if info is not None else 0
+        workers = max(1, self.num_workers)
+        if info is not None and info.num_workers != workers:
+            raise RuntimeError(f"dataset prepared for {workers} workers, DataLoader has {info.num_workers}")
+        role = self.roles[wid] if wid < len(self.roles) else wid
+        consumer = self.rank * workers + role
+        pieces = epoch_pieces(self.rows, self.cfg.seed, self.epoch, self.consumers())[consumer]
+        raw = (row for p in pieces for row in _read_piece(self.shards[p.shard], p.rows))
+        stream = _shuffled(raw, self.cfg.shuffle_buffer, _rng(self.cfg.seed, self.epoch, "shuffle", consumer))
+        bs = self.cfg.batch_size
+        to_skip = self.skip.get(role, 0) * bs
+        batch: list[dict] = []
+        for i, row in enumerate(stream):
+            if i < to_skip:
+                continue
+            batch.append(make_sample(row, self.cfg, self.epoch))
+            if len(batch) == bs:
+                yield collate(batch, self.tokenizer, self.cfg.text_max_len)
+                batch = []
+        if batch and not self.cfg.drop_last:
+            yield collate(batch, self.tokenizer, self.cfg.text_max_len)
+
+
+def batch_order(counts: list[int]) -> list[int]:
+    """Which worker each batch of an epoch comes from, for a DataLoader over an IterableDataset.
+
+    The DataLoader asks its workers in turn and drops a worker once it is exhausted, so the order is round-robin
+    over the workers that still have batches.
+    """
+    return [w for r in range(max(counts, default=0)) for w, c in enumerate(counts) if c > r]
+
+
+def resume_plan(counts: list[int], consumed: int) -> tuple[list[int], dict[int, int]]:
+    """(roles, skip) that make a fresh DataLoader continue an epoch after `consumed` batches, in the same order.
+
+    Worker `w` plays role `roles[w]`: roles are ordered by where their next batch falls in the original order, so the
+    new DataLoader's round-robin meets them in that order; `skip[role]` batches of each role were already consumed.
+    """
+    order = batch_order(counts)
+    if consumed > len(order):
+        raise ValueError(f"only {len(order)} batches in an epoch, the state says {consumed} were consumed")
+    skip = {w: 0 for w in range(len(counts))}
+    for w in order[:consumed]:
+        skip[w] += 1
+    first: dict[int, int] = {}
+    for i, w in enumerate(order[consumed:]):
+        first.setdefault(w, i)
+    roles = sorted(range(len(counts)), key=lambda w: (first.get(w, len(order)), w))
+    return roles, skip
+
+
+class TripletLoader:
+    """A DataLoader over a `TripletStream` with `state_dict` / `load_state_dict` for an exact mid-epoch resume."""
+
+    def __init__(self, dataset: TripletStream, num_workers: int = 0, prefetch_factor: int = 2):
+        self.dataset, self.num_workers, self.prefetch_factor = dataset, num_workers, prefetch_factor
+        dataset.num_workers = max(1, num_workers)
+        self.epoch = 0
+        self.consumed = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        if epoch != self.epoch:
+            self.epoch, self.consumed = epoch, 0
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __iter__(self) -> Iterator[dict]:
+        ds = self.dataset
+        ds.epoch = self.epoch
+        ds.roles, ds.skip = resume_plan(ds.worker_batches(), self.consumed)
+        kwargs = {"prefetch_factor": self.prefetch_factor, "persistent_workers": False} if self.num_workers else {}
+        loader = DataLoader(ds, batch_size=None, num_workers=self.num_workers, **kwargs)
+        for batch in loader:
+            self.consumed += 1
+            yield batch
+        self.epoch += 1
+        self.consumed = 0
+
+    def state_dict(self) -> dict:
+        return {"epoch": self.epoch, "consumed": self.consumed}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.epoch, self.consumed = int(state["epoch"]), int(state["consumed"])
