@@ -1,0 +1,547 @@
+"""The `autolabel` stage: a built dataset -> a new version with VLM captions (and zero-shot boxes), with lineage.
+
+Phases, each safe to kill and rerun (the run resumes when OUT holds an unfinished run of the same config):
+
+1. label    ask the model for every target still missing from the answer caches under `OUT/.work/cache/`
+            (one JSONL line per answer, flushed as it arrives); `OUT/.work/labels.done` marks the phase complete.
+            Caches are keyed by the model, the prompt template, the generation settings and the parent, and are kept
+            after the run: a rerun with another `mode`, `fraction` or clean-up setting asks the model nothing new.
+2. apply    clean each answer into a caption (or a failure with a reason) and update the records; human captions
+            and boxes are never dropped.
+3. shards   the parent's shards, same names, splits, order and images, with the updated records; a shard already
+            on disk is kept.
+4. finish   `manifest.parquet`, `rejects.parquet` (copied), `autolabel_failures.jsonl`, `README.md`, and
+            `index.json` last: the parent's index with the new shards and a `lineage` entry.
+
+The same parent and config give the same bytes, whether the run was interrupted or not.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import shutil
+from collections import Counter, defaultdict
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mpi_data import __version__
+from mpi_data.autolabel.backend import CaptionRequest, make_captioner
+from mpi_data.autolabel.boxes import BoxRequest, box_slots_to_fill, with_auto_box
+from mpi_data.autolabel.cache import AnswerCache
+from mpi_data.autolabel.captions import (
+    TRANSIENT,
+    Failure,
+    Template,
+    caption_tag,
+    clean_caption,
+    in_fraction,
+    load_template,
+    record_noun,
+    record_verb,
+    with_auto_caption,
+)
+from mpi_data.autolabel.config import AutolabelConfig
+from mpi_data.autolabel.images import image_ext
+from mpi_data.io import commit, sha256_file, temp_path, write_bytes_atomic, write_json_atomic
+from mpi_data.records import TripletRecord
+from mpi_data.shards.tables import read_records, write_records
+from mpi_data.shards.writer import (
+    Sample,
+    ShardInfo,
+    read_parquet_shard,
+    read_wds_shard,
+    write_parquet_shard,
+    write_wds_shard,
+)
+
+INDEX = "index.json"
+MANIFEST = "manifest.parquet"
+REJECTS = "rejects.parquet"
+README = "README.md"
+FAILURES = "autolabel_failures.jsonl"
+WORK = ".work"
+CACHE = "cache"
+OUTPUTS = (INDEX, MANIFEST, REJECTS, README, FAILURES, "contact_sheet.png", "parquet", "wds")
+
+Progress = Callable[[int, int], None]  # (done, total) answers, cached ones included
+
+
+class OutputExists(RuntimeError):
+    """OUT holds something this run must not overwrite."""
+
+
+@dataclass(frozen=True)
+class LabelFailure:
+    sample_id: str
+    stage: str  # "caption" or "box"
+    reason: str
+    detail: str = ""
+    slot: str | None = None  # the frame, for boxes
+
+    def to_json(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if v is not None}
+
+
+@dataclass
+class AutolabelResult:
+    out: Path
+    up_to_date: bool
+    samples: int
+    caption_source: str | None  # the tag written on auto captions, auto:<model>@<prompt-hash>
+    caption_targets: int
+    captions_written: int
+    captions_by_source: dict[str, int]  # active caption source over all output samples ("none": no caption)
+    caption_failures_by_reason: dict[str, int]
+    box_source: str | None
+    box_targets: int
+    boxes_written: int
+    box_failures_by_reason: dict[str, int]
+    failures: list[LabelFailure] = field(default_factory=list)
+    computed: int = 0  # answers asked of a model in this run
+    cached: int = 0  # answers read back from the caches
+    shards: list[ShardInfo] = field(default_factory=list)
+    lineage: dict = field(default_factory=dict)
+
+    @property
+    def failures_by_reason(self) -> dict[str, int]:
+        out = Counter({f"caption:{k}": v for k, v in self.caption_failures_by_reason.items()})
+        out.update({f"box:{k}": v for k, v in self.box_failures_by_reason.items()})
+        return dict(sorted(out.items()))
+
+
+def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> AutolabelResult:
+    """Write cfg.out: cfg.src with auto captions (and boxes) and lineage; see the module docstring for the phases."""
+    progress = progress or (lambda done, total: None)
+    src, out = Path(cfg.src), Path(cfg.out)
+    parent, parent_sha = _read_parent(src)
+    _check_paths(src, out)
+    template = load_template(cfg.prompt_path())
+    fingerprint = cfg.fingerprint(template.sha256)
+    key = {"parent_index_sha256": parent_sha, "autolabel": fingerprint}
+    finished = _check_out(out, key, cfg.overwrite)
+    if finished is not None:
+        return finished
+    work = out / WORK
+    _remove_temp_files(out)
+    write_json_atomic(work / "key.json", key)
+
+    records = list(read_records(src / MANIFEST, TripletRecord))
+    plan = _Plan.make(records, cfg, template)
+    cap_tag = caption_tag(cfg.caption_model_name, template) if cfg.fraction > 0 else None
+    box_tag = f"auto:{cfg.box_model_name}" if cfg.boxes else None
+    groups = _shard_groups(parent)
+    caches = work / CACHE
+    captions = AnswerCache(caches / f"captions-{_cache_hash(cfg, template, parent_sha, 'caption')}.jsonl",
+                           fsync_every=cfg.batch_size)
+    boxes = AnswerCache(caches / f"boxes-{_cache_hash(cfg, template, parent_sha, 'box')}.jsonl",
+                        fsync_every=cfg.batch_size)
+    try:
+        computed, cached = _phase_label(cfg, src, groups, plan, captions, boxes, work, progress)
+        updated, failures, counts = _phase_apply(records, cfg, plan, captions, boxes, cap_tag, box_tag)
+    finally:
+        captions.close()
+        boxes.close()
+    shards = _phase_shards(src, out, groups, updated)
+
+    write_records(out / MANIFEST, TripletRecord, [updated[r.sample_id] for r in records])
+    _copy_atomic(src / REJECTS, out / REJECTS)
+    lines = "".join(json.dumps(f.to_json(), sort_keys=True) + "\n" for f in failures)
+    write_bytes_atomic(out / FAILURES, lines.encode())
+    lineage = {
+        "parent": str(src.resolve()),
+        "parent_index_sha256": parent_sha,
+        "autolabel": fingerprint,
+        "prompt_sha256": template.sha256,
+        "caption_source": cap_tag if plan.caption_targets else None,
+        "box_source": box_tag,
+        "counts": counts,
+        "parent_lineage": parent.get("lineage"),
+    }
+    index = _index(parent, key, shards, lineage)
+    write_bytes_atomic(out / README, _readme(index, cfg).encode())
+    write_json_atomic(out / INDEX, index)
+    for name in ("key.json", "labels.done"):
+        (work / name).unlink(missing_ok=True)
+    return _result(out, False, lineage, failures, shards, computed, cached)
+
+
+# ---- source and OUT ------------------------------------------------------------------------------------------------
+
+def _read_parent(src: Path) -> tuple[dict, str]:
+    path = src / INDEX
+    try:
+        data = path.read_bytes()
+        index = json.loads(data)
+        missing = [k for k in ("shards", "totals") if k not in index]
+    except (OSError, ValueError) as e:
+        raise FileNotFoundError(f"{src} is not a built dataset ({path}: {e}); pass a folder written by "
+                                "`mpi-data ingest`") from e
+    if missing:
+        raise FileNotFoundError(f"{src} is not a built dataset ({path} has no {missing}); pass a folder written by "
+                                "`mpi-data ingest`")
+    if not index["shards"]:
+        raise ValueError(f"{src} has no shards (a --manifest-only build?): autolabel needs the stored images; "
+                         "build the dataset with frames first")
+    for name in (MANIFEST, REJECTS):
+        if not (src / name).exists():
+            raise FileNotFoundError(f"{src / name} is missing; run `mpi-data validate {src}`")
+    return index, hashlib.sha256(data).hexdigest()
+
+
+def _check_paths(src: Path, out: Path) -> None:
+    s, o = src.resolve(), out.resolve()
+    if s == o or s.is_relative_to(o):
+        raise ValueError(f"out {out} would hold or replace the source {src}: choose a new folder for the new version")
+
+
+def _check_out(out: Path, key: dict, overwrite: bool) -> AutolabelResult | None:
+    """None to go on (fresh or resumed); a result when OUT already holds this run, finished."""
+    index_path = out / INDEX
+    if index_path.exists():
+        index = json.loads(index_path.read_text())
+        lineage = index.get("lineage") or {}
+        same = {"parent_index_sha256": lineage.get("parent_index_sha256"), "autolabel": lineage.get("autolabel")}
+        if same == key and not overwrite:
+            return _result_from_index(out, index)
+        if not overwrite:
+            raise OutputExists(f"{out} holds another build; pass overwrite (--overwrite) to replace it, or choose a "
+                               "new folder")
+        _clear(out)
+        return None
+    key_path = out / WORK / "key.json"
+    if key_path.exists():
+        if json.loads(key_path.read_text()) == key and not overwrite:
+            return None  # an interrupted run of this config: resume it
+        if not any(p.name != WORK for p in out.iterdir()):
+            _clear(out)  # a run stopped before writing anything but cached answers (which stay valid)
+            return None
+        if not overwrite:
+            raise OutputExists(f"{out} holds an unfinished autolabel run of another config or parent; pass overwrite "
+                               "(--overwrite) to discard it (cached answers are kept), or choose a new folder")
+        _clear(out)
+        return None
+    if out.exists() and any(p.name != WORK for p in out.iterdir()):
+        if not overwrite:
+            raise OutputExists(f"{out} is not empty: choose a new folder for the new version, or pass overwrite "
+                               "(--overwrite)")
+        _clear(out)
+    return None
+
+
+def _clear(out: Path) -> None:
+    """Remove what a run writes, except the answer caches (keyed by what decides the answers, so still valid)."""
+    for name in OUTPUTS:
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+    for name in ("key.json", "labels.done"):
+        (out / WORK / name).unlink(missing_ok=True)
+
+
+def _remove_temp_files(out: Path) -> None:
+    """Half-written files a killed run left under temporary names."""
+    for folder in (out, out / "parquet", out / "wds", out / WORK):
+        if folder.is_dir():
+            for p in folder.glob(".*.tmp-*"):
+                p.unlink(missing_ok=True)
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    tmp = temp_path(dst)
+    shutil.copyfile(src, tmp)
+    commit(tmp, dst)
+
+
+def _cache_hash(cfg: AutolabelConfig, template: Template, parent_sha: str, kind: str) -> str:
+    if kind == "caption":
+        what = {"backend": cfg.backend, "model": cfg.caption_model_name, "prompt": template.sha256,
+                "image_mode": cfg.image_mode, "max_new_tokens": cfg.max_new_tokens, "temperature": cfg.temperature,
+                "dtype": cfg.dtype}
+    else:
+        what = {"detector": cfg.box_model_name, "box_prompt": cfg.box_prompt, "dtype": cfg.dtype}
+    what["parent"] = parent_sha
+    return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# ---- shards of the parent ------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Group:
+    """One shard's worth of samples: the same records in every format's file."""
+
+    split: str
+    entries: tuple[dict, ...]  # index.json shard entries, one per format
+
+    @property
+    def read_entry(self) -> dict:
+        return next((e for e in self.entries if e["format"] == "parquet"), self.entries[0])
+
+
+def _shard_groups(index: dict) -> list[_Group]:
+    by_split_fmt: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    splits: list[str] = []
+    for e in index["shards"]:
+        by_split_fmt[(e["split"], e["format"])].append(e)
+        if e["split"] not in splits:
+            splits.append(e["split"])
+    groups = []
+    for split in splits:
+        lists = [v for (s, _), v in sorted(by_split_fmt.items()) if s == split]
+        if len({len(v) for v in lists}) != 1:
+            raise ValueError(f"split {split}: formats list different shard counts in index.json; run "
+                             "`mpi-data validate` on the source")
+        groups += [_Group(split, tuple(es)) for es in zip(*lists, strict=True)]
+    return groups
+
+
+def _read_group(src: Path, group: _Group) -> list[tuple[TripletRecord, dict[str, bytes]]]:
+    e = group.read_entry
+    path = src / e["file"]
+    if sha256_file(path) != e["sha256"]:
+        raise ValueError(f"{path}: sha256 differs from {src / INDEX}; run `mpi-data validate {src}`")
+    return (read_parquet_shard if e["format"] == "parquet" else read_wds_shard)(path)
+
+
+# ---- phase 1: label ------------------------------------------------------------------------------------------------
+
+@dataclass
+class _Plan:
+    caption_targets: dict[str, str]  # sample_id -> rendered prompt, in manifest order
+    box_targets: dict[str, list[str]]  # sample_id -> slots
+    nouns: dict[str, str | None]
+
+    @classmethod
+    def make(cls, records: list[TripletRecord], cfg: AutolabelConfig, template: Template) -> _Plan:
+        captions, boxes, nouns = {}, {}, {}
+        for rec in records:
+            sid = rec.sample_id
+            nouns[sid] = record_noun(rec)
+            eligible = rec.text.caption is None if cfg.mode == "fill-missing" else True
+            if cfg.fraction > 0 and eligible and in_fraction(sid, cfg.fraction, cfg.seed):
+                captions[sid] = template.render(cfg.image_mode, nouns[sid], record_verb(rec))
+            if cfg.boxes:
+                slots = box_slots_to_fill(rec, cfg.box_slots, cfg.box_min_visible)
+                if slots:
+                    boxes[sid] = slots
+        return cls(captions, boxes, nouns)
+
+    @property
+    def total(self) -> int:
+        return len(self.caption_targets) + sum(len(v) for v in self.box_targets.values())
+
+
+def _usable(entry: dict | None) -> bool:
+    return entry is not None and entry.get("error") not in TRANSIENT
+
+
+def _phase_label(cfg: AutolabelConfig, src: Path, groups: list[_Group], plan: _Plan, captions: AnswerCache,
+                 boxes: AnswerCache, work: Path, progress: Progress) -> tuple[int, int]:
+    """Ask for every answer the caches lack; returns (answers computed now, answers read from the caches)."""
+    total = plan.total
+    if (work / "labels.done").exists():
+        progress(total, total)
+        return 0, total
+    todo_caps = {sid for sid in plan.caption_targets if not _usable(captions.get(sid))}
+    todo_boxes = {(sid, slot) for sid, slots in plan.box_targets.items() for slot in slots
+                  if plan.nouns[sid] and not _usable(boxes.get(f"{sid}/{slot}"))}
+    done = total - len(todo_caps) - len(todo_boxes)  # cached answers, and box targets without a noun
+    with_noun = sum(len(slots) for sid, slots in plan.box_targets.items() if plan.nouns[sid])
+    cached = len(plan.caption_targets) - len(todo_caps) + with_noun - len(todo_boxes)
+    computed = 0
+    progress(done, total)
+    if todo_caps:
+        captioner = make_captioner(cfg)
+        try:
+            for req, ans in captioner.stream(_caption_requests(src, groups, plan, todo_caps)):
+                captions.put(req.sample_id, text=ans.text, error=ans.error, detail=ans.detail,
+                             transient=ans.transient, attempts=ans.attempts)
+                done += 1
+                computed += 1
+                progress(done, total)
+        finally:
+            captioner.close()
+        captions.sync()
+    if todo_boxes:
+        from mpi_data.autolabel.boxes import BoxDetector
+
+        detector = BoxDetector(cfg.detector, device=cfg.device, dtype=cfg.dtype, batch_size=cfg.batch_size)
+        try:
+            for req, ans in detector.stream(_box_requests(src, groups, plan, todo_boxes, cfg.box_prompt)):
+                boxes.put(f"{req.sample_id}/{req.slot}", box=list(ans.box) if ans.box else None, score=ans.score,
+                          error=ans.error, detail=ans.detail)
+                done += 1
+                computed += 1
+                progress(done, total)
+        finally:
+            detector.close()
+        boxes.sync()
+    write_json_atomic(work / "labels.done", {"total": total})
+    return computed, cached
+
+
+def _caption_requests(src: Path, groups: list[_Group], plan: _Plan, todo: set[str]) -> Iterator[CaptionRequest]:
+    left = set(todo)
+    for group in groups:
+        if not left:
+            return
+        for rec, images in _read_group(src, group):
+            if rec.sample_id in left:
+                left.discard(rec.sample_id)
+                yield CaptionRequest(rec.sample_id, plan.caption_targets[rec.sample_id], images["init"],
+                                     images["final"])
+    if left:
+        raise ValueError(f"{len(left)} manifest samples are in no shard (e.g. {sorted(left)[0]}); run "
+                         f"`mpi-data validate {src}`")
+
+
+def _box_requests(src: Path, groups: list[_Group], plan: _Plan, todo: set[tuple[str, str]],
+                  box_prompt: str) -> Iterator[BoxRequest]:
+    left = set(todo)
+    for group in groups:
+        if not left:
+            return
+        for rec, images in _read_group(src, group):
+            for slot in plan.box_targets.get(rec.sample_id, ()):
+                if (rec.sample_id, slot) in left:
+                    left.discard((rec.sample_id, slot))
+                    query = box_prompt.replace("{noun}", plan.nouns[rec.sample_id] or "")
+                    yield BoxRequest(rec.sample_id, slot, query, images[slot])
+
+
+# ---- phase 2: apply ------------------------------------------------------------------------------------------------
+
+def _phase_apply(records: list[TripletRecord], cfg: AutolabelConfig, plan: _Plan, captions: AnswerCache,
+                 boxes: AnswerCache, cap_tag: str | None, box_tag: str | None):
+    """Updated records by sample_id, every failure in manifest order, and the counts lineage records."""
+    updated: dict[str, TripletRecord] = {}
+    failures: list[LabelFailure] = []
+    cap_fail: Counter = Counter()
+    box_fail: Counter = Counter()
+    written = boxes_written = 0
+    for rec in records:
+        sid = rec.sample_id
+        new = rec
+        if sid in plan.caption_targets:
+            entry = captions.get(sid)
+            assert entry is not None, f"labels.done without an answer for {sid}"
+            caption, reason, detail = None, entry.get("error"), entry.get("detail", "")
+            if reason is None:
+                caption, reason, detail = clean_caption(entry.get("text"), cfg.max_words, cfg.max_chars,
+                                                        cfg.strip_prefixes)
+            if caption is not None:
+                new = new.model_copy(update={"text": with_auto_caption(new.text, caption, cap_tag, cfg.mode)})
+                written += 1
+            else:
+                failures.append(LabelFailure(sid, "caption", str(reason), detail))
+                cap_fail[str(reason)] += 1
+        for slot in plan.box_targets.get(sid, ()):
+            noun = plan.nouns[sid]
+            entry = boxes.get(f"{sid}/{slot}") if noun else None
+            if noun is None:
+                reason, detail = Failure.no_noun, "the record names no object to prompt the detector with"
+            elif entry is None:
+                raise AssertionError(f"labels.done without a detection for {sid}/{slot}")
+            elif entry.get("error"):
+                reason, detail = entry["error"], entry.get("detail", "")
+            elif entry["score"] < cfg.box_threshold:
+                reason, detail = Failure.no_detection, f"best score {entry['score']:.3f} < box_threshold"
+            else:
+                new = with_auto_box(new, slot, tuple(entry["box"]), entry["score"], box_tag, noun)
+                boxes_written += 1
+                continue
+            failures.append(LabelFailure(sid, "box", str(reason), detail, slot))
+            box_fail[str(reason)] += 1
+        updated[sid] = new
+    counts = {
+        "samples": len(records),
+        "caption_targets": len(plan.caption_targets),
+        "captions_written": written,
+        "captions_by_source": dict(sorted(Counter(r.text.caption_source or "none" for r in updated.values()).items())),
+        "caption_failures_by_reason": dict(sorted(cap_fail.items())),
+        "box_targets": sum(len(v) for v in plan.box_targets.values()),
+        "boxes_written": boxes_written,
+        "box_failures_by_reason": dict(sorted(box_fail.items())),
+    }
+    return updated, failures, counts
+
+
+# ---- phase 3: shards -----------------------------------------------------------------------------------------------
+
+def _phase_shards(src: Path, out: Path, groups: list[_Group], updated: dict[str, TripletRecord]) -> list[ShardInfo]:
+    infos: dict[str, ShardInfo] = {}
+    for group in groups:
+        samples = None
+        for e in group.entries:
+            path = out / e["file"]
+            if path.exists():  # written by an interrupted run of this config, from the same labels
+                infos[e["file"]] = ShardInfo(e["file"], e["format"], e["split"], e["samples"], path.stat().st_size,
+                                             sha256_file(path))
+                continue
+            if samples is None:
+                samples = [Sample(updated[rec.sample_id], images, image_ext(images["init"]))
+                           for rec, images in _read_group(src, group)]
+            write = write_parquet_shard if e["format"] == "parquet" else write_wds_shard
+            infos[e["file"]] = write(out, e["file"], e["split"], samples)
+    return [infos[e["file"]] for g in groups for e in g.entries]
+
+
+# ---- phase 4: finish -----------------------------------------------------------------------------------------------
+
+def _index(parent: dict, key: dict, shards: list[ShardInfo], lineage: dict) -> dict:
+    index = copy.deepcopy(parent)
+    index["created_by"] = f"mpi-data {__version__} autolabel"
+    index["build_key"] = {"parent": parent.get("build_key"), "autolabel": key}
+    index["shards"] = [s.to_json() for s in shards]
+    index["files"] = {**parent.get("files", {}), "manifest": MANIFEST, "rejects": REJECTS,
+                      "autolabel_failures": FAILURES}
+    index["lineage"] = lineage
+    return index
+
+
+def _readme(index: dict, cfg: AutolabelConfig) -> str:
+    lin, c = index["lineage"], index["lineage"]["counts"]
+    lines = [
+        "# Auto-labelled keyframe triplets", "",
+        f"Derived from `{lin['parent']}` (index.json sha256 `{lin['parent_index_sha256'][:12]}`) by "
+        "`mpi-data autolabel`; the images, shards and rejects are the parent's, the records carry new labels.", "",
+        f"- captions: `{lin['caption_source']}`, mode `{cfg.mode}`, fraction {cfg.fraction:g} (seed {cfg.seed}), "
+        f"images `{cfg.image_mode}`: {c['captions_written']} written of {c['caption_targets']} targets",
+    ]
+    if lin["box_source"]:
+        lines.append(f"- boxes: `{lin['box_source']}`, threshold {cfg.box_threshold:g}: {c['boxes_written']} written "
+                     f"of {c['box_targets']} frames")
+    lines += ["", "| active caption source | samples |", "|---|---|"]
+    lines += [f"| `{k}` | {v} |" for k, v in c["captions_by_source"].items()]
+    fails = {**{f"caption: {k}": v for k, v in c["caption_failures_by_reason"].items()},
+             **{f"box: {k}": v for k, v in c["box_failures_by_reason"].items()}}
+    if fails:
+        lines += ["", "| failure | count |", "|---|---|"] + [f"| {k} | {v} |" for k, v in fails.items()]
+    lines += ["", f"Every failure is listed in `{FAILURES}`; the config fingerprint is `lineage` in `{INDEX}`.", ""]
+    return "\n".join(lines)
+
+
+def _result(out: Path, up_to_date: bool, lineage: dict, failures: list[LabelFailure], shards: list[ShardInfo],
+            computed: int, cached: int) -> AutolabelResult:
+    c = lineage["counts"]
+    return AutolabelResult(
+        out=out, up_to_date=up_to_date, samples=c["samples"], caption_source=lineage["caption_source"],
+        caption_targets=c["caption_targets"], captions_written=c["captions_written"],
+        captions_by_source=c["captions_by_source"], caption_failures_by_reason=c["caption_failures_by_reason"],
+        box_source=lineage["box_source"], box_targets=c["box_targets"], boxes_written=c["boxes_written"],
+        box_failures_by_reason=c["box_failures_by_reason"], failures=failures, computed=computed, cached=cached,
+        shards=shards, lineage=lineage,
+    )
+
+
+def _result_from_index(out: Path, index: dict) -> AutolabelResult:
+    failures = []
+    path = out / FAILURES
+    if path.exists():
+        failures = [LabelFailure(**json.loads(line)) for line in path.read_text().splitlines() if line.strip()]
+    shards = [ShardInfo(**s) for s in index["shards"]]
+    return _result(out, True, index["lineage"], failures, shards, 0, 0)
