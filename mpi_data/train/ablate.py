@@ -1,0 +1,226 @@
+"""The ablation grid: train one run per row of `pipelines/ablations.toml`, probe each, and tabulate them.
+
+A grid file names a base recipe, overrides applied to it for every run, and a list of named runs, each a dict of
+ablation flags (the names of `mpi_data.train.config.ABLATIONS`):
+
+    base = "mpi-tiny.toml"          # relative to the grid file; `base_config` replaces it
+    [overrides]
+    max_steps = 30
+    [[runs]]
+    name = "mpi"                    # no flags: full MPI
+    [[runs]]
+    name = "p0"
+    p = 0.0
+
+`ablate` trains each run into `run_root/NAME/`, probes its encoder (`mpi_data.train.probe`) on the keyframe build,
+writes `run_root/NAME/done.json` last, and rewrites `run_root/ablations.md` after every run. A rerun skips runs
+with a `done.json` (and refuses one whose recorded config differs from the grid's), and resumes a run that was
+cut short from its `last.pt`. A `frames = "sequential"` run trains on `sequential_shards` (a build of the
+sequential ingest variant) and is listed as skipped when none is given; its probe still uses the keyframe build.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from mpi_data.train.config import ABLATIONS, TrainConfig, apply_ablation, load_train_config
+from mpi_data.train.loop import LAST, LOSS_TERMS, METRICS, OnStep, read_metrics, train
+from mpi_data.train.probe import ProbeConfig, ProbeResult, probe
+
+logger = logging.getLogger(__name__)
+
+DONE = "done.json"
+UNRECORDED = ("device", "threads", "log_every", "checkpoint_every")
+"""Config fields that do not change a run's outcome: a finished run still counts when only these differ."""
+TABLE = "ablations.md"
+RUN_NAME_RE = re.compile(r"^[A-Za-z0-9_.=-]+$")
+OnRun = Callable[[str, int, int, str], None]
+"""on_run(name, index, total, status) with status 'skipped', 'done', 'training', 'probing' or 'missing data'."""
+
+
+class AblationRun(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str = Field(description="run name: its folder under run_root and its row in the table")
+    flags: dict[str, Any] = Field(default_factory=dict, description="ablation flags of this run")
+
+    @field_validator("name")
+    @classmethod
+    def _safe(cls, v: str) -> str:
+        if not RUN_NAME_RE.match(v):
+            raise ValueError(f"run name {v!r}: use only letters, digits and _ . = - (it names a folder)")
+        return v
+
+    @field_validator("flags")
+    @classmethod
+    def _known(cls, v: dict[str, Any]) -> dict[str, Any]:
+        unknown = sorted(set(v) - set(ABLATIONS))
+        if unknown:
+            raise ValueError(f"unknown ablation flag(s) {unknown}; the flags are {sorted(ABLATIONS)}")
+        return v
+
+
+class AblationGrid(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    base: Path | None = Field(None, description="base training recipe, relative to the grid file")
+    overrides: dict[str, Any] = Field(default_factory=dict, description="applied to the base recipe for every run")
+    probe: ProbeConfig = Field(default_factory=ProbeConfig, description="how every run is probed")
+    runs: list[AblationRun] = Field(min_length=1, description="the runs, in table order")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _split_flags(cls, data: Any) -> Any:
+        if isinstance(data, dict) and isinstance(data.get("runs"), list):
+            runs = []
+            for run in data["runs"]:
+                if isinstance(run, dict) and "flags" not in run:
+                    run = {"name": run.get("name"), "flags": {k: v for k, v in run.items() if k != "name"}}
+                runs.append(run)
+            data = {**data, "runs": runs}
+        return data
+
+    @model_validator(mode="after")
+    def _unique(self) -> AblationGrid:
+        names = [r.name for r in self.runs]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ValueError(f"run name(s) {twice} appear more than once; give every run its own name")
+        return self
+
+
+def load_grid(path: Path) -> AblationGrid:
+    with open(path, "rb") as f:
+        data = tomllib.load(f)
+    try:
+        return AblationGrid.model_validate(data)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from err
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def final_losses(records: list[dict]) -> dict[str, float]:
+    """Each loss term averaged over the last quarter of the logged steps (at least one)."""
+    records = [r for r in records if "loss" in r]
+    tail = records[-max(1, len(records) // 4):] if records else []
+    return {t: sum(r[t] for r in tail) / len(tail) for t in LOSS_TERMS if tail and all(t in r for r in tail)}
+
+
+def _flags_text(flags: dict[str, Any]) -> str:
+    return ", ".join(f"{k}={v}" for k, v in flags.items()) or "(full MPI)"
+
+
+def _cell(value: float | None, digits: int = 3) -> str:
+    return "–" if value is None else f"{value:.{digits}f}"
+
+
+def render_table(rows: list[dict]) -> str:
+    """The Markdown ablation table of finished (or skipped) runs, with the mean-box baseline row."""
+    head = ["run", "flags", "steps", "loss", "L_pred", "L_det", "L_con", "probe mIoU", "AP@0.5"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    baseline = None
+    for row in rows:
+        if row.get("skipped"):
+            cells = [row["name"], _flags_text(row["flags"]), *["–"] * 6, f"skipped: {row['skipped']}"]
+            lines.append("| " + " | ".join(cells) + " |")
+            continue
+        final, pr = row["final"], row["probe"]
+        baseline = baseline or pr
+        lines.append("| " + " | ".join([
+            row["name"], _flags_text(row["flags"]), str(row["step"]),
+            *(_cell(final.get(t)) for t in LOSS_TERMS), _cell(pr["mean_iou"]), _cell(pr["ap50"])]) + " |")
+    if baseline is not None:
+        lines.append("| mean box | train-split mean box for every image | – | – | – | – | – | "
+                     f"{_cell(baseline['baseline_mean_iou'])} | {_cell(baseline['baseline_ap50'])} |")
+    scored = f"{baseline['val_source']}, n = {baseline['n_val']}" if baseline else "–"
+    notes = [
+        "",
+        "Loss terms: mean over the last quarter of the logged steps (– where the ablation has no such term).",
+        "Probe: ridge regression from the frozen encoder's ṽ of the init frame to the trans frame's object_of_change "
+        f"box, fitted on train, scored on {scored}. With one box per image and one prediction, AP@0.5 is the share "
+        "of scored images whose predicted box has IoU >= 0.5.",
+    ]
+    return "\n".join(["# Ablations", "", *lines, *notes]) + "\n"
+
+
+def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = None, *,
+           sequential_shards: Path | None = None, on_run: OnRun | None = None, on_step: OnStep | None = None
+           ) -> Path:
+    """Train and probe every run of `grid` on `shards` under `run_root`; returns the table's path (see above)."""
+    shards, grid, run_root = Path(shards), Path(grid), Path(run_root)
+    spec = load_grid(grid)
+    base = base_config if base_config is not None else (grid.parent / spec.base if spec.base else None)
+    base_cfg = load_train_config(base, spec.overrides)
+    configs: list[tuple[AblationRun, TrainConfig]] = [(run, apply_ablation(base_cfg, **run.flags))
+                                                      for run in spec.runs]  # every flag checked before any work
+    master = int(os.environ.get("RANK", "0")) == 0
+    if master:
+        run_root.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    table = run_root / TABLE
+    for index, (run, cfg) in enumerate(configs):
+        run_dir = run_root / run.name
+        done = run_dir / DONE
+        row = {"name": run.name, "flags": run.flags,
+               "config": cfg.model_dump(mode="json", exclude=set(UNRECORDED))}
+        if done.exists():
+            recorded = json.loads(done.read_text())
+            if recorded.get("config") != row["config"]:
+                raise ValueError(f"{done} was written for another config than the grid's run {run.name!r}; "
+                                 "delete that run folder to retrain it, or give the run a new name")
+            rows.append(recorded)
+            _notify(on_run, run.name, index, len(configs), "skipped")
+            continue
+        data = shards
+        if cfg.frames == "sequential":
+            if sequential_shards is None:
+                rows.append({**row, "skipped": "needs a sequential build (--sequential-shards)"})
+                _notify(on_run, run.name, index, len(configs), "missing data")
+                continue
+            data = Path(sequential_shards)
+        _notify(on_run, run.name, index, len(configs), "training")
+        result = train(cfg, data, run_dir, resume=(run_dir / LAST).exists(), on_step=on_step)
+        if not master:
+            continue
+        _notify(on_run, run.name, index, len(configs), "probing")
+        scores = _probe(run_dir / LAST, shards, spec.probe, cfg.threads)
+        row.update(step=result.step, final=final_losses(read_metrics(run_dir / METRICS)), probe=scores.to_json())
+        _atomic_text(done, json.dumps(row, indent=2) + "\n")
+        rows.append(row)
+        _atomic_text(table, render_table(rows))
+        _notify(on_run, run.name, index, len(configs), "done")
+    if master:
+        _atomic_text(table, render_table(rows))
+    return table
+
+
+def _probe(checkpoint: Path, shards: Path, cfg: ProbeConfig, threads: int | None) -> ProbeResult:
+    """The probe, on the run's CPU thread count."""
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        return probe(checkpoint, shards, cfg)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _notify(on_run: OnRun | None, name: str, index: int, total: int, status: str) -> None:
+    logger.info("ablation %d/%d %s: %s", index + 1, total, name, status)
+    if on_run is not None:
+        on_run(name, index, total, status)

@@ -1,0 +1,502 @@
+"""MPI pre-training loop, in nanoGPT's order: distributed setup, build, resume, loop, checkpoint.
+
+One process (CPU or one GPU):
+
+    mpi-data train --shards OUT --config pipelines/mpi-tiny.toml --run runs/tiny
+
+One node with 8 GPUs (DDP over NCCL; every rank reads its own share of the shards):
+
+    torchrun --standalone --nproc_per_node=8 -m cli train --shards OUT --config pipelines/mpi-small.toml --run runs/s
+
+Several nodes (run on each, with that node's --node_rank):
+
+    torchrun --nproc_per_node=8 --nnodes=2 --node_rank=0 --master_addr=HOST --master_port=29500 \
+        -m cli train --shards OUT --config pipelines/mpi-base.toml --run runs/b
+
+What a run writes under `run_dir` (rank 0 only):
+
+    config.json           the TrainConfig of the run
+    metrics.jsonl         one line per logged step: step, epoch, lr, loss and each loss term, samples_per_s
+    loss.png              the loss curves
+    ckpt-{step:07d}.pt    every `checkpoint_every` steps and at the end, written atomically
+    last.pt               a copy of the newest checkpoint: what `resume=True` continues from, and what
+                          `mpi_data.model.load_encoder` reads
+
+A checkpoint is `mpi_data.model.features.checkpoint_dict(model, ...)` plus `optimizer`, `step`, `loader` (the
+TripletLoader position), `rng` (per rank: torch CPU/CUDA, python, numpy), `config`, `world_size` and `schedule`;
+all of it loads with `torch.load(weights_only=True)`. Resuming rebuilds everything from it and continues exactly:
+the learning rate is a pure function of the step (`lr_at`) and the loader resumes mid-epoch at the same batch.
+
+Steps per epoch are the same on every rank: ranks' shares of the split differ by at most one sample, so their
+loaders may differ by one batch; each epoch every rank takes `steps_per_epoch x accumulation` batches, with
+`steps_per_epoch` derived from the smallest rank (the loader drops each worker's partial batch by default, and the
+few batches past that count are skipped for that epoch). No rank waits for a collective the others never reach.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import os
+import random
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, field
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+
+from mpi_data.loader.dataset import TripletLoader, TripletStream
+from mpi_data.model import MPI
+from mpi_data.model.features import FROZEN_TEXT_PREFIX, checkpoint_dict, load_into
+from mpi_data.model.text import load_tokenizer
+from mpi_data.train.config import TrainConfig
+from mpi_data.train.plot import draw_loss_curve
+
+logger = logging.getLogger(__name__)
+
+LOSS_TERMS = ("loss", "loss_pred", "loss_det", "loss_con")
+LAST = "last.pt"
+METRICS = "metrics.jsonl"
+PLOT = "loss.png"
+CONFIG = "config.json"
+RESUME_MUST_MATCH = ("preset", "model", "loader", "frames", "split", "effective_batch", "seed", "base_lr", "min_lr",
+                     "betas", "weight_decay", "warmup_epochs", "num_workers")
+"""Config fields a resumed run must share with its checkpoint; the others (length, logging, device, threads) may
+change."""
+
+OnStep = Callable[[int, int, dict], None]
+
+
+# ---- the learning-rate schedule -------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Schedule:
+    """Linear warm-up to `peak_lr` over `warmup_steps`, then cosine decay to `min_lr` at `total_steps`."""
+
+    peak_lr: float
+    min_lr: float
+    warmup_steps: int
+    total_steps: int
+
+
+def lr_at(step: int, schedule: Schedule) -> float:
+    """Learning rate of optimiser step `step` (0-based); a pure function, so resuming needs no scheduler state."""
+    s = schedule
+    # 1) linear warm-up: step 0 already gets a non-zero rate, step warmup_steps - 1 the peak
+    if step < s.warmup_steps:
+        return s.peak_lr * (step + 1) / s.warmup_steps
+    # 2) past the end of the schedule: the minimum
+    if step >= s.total_steps:
+        return s.min_lr
+    # 3) in between: cosine from the peak down to the minimum
+    ratio = (step - s.warmup_steps) / max(1, s.total_steps - s.warmup_steps)
+    coeff = 0.5 * (1.0 + math.cos(math.pi * ratio))
+    return s.min_lr + coeff * (s.peak_lr - s.min_lr)
+
+
+def make_schedule(cfg: TrainConfig, steps_per_epoch: int) -> Schedule:
+    total = cfg.max_steps or cfg.epochs * steps_per_epoch
+    warmup = min(total, int(round(cfg.warmup_epochs * steps_per_epoch)))
+    return Schedule(cfg.peak_lr, cfg.min_lr, warmup, total)
+
+
+# ---- processes and devices -------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Processes:
+    """Where this process sits: its rank, the world, its device; `owns_group` when we initialised torch.distributed."""
+
+    rank: int
+    world_size: int
+    local_rank: int
+    device: torch.device
+    distributed: bool
+    owns_group: bool
+
+    @property
+    def master(self) -> bool:
+        return self.rank == 0
+
+
+def _device(choice: str, local_rank: int) -> torch.device:
+    if choice == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device='cuda' but no CUDA device is visible; use device='cpu' or 'auto'")
+    if choice == "cpu" or not torch.cuda.is_available():
+        return torch.device("cpu")
+    torch.cuda.set_device(local_rank)
+    return torch.device("cuda", local_rank)
+
+
+def setup_processes(device: str = "auto") -> Processes:
+    """DDP from the environment (`RANK`, `WORLD_SIZE`, `LOCAL_RANK`, as torchrun sets them), else one process.
+
+    The backend is NCCL on CUDA and gloo on CPU; `MASTER_ADDR` / `MASTER_PORT` come from the environment too.
+    """
+    if "RANK" not in os.environ:
+        return Processes(0, 1, 0, _device(device, 0), False, False)
+    rank = int(os.environ["RANK"])
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    local = int(os.environ.get("LOCAL_RANK", str(rank)))
+    if not 0 <= rank < world:
+        raise ValueError(f"RANK={rank} is outside WORLD_SIZE={world}; launch with torchrun or set both")
+    dev = _device(device, local)
+    owns = False
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo", rank=rank, world_size=world,
+                                timeout=timedelta(minutes=30))
+        owns = True
+    return Processes(rank, world, local, dev, True, owns)
+
+
+# ---- inputs ---------------------------------------------------------------------------------------------------------
+
+def build_frames_variant(shards: Path) -> str:
+    """The frames variant a build was made with: its index.json `recipe.frames.variant` (default 'keyframes')."""
+    index_path = Path(shards) / "index.json"
+    if not index_path.exists():
+        raise FileNotFoundError(f"{index_path} not found: --shards must name a finished mpi-data build")
+    recipe = json.loads(index_path.read_text()).get("recipe") or {}
+    return (recipe.get("frames") or {}).get("variant", "keyframes")
+
+
+def check_frames(shards: Path, frames: str) -> None:
+    """Refuse a run whose `frames` setting does not match how the build was made."""
+    variant = build_frames_variant(shards)
+    if variant == frames:
+        return
+    if frames == "sequential":
+        raise ValueError(f"frames='sequential' needs a build made by the sequential ingest variant (index.json "
+                         f"recipe.frames.variant == 'sequential'), but {shards} holds {variant!r} frames; point "
+                         "--shards at a sequential build or drop --frames sequential")
+    raise ValueError(f"{shards} was built with frames variant {variant!r}, not keyframes; pass --frames {variant} "
+                     "to train on it, or point --shards at a keyframes build")
+
+
+def rank_batches(stream: TripletStream) -> list[int]:
+    """Batches per epoch of every rank's loader (computed locally: the split is a pure function of the index)."""
+    counts = []
+    for r in range(stream.world_size):
+        other = copy.copy(stream)
+        other.rank = r
+        counts.append(len(other))
+    return counts
+
+
+def steps_per_epoch(stream: TripletStream, accumulation: int) -> int:
+    counts = rank_batches(stream)
+    steps = min(counts) // accumulation
+    if steps == 0:
+        raise ValueError(f"an epoch has only {min(counts)} batch(es) on the smallest rank but one optimiser step "
+                         f"takes {accumulation}; lower loader.batch_size or effective_batch, use fewer workers "
+                         "or ranks, or add data")
+    return steps
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+# ---- checkpoints ----------------------------------------------------------------------------------------------------
+
+def rng_state() -> dict:
+    """This process's RNG states in weights_only-loadable types."""
+    mt, keys, pos, has_gauss, gauss = np.random.get_state()
+    state = {
+        "torch": torch.get_rng_state(),
+        "python": random.getstate(),
+        "numpy": [mt, [int(k) for k in keys], int(pos), int(has_gauss), float(gauss)],
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    mt, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((mt, np.array(keys, dtype=np.uint32), pos, has_gauss, cached))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state(state["cuda"])
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _atomic_copy(src: Path, dst: Path) -> None:
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.copyfile(src, tmp)
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, dst)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def read_run_checkpoint(path: Path) -> dict:
+    """A training checkpoint, loaded with weights_only=True onto the CPU."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    missing = [k for k in ("model", "model_config", "optimizer", "step", "loader", "config") if k not in ckpt]
+    if missing:
+        raise ValueError(f"{path} is not a training checkpoint (missing {missing}); resume needs a last.pt "
+                         "written by mpi_data.train")
+    return ckpt
+
+
+def _check_resumable(cfg: TrainConfig, ckpt: dict, world_size: int, path: Path) -> None:
+    saved = ckpt["config"]
+    now = cfg.model_dump(mode="json")
+    differ = [k for k in RESUME_MUST_MATCH if saved.get(k) != now.get(k)]
+    if differ:
+        raise ValueError(f"{path} was written with other settings for {differ}; resume with the run's own "
+                         f"config ({CONFIG} in the run folder) or start a new run folder")
+    if int(ckpt.get("world_size", 1)) != world_size:
+        raise ValueError(f"{path} was written by {ckpt.get('world_size')} process(es), this run has {world_size}; "
+                         "resume with the same number of processes (the data split and accumulation depend on it)")
+
+
+# ---- metrics --------------------------------------------------------------------------------------------------------
+
+def read_metrics(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+@dataclass
+class TrainResult:
+    """What a run did: where it wrote, how far it got, its last logged metrics, and this rank's trained model."""
+
+    run_dir: Path
+    step: int
+    total_steps: int
+    steps_per_epoch: int
+    accumulation: int
+    world_size: int
+    resumed_from: int | None
+    last: dict = field(default_factory=dict)
+    checkpoint: Path | None = None
+    metrics: Path | None = None
+    plot: Path | None = None
+    model: MPI | None = field(default=None, repr=False, compare=False)
+
+
+# ---- the loop -------------------------------------------------------------------------------------------------------
+
+def train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool = False, on_step: OnStep | None = None, *,
+          on_batch: Callable[[dict], None] | None = None) -> TrainResult:
+    """Pre-train MPI on the `cfg.split` split of the build `shards`, writing to `run_dir`; see the module docstring.
+
+    `resume=True` continues from `run_dir/last.pt` (and fails when there is none); without it an existing run in
+    `run_dir` is refused rather than overwritten. `on_step(step, total, metrics)` is called on rank 0 after every
+    optimiser step (metrics hold step, epoch and lr, plus the loss terms and samples_per_s on logged steps);
+    `on_batch(batch)` sees every micro-batch on every rank before it goes to the device (for audits and tests).
+    """
+    shards, run_dir = Path(shards), Path(run_dir)
+    os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+    check_frames(shards, cfg.frames)
+    procs = setup_processes(cfg.device)
+    threads = torch.get_num_threads()
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    try:
+        return _train(cfg, shards, run_dir, resume, on_step, on_batch, procs)
+    finally:
+        torch.set_num_threads(threads)
+        if procs.owns_group and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step: OnStep | None,
+           on_batch: Callable[[dict], None] | None, procs: Processes) -> TrainResult:
+    rank, world, device = procs.rank, procs.world_size, procs.device
+    accumulation = cfg.accumulation_steps(world)
+    last_path = run_dir / LAST
+    if resume and not last_path.exists():
+        raise FileNotFoundError(f"{last_path} not found: nothing to resume; run without --resume to start")
+    if not resume and last_path.exists():
+        raise FileExistsError(f"{run_dir} already holds a run ({LAST}); pass --resume to continue it or choose "
+                              "another run folder")
+    if procs.distributed:
+        dist.barrier()  # every rank has looked at run_dir before rank 0 writes to it
+
+    seed = cfg.seed + rank
+    torch.manual_seed(seed)
+    random.seed(seed)
+    np.random.seed(seed)
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+
+    # data: this rank's share of the split; steps per epoch from the smallest rank
+    tokenizer = load_tokenizer(cfg.model.text_encoder) if cfg.model.language else None
+    stream = TripletStream(shards, cfg.split, cfg.loader, tokenizer, rank=rank, world_size=world)
+    loader = TripletLoader(stream, num_workers=cfg.num_workers)
+    spe = steps_per_epoch(stream, accumulation)
+    schedule = make_schedule(cfg, spe)
+
+    # model and optimiser
+    raw = MPI(cfg.model).to(device)
+    optimizer = raw.configure_optimizer(lr=schedule.peak_lr, weight_decay=cfg.weight_decay, betas=cfg.betas)
+    step, resumed_from = 0, None
+    if resume:
+        ckpt = read_run_checkpoint(last_path)
+        _check_resumable(cfg, ckpt, world, last_path)
+        load_into(raw, ckpt["model"], FROZEN_TEXT_PREFIX)
+        optimizer.load_state_dict(ckpt["optimizer"])
+        loader.load_state_dict(ckpt["loader"])
+        step = resumed_from = int(ckpt["step"])
+        states = ckpt.get("rng") or []
+        if len(states) == world:
+            set_rng_state(states[rank])
+        del ckpt
+    model = raw
+    if procs.distributed:
+        model = DistributedDataParallel(raw, device_ids=[device.index] if device.type == "cuda" else None)
+    autocast = (torch.autocast(device_type="cuda", dtype=torch.bfloat16) if device.type == "cuda"
+                else nullcontext())
+
+    history: list[dict] = []
+    if procs.master:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _atomic_text(run_dir / CONFIG, json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
+        history = [r for r in read_metrics(run_dir / METRICS) if r["step"] <= step] if resume else []
+        _atomic_text(run_dir / METRICS, "".join(json.dumps(r) + "\n" for r in history))
+        logger.info("%d process(es) x %d micro-batches x %d samples = %d samples per step; %d steps per epoch, "
+                    "%d steps, peak lr %.3g%s", world, accumulation, cfg.loader.batch_size,
+                    world * accumulation * cfg.loader.batch_size, spe, schedule.total_steps, schedule.peak_lr,
+                    f", resumed at step {step}" if resume else "")
+
+    result = TrainResult(run_dir, step, schedule.total_steps, spe, accumulation, world, resumed_from,
+                         last=history[-1] if history else {}, metrics=run_dir / METRICS)
+    metrics_file = open(run_dir / METRICS, "a") if procs.master else None
+    window_start, window_samples = time.perf_counter(), 0
+    try:
+        model.train()
+        while step < schedule.total_steps:
+            epoch = step // spe
+            loader.set_epoch(epoch)  # keeps the position when resuming inside this epoch
+            batches: Iterator[dict] = iter(loader)
+            try:
+                while step < schedule.total_steps and step // spe == epoch:
+                    lr = lr_at(step, schedule)
+                    for group in optimizer.param_groups:
+                        group["lr"] = lr
+                    sums, samples = _accumulate(model, batches, accumulation, procs, autocast, on_batch)
+                    window_samples += samples
+                    if cfg.grad_clip is not None:
+                        torch.nn.utils.clip_grad_norm_(raw.parameters(), cfg.grad_clip)
+                    optimizer.step()
+                    optimizer.zero_grad(set_to_none=True)  # frees the gradients' memory until the next backward
+                    step += 1
+
+                    record: dict[str, Any] = {"step": step, "epoch": step / spe, "lr": lr}
+                    if step % cfg.log_every == 0 or step == schedule.total_steps:
+                        record.update(_reduce_losses(sums, procs))
+                        now = time.perf_counter()
+                        record["samples_per_s"] = window_samples / max(now - window_start, 1e-9)
+                        window_start, window_samples = now, 0
+                        if procs.master:
+                            history.append(record)
+                            metrics_file.write(json.dumps(record) + "\n")
+                            metrics_file.flush()
+                            result.last = record
+                    if step % cfg.checkpoint_every == 0 or step == schedule.total_steps:
+                        result.checkpoint = _checkpoint(raw, optimizer, loader, cfg, schedule, step, procs, run_dir)
+                        if procs.master:
+                            draw_loss_curve(history, run_dir / PLOT)
+                    if procs.master and on_step is not None:
+                        on_step(step, schedule.total_steps, record)
+            finally:
+                close = getattr(batches, "close", None)
+                if close is not None:
+                    close()  # stops DataLoader workers of an epoch cut short
+    finally:
+        if metrics_file is not None:
+            metrics_file.close()
+
+    if procs.master:
+        result.plot = draw_loss_curve(history, run_dir / PLOT)
+        result.checkpoint = result.checkpoint or (last_path if last_path.exists() else None)
+    if procs.distributed:
+        dist.barrier()
+    result.step = step
+    result.model = raw
+    return result
+
+
+def _accumulate(model: torch.nn.Module, batches: Iterator[dict], accumulation: int, procs: Processes, autocast,
+                on_batch: Callable[[dict], None] | None) -> tuple[dict[str, torch.Tensor], int]:
+    """Forward and backward over `accumulation` micro-batches; (mean loss terms as tensors, samples over ranks)."""
+    sums: dict[str, torch.Tensor] = {}
+    samples = 0
+    for micro in range(accumulation):
+        batch = next(batches, None)
+        if batch is None:
+            raise RuntimeError(f"the loader ran out after {micro} of {accumulation} micro-batches: the steps per "
+                               "epoch do not match the loader's length")
+        if on_batch is not None:
+            on_batch(batch)
+        samples += len(batch["sample_id"]) * procs.world_size
+        batch = _to_device(batch, procs.device)
+        # DDP all-reduces gradients on the last micro-step only
+        sync = model.no_sync() if procs.distributed and micro < accumulation - 1 else nullcontext()
+        with sync:
+            with autocast:
+                out = model(batch)
+            (out["loss"] / accumulation).backward()
+        for term in LOSS_TERMS:
+            if term in out:
+                value = out[term].detach().float() / accumulation
+                sums[term] = sums[term] + value if term in sums else value
+    return sums, samples
+
+
+def _reduce_losses(sums: dict[str, torch.Tensor], procs: Processes) -> dict[str, float]:
+    """The loss terms averaged over ranks, as floats (a collective: every rank calls it on the same steps)."""
+    names = sorted(sums)
+    values = torch.stack([sums[n] for n in names])
+    if procs.distributed:
+        dist.all_reduce(values)  # SUM: gloo has no AVG
+        values /= procs.world_size
+    return dict(zip(names, values.tolist()))  # .tolist() waits for the device: done on logged steps only
+
+
+def _checkpoint(raw: MPI, optimizer: torch.optim.Optimizer, loader: TripletLoader, cfg: TrainConfig,
+                schedule: Schedule, step: int, procs: Processes, run_dir: Path) -> Path | None:
+    """Write `ckpt-{step:07d}.pt` and `last.pt` on rank 0 (every rank takes part in gathering the RNG states)."""
+    states = [rng_state()]
+    if procs.distributed:
+        states = [None] * procs.world_size
+        dist.all_gather_object(states, rng_state())
+    if not procs.master:
+        return None
+    ckpt = checkpoint_dict(raw, optimizer=optimizer.state_dict(), step=step, loader=loader.state_dict(), rng=states,
+                           config=cfg.model_dump(mode="json"), world_size=procs.world_size,
+                           schedule=asdict(schedule))
+    path = run_dir / f"ckpt-{step:07d}.pt"
+    _atomic_save(ckpt, path)
+    _atomic_copy(path, run_dir / LAST)
+    logger.info("checkpoint %s", path)
+    return path

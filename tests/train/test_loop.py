@@ -1,0 +1,212 @@
+"""The training loop on CPU: schedule, outputs, checkpoints, exact resume, refusals, and the ablations' effects."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import pytest
+import torch
+
+from mpi_data.loader.dataset import LoaderConfig, TripletStream
+from mpi_data.model import load_encoder
+from mpi_data.train.config import apply_ablation, load_train_config
+from mpi_data.train.loop import (
+    Schedule,
+    lr_at,
+    make_schedule,
+    rank_batches,
+    read_metrics,
+    steps_per_epoch,
+    train,
+)
+from tests.train.helpers import make_build
+
+PIPELINES = Path(__file__).resolve().parents[2] / "pipelines"
+
+
+class Stop(Exception):
+    pass
+
+
+def stop_at(n: int):
+    def on_step(step, total, metrics):
+        if step == n:
+            raise Stop
+
+    return on_step
+
+
+# ---- schedule --------------------------------------------------------------------------------------------------------
+
+def test_lr_warms_up_linearly_then_decays_by_cosine_to_the_minimum():
+    s = Schedule(peak_lr=1.0, min_lr=0.1, warmup_steps=4, total_steps=14)
+    assert [lr_at(i, s) for i in range(4)] == [0.25, 0.5, 0.75, 1.0]
+    assert lr_at(4, s) == pytest.approx(1.0)
+    assert lr_at(9, s) == pytest.approx(0.1 + 0.5 * 0.9)  # half-way through the decay
+    assert lr_at(14, s) == lr_at(100, s) == 0.1
+    decay = [lr_at(i, s) for i in range(4, 15)]
+    assert all(a >= b for a, b in zip(decay, decay[1:]))
+    assert lr_at(7, s) == lr_at(7, s)  # pure: no state
+    assert lr_at(0, Schedule(1.0, 0.0, 0, 10)) == 1.0
+
+
+def test_schedule_from_epochs_or_max_steps(tiny_train):
+    cfg = tiny_train(max_steps=None, epochs=20, warmup_epochs=2.5)
+    s = make_schedule(cfg, steps_per_epoch=4)
+    assert (s.total_steps, s.warmup_steps, s.peak_lr) == (80, 10, pytest.approx(0.05 * 8 / 256))
+    assert make_schedule(tiny_train(max_steps=30), 4).total_steps == 30
+
+
+# ---- steps per epoch across ranks ------------------------------------------------------------------------------------
+
+def test_steps_per_epoch_come_from_the_smallest_rank(tmp_path):
+    out = make_build(tmp_path / "b", n_train=9, n_val=2, size=16)
+    cfg = LoaderConfig(batch_size=2, image_size=16, drop_last=False)
+    stream = TripletStream(out, "train", cfg, rank=1, world_size=2)
+    assert rank_batches(stream) == [2, 3]  # 4 and 5 samples
+    assert steps_per_epoch(stream, 1) == 2 and steps_per_epoch(stream, 2) == 1
+    with pytest.raises(ValueError, match="lower loader.batch_size"):
+        steps_per_epoch(stream, 3)
+
+
+# ---- a run and its outputs -------------------------------------------------------------------------------------------
+
+def test_a_run_writes_metrics_plot_and_loadable_checkpoints(tiny_train, toy_build, tmp_path):
+    cfg = tiny_train(max_steps=5, checkpoint_every=2)
+    calls = []
+    result = train(cfg, toy_build, tmp_path / "run", on_step=lambda s, t, m: calls.append((s, t, m)))
+    run = tmp_path / "run"
+    assert [c[:2] for c in calls] == [(s, 5) for s in range(1, 6)]
+    assert sorted(p.name for p in run.glob("*.pt")) == ["ckpt-0000002.pt", "ckpt-0000004.pt", "ckpt-0000005.pt",
+                                                        "last.pt"]
+    assert result.step == 5 and result.checkpoint == run / "ckpt-0000005.pt" and result.accumulation == 2
+    records = read_metrics(run / "metrics.jsonl")
+    assert [r["step"] for r in records] == [1, 2, 3, 4, 5]
+    for r in records:
+        assert {"step", "epoch", "lr", "loss", "loss_pred", "loss_det", "loss_con", "samples_per_s"} <= r.keys()
+        assert r["loss"] == pytest.approx(r["loss_pred"] + r["loss_det"] + r["loss_con"], rel=1e-5)
+        assert all(math.isfinite(v) for v in r.values())
+    assert records[0]["lr"] == lr_at(0, make_schedule(cfg, result.steps_per_epoch))
+    assert cv2.imread(str(run / "loss.png")).shape == (540, 900, 3)
+    assert json.loads((run / "config.json").read_text()) == cfg.model_dump(mode="json")
+
+    ckpt = torch.load(run / "last.pt", weights_only=True)
+    assert ckpt["step"] == 5 and ckpt["config"] == cfg.model_dump(mode="json") and ckpt["world_size"] == 1
+    assert {"model", "model_config", "optimizer", "loader", "rng", "schedule"} <= ckpt.keys()
+    assert not any(k.startswith("encoder.text.model.") for k in ckpt["model"])  # frozen text is reloaded
+    encoder = load_encoder(run / "last.pt")
+    images = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    aggregate, tokens = encoder.encode(images)
+    live = result.model.encoder.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(aggregate, live(images)[0])
+    assert tokens.shape == (2, 16, 64)
+
+
+def test_the_loss_falls_on_the_toy_task(tiny_train, toy_build, tmp_path):
+    result = train(tiny_train(max_steps=24, base_lr=0.1, log_every=4, model={"language": False}), toy_build,
+                   tmp_path / "run")
+    records = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    assert records[-1]["loss_pred"] < 0.8 * records[0]["loss_pred"]
+    assert result.last == records[-1]
+
+
+# mid-epoch, on an epoch boundary (6 steps per epoch), and mid-epoch with two DataLoader workers
+@pytest.mark.parametrize("stop, steps, workers", [(3, 8, 0), (6, 8, 0), (4, 8, 2)])
+def test_resume_continues_exactly(tiny_train, toy_build, tmp_path, stop, steps, workers):
+    cfg = tiny_train(max_steps=steps, checkpoint_every=stop, num_workers=workers)
+    straight = train(cfg, toy_build, tmp_path / "straight")
+    assert straight.steps_per_epoch == 6
+    with pytest.raises(Stop):
+        train(cfg, toy_build, tmp_path / "resumed", on_step=stop_at(stop))
+    assert [r["step"] for r in read_metrics(tmp_path / "resumed" / "metrics.jsonl")][-1] == stop
+    again = train(cfg, toy_build, tmp_path / "resumed", resume=True)
+    assert again.resumed_from == stop and again.step == steps
+    a = read_metrics(tmp_path / "straight" / "metrics.jsonl")
+    b = read_metrics(tmp_path / "resumed" / "metrics.jsonl")
+    assert [r["step"] for r in b] == list(range(1, steps + 1))
+    for x, y in zip(a, b):
+        for term in ("lr", "loss", "loss_pred", "loss_det", "loss_con"):
+            assert abs(x[term] - y[term]) <= 1e-6, (x["step"], term)
+    for (name, p), q in zip(straight.model.state_dict().items(), again.model.state_dict().values()):
+        torch.testing.assert_close(p, q, rtol=0, atol=1e-6, msg=name)
+
+
+def test_existing_runs_are_not_overwritten_and_resume_checks_the_config(tiny_train, toy_build, tmp_path):
+    run = tmp_path / "run"
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        train(tiny_train(), toy_build, run, resume=True)
+    train(tiny_train(max_steps=1), toy_build, run)
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(tiny_train(max_steps=1), toy_build, run)
+    with pytest.raises(ValueError, match="'loader'"):
+        train(tiny_train(max_steps=2, loader={"batch_size": 2}), toy_build, run, resume=True)
+    result = train(tiny_train(max_steps=2), toy_build, run, resume=True)  # a longer run of the same config
+    assert (result.resumed_from, result.step) == (1, 2)
+
+
+def test_tiny_recipe_trains_end_to_end(toy_build, tmp_path):
+    cfg = load_train_config(PIPELINES / "mpi-tiny.toml", {"max_steps": 2})
+    result = train(cfg, toy_build, tmp_path / "run")  # the loader resizes the 32x32 toy images to 64
+    assert result.step == 2 and {"loss_pred", "loss_det", "loss_con"} <= result.last.keys()
+
+
+# ---- frames ----------------------------------------------------------------------------------------------------------
+
+def test_frames_must_match_the_build(tiny_train, toy_build, tmp_path):
+    with pytest.raises(ValueError, match="sequential ingest variant"):
+        train(apply_ablation(tiny_train(), frames="sequential"), toy_build, tmp_path / "a")
+    sequential = make_build(tmp_path / "seq", n_train=16, n_val=4, size=32, variant="sequential")
+    with pytest.raises(ValueError, match="--frames sequential"):
+        train(tiny_train(), sequential, tmp_path / "b")
+    result = train(apply_ablation(tiny_train(max_steps=1), frames="sequential"), sequential, tmp_path / "c")
+    assert result.step == 1
+
+
+# ---- what each ablation changes in a run -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("flags, terms", [
+    ({}, {"loss_pred", "loss_det", "loss_con"}),
+    ({"decoder": "none"}, {"loss_pred", "loss_con"}),
+    ({"decoder": "prediction", "language": "off"}, {"loss_pred"}),
+    ({"decoder": "detection"}, {"loss_det", "loss_con"}),
+    ({"causality": "dual-frame", "language": "off"}, {"loss_pred", "loss_det"}),
+])
+def test_model_ablations_change_the_logged_loss_terms(tiny_train, toy_build, tmp_path, flags, terms):
+    result = train(apply_ablation(tiny_train(max_steps=1), **flags), toy_build, tmp_path / "run")
+    assert {k for k in result.last if k.startswith("loss_")} == terms
+    assert result.model.cfg.causality == flags.get("causality", "deformable")
+
+
+def _batches(cfg, build, tmp_path) -> list[dict]:
+    seen: list[dict] = []
+    train(cfg, build, tmp_path / "run", on_batch=seen.append)
+    return seen
+
+
+@pytest.mark.parametrize("p, target_slot", [(0.0, 2), (1.0, 1)])
+def test_p_decides_the_target_frame(tiny_train, toy_build, tmp_path, p, target_slot):
+    batches = _batches(apply_ablation(tiny_train(max_steps=2, model={"language": False}), p=p), toy_build, tmp_path)
+    slots = torch.cat([b["target_slot"] for b in batches])
+    assert (slots == target_slot).all() and (torch.cat([b["seen_slot"] for b in batches]) == 3 - target_slot).all()
+
+
+def test_data_fraction_and_caption_source_reach_the_batches(tiny_train, toy_build, tmp_path):
+    base = tiny_train(max_steps=None, epochs=1, model={"language": False})
+    full = {s for b in _batches(base, toy_build, tmp_path / "a") for s in b["sample_id"]}
+    half = _batches(apply_ablation(base, data_fraction=0.5, caption_source="auto"), toy_build, tmp_path / "b")
+    ids = {s for b in half for s in b["sample_id"]}
+    assert len(full) == 48 and 0 < len(ids) < 36 and ids <= full
+    captions = [c for b in half for c in b["caption"]]
+    assert all(c.startswith("a ") and c.endswith("square slides") for c in captions)
+
+
+def test_det_target_picks_the_box_of_the_seen_or_unseen_frame(tiny_train, toy_build, tmp_path):
+    cfg = tiny_train(max_steps=1, model={"language": False}, loader={"p": 0.0, "shuffle_buffer": 1})
+    unseen = _batches(cfg, toy_build, tmp_path / "a")
+    seen = _batches(apply_ablation(cfg, det_target="seen"), toy_build, tmp_path / "b")
+    assert [b["sample_id"] for b in unseen] == [b["sample_id"] for b in seen]
+    assert not torch.equal(torch.cat([b["box"] for b in unseen]), torch.cat([b["box"] for b in seen]))
