@@ -21,7 +21,7 @@ console = Console(stderr=True)
 
 
 def _fail(message: str) -> None:
-    console.print(f"[bold red]error:[/] {message}")
+    console.print(f"[bold red]error:[/] {message}", soft_wrap=True, markup=True, highlight=False)
     raise typer.Exit(1)
 
 
@@ -121,7 +121,8 @@ def ingest(
 class _Bars:
     """One rich progress bar per phase."""
 
-    LABELS = {"annotations": "reading annotations", "frames": "decoding videos", "shards": "writing shards"}
+    LABELS = {"annotations": "reading annotations", "frames": "decoding videos", "shards": "writing shards",
+              "autolabel": "labelling samples", "train": "training"}
 
     def __init__(self):
         self.progress = Progress(TextColumn("{task.description:<20}"), BarColumn(), MofNCompleteColumn(),
@@ -203,6 +204,180 @@ def inspect(
     except (FileNotFoundError, ValueError) as e:
         _fail(str(e))
     console.print(f"wrote {target} ({count} samples)")
+
+
+def _desc(model, name: str) -> str:
+    return model.model_fields[name].description or ""
+
+
+def _autolabel_help(name: str) -> str:
+    from mpi_data.autolabel import AutolabelConfig
+
+    return _desc(AutolabelConfig, name)
+
+
+@app.command()
+def autolabel(
+    src: Annotated[Path, typer.Argument(help="a built dataset folder")],
+    out: Annotated[Path, typer.Argument(help="new folder for the labelled version (lineage in its index.json)")],
+    model: Annotated[str | None, typer.Option(help=_autolabel_help("model"))] = None,
+    backend: Annotated[Literal["transformers", "openai"] | None, typer.Option(help=_autolabel_help("backend"))] = None,
+    mode: Annotated[Literal["fill-missing", "replace", "add"] | None, typer.Option(help=_autolabel_help("mode"))] = None,
+    prompt: Annotated[Path | None, typer.Option(help=_autolabel_help("prompt"))] = None,
+    image_mode: Annotated[Literal["pair", "side-by-side"] | None, typer.Option(help=_autolabel_help("image_mode"))] = None,
+    batch_size: Annotated[int | None, typer.Option(help=_autolabel_help("batch_size"))] = None,
+    device: Annotated[str | None, typer.Option(help=_autolabel_help("device"))] = None,
+    dtype: Annotated[str | None, typer.Option(help=_autolabel_help("dtype"))] = None,
+    url: Annotated[str | None, typer.Option(help=_autolabel_help("url"))] = None,
+    api_key_env: Annotated[str | None, typer.Option(help=_autolabel_help("api_key_env"))] = None,
+    concurrency: Annotated[int | None, typer.Option(help=_autolabel_help("concurrency"))] = None,
+    timeout_s: Annotated[float | None, typer.Option(help=_autolabel_help("timeout_s"))] = None,
+    max_retries: Annotated[int | None, typer.Option(help=_autolabel_help("max_retries"))] = None,
+    fraction: Annotated[float | None, typer.Option(help=_autolabel_help("fraction"))] = None,
+    boxes: Annotated[bool, typer.Option(help=_autolabel_help("boxes"))] = False,
+    detector: Annotated[str | None, typer.Option(help=_autolabel_help("detector"))] = None,
+    box_threshold: Annotated[float | None, typer.Option(help=_autolabel_help("box_threshold"))] = None,
+    config: Annotated[Path | None, typer.Option(help="TOML file with any other autolabel setting")] = None,
+    overwrite: Annotated[bool, typer.Option(help=_autolabel_help("overwrite"))] = False,
+) -> None:
+    """Caption a built dataset with a VLM (local transformers model or OpenAI-compatible server); optional boxes."""
+    import tomllib
+
+    from pydantic import ValidationError
+
+    from mpi_data.autolabel import AutolabelConfig, OutputExists
+    from mpi_data.autolabel import autolabel as run_autolabel
+
+    values = {}
+    if config is not None:
+        with open(config, "rb") as f:
+            values.update(tomllib.load(f))
+    given = {"model": model, "backend": backend, "mode": mode, "prompt": prompt, "image_mode": image_mode,
+             "batch_size": batch_size, "device": device, "dtype": dtype, "url": url, "api_key_env": api_key_env,
+             "concurrency": concurrency, "timeout_s": timeout_s, "max_retries": max_retries, "fraction": fraction,
+             "boxes": boxes or None, "detector": detector, "box_threshold": box_threshold}
+    values.update({k: v for k, v in given.items() if v is not None})
+    try:
+        cfg = AutolabelConfig(src=src, out=out, overwrite=overwrite, **values)
+    except (ValidationError, ValueError) as e:
+        _fail(str(e))
+    with _Bars() as bars:
+        try:
+            result = run_autolabel(cfg, progress=lambda d, t: bars.update("autolabel", d, t))
+        except (OutputExists, ValueError, FileNotFoundError) as e:
+            _fail(str(e))
+    if result.up_to_date:
+        console.print(f"{out} is already labelled with this configuration: nothing to do")
+    table = Table(title=f"autolabel → {out}")
+    table.add_column("captions by source")
+    table.add_column("count", justify="right")
+    for source, n in sorted(result.captions_by_source.items()):
+        table.add_row(str(source), str(n))
+    for reason, n in sorted(result.failures_by_reason.items()):
+        table.add_row(f"[red]failed: {reason}", str(n))
+    console.print(table)
+    console.print(f"model answers computed {result.computed}, reused from the cache {result.cached}; "
+                  f"boxes written {result.boxes_written}")
+
+
+def _train_help(name: str) -> str:
+    from mpi_data.train.config import ABLATIONS, TrainConfig
+
+    if name in ABLATIONS:
+        return ABLATIONS[name].help
+    return _desc(TrainConfig, name)
+
+
+@app.command()
+def train(
+    shards: Annotated[Path, typer.Option(help="a finished mpi-data build to train on")],
+    config: Annotated[Path | None, typer.Option(help="TOML training recipe (pipelines/mpi-tiny.toml, "
+                                                      "mpi-small.toml, mpi-base.toml); options override it")] = None,
+    run: Annotated[Path, typer.Option(help="run folder for checkpoints, metrics.jsonl and loss.png")] = Path("runs/mpi"),
+    resume: Annotated[bool, typer.Option(help="continue from RUN/last.pt exactly")] = False,
+    p: Annotated[float | None, typer.Option(help=_train_help("p"))] = None,
+    frames: Annotated[Literal["keyframes", "sequential"] | None, typer.Option(help=_train_help("frames"))] = None,
+    decoder: Annotated[Literal["none", "prediction", "detection", "both"] | None,
+                       typer.Option(help=_train_help("decoder"))] = None,
+    causality: Annotated[Literal["deformable", "dual-frame"] | None, typer.Option(help=_train_help("causality"))] = None,
+    language: Annotated[Literal["on", "off"] | None, typer.Option(help=_train_help("language"))] = None,
+    det_target: Annotated[Literal["unseen", "seen"] | None, typer.Option(help=_train_help("det_target"))] = None,
+    data_fraction: Annotated[float | None, typer.Option(help=_train_help("data_fraction"))] = None,
+    caption_source: Annotated[Literal["active", "human", "auto"] | None,
+                              typer.Option(help=_train_help("caption_source"))] = None,
+    max_steps: Annotated[int | None, typer.Option(help=_train_help("max_steps"))] = None,
+    epochs: Annotated[int | None, typer.Option(help=_train_help("epochs"))] = None,
+    batch_size: Annotated[int | None, typer.Option(help="samples per micro-batch per process")] = None,
+    effective_batch: Annotated[int | None, typer.Option(help=_train_help("effective_batch"))] = None,
+    num_workers: Annotated[int | None, typer.Option(help=_train_help("num_workers"))] = None,
+    device: Annotated[str | None, typer.Option(help=_train_help("device"))] = None,
+    seed: Annotated[int | None, typer.Option(help=_train_help("seed"))] = None,
+    checkpoint_every: Annotated[int | None, typer.Option(help=_train_help("checkpoint_every"))] = None,
+) -> None:
+    """Pre-train MPI on a build's shards; each ablation of the paper is one flag. Multi-GPU: torchrun -m cli train."""
+    from pydantic import ValidationError
+
+    from mpi_data.train.config import load_train_config
+    from mpi_data.train.loop import train as run_train
+
+    overrides = {"p": p, "frames": frames, "decoder": decoder, "causality": causality, "language": language,
+                 "det_target": det_target, "data_fraction": data_fraction, "caption_source": caption_source,
+                 "max_steps": max_steps, "epochs": epochs, "loader.batch_size": batch_size,
+                 "effective_batch": effective_batch, "num_workers": num_workers, "device": device, "seed": seed,
+                 "checkpoint_every": checkpoint_every}
+    try:
+        cfg = load_train_config(config, overrides)
+    except (ValidationError, ValueError, OSError) as e:
+        _fail(f"training config: {e}")
+    with _Bars() as bars:
+        try:
+            result = run_train(cfg, shards, run, resume=resume, on_step=lambda s, t, m: bars.update("train", s, t))
+        except (ValueError, FileNotFoundError, FileExistsError) as e:
+            _fail(str(e))
+    last = {k: round(v, 4) for k, v in result.last.items() if isinstance(v, float)}
+    console.print(f"trained {result.step}/{result.total_steps} steps → {result.checkpoint}")
+    console.print(f"last logged: {last}")
+
+
+@app.command()
+def ablate(
+    shards: Annotated[Path, typer.Option(help="keyframe build to train on and probe")],
+    grid: Annotated[Path, typer.Option(help="base recipe plus named runs of ablation flags")] = Path(
+        "pipelines/ablations.toml"),
+    runs: Annotated[Path, typer.Option(help="one folder per run plus ablations.md")] = Path("runs/ablations"),
+    base_config: Annotated[Path | None, typer.Option(help="replaces the grid's base recipe, e.g. "
+                                                          "pipelines/mpi-small.toml")] = None,
+    sequential_shards: Annotated[Path | None, typer.Option(
+        help="build of the sequential ingest variant, for frames=sequential runs")] = None,
+) -> None:
+    """Train and probe every run of an ablation grid; write a Markdown table like the paper's."""
+    from mpi_data.train.ablate import ablate as run_ablate
+
+    def on_run(name, index, total, status):
+        console.print(f"[{index + 1}/{total}] {name}: {status}")
+
+    try:
+        table = run_ablate(shards, grid, runs, base_config, sequential_shards=sequential_shards, on_run=on_run)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    console.print(Path(table).read_text())
+
+
+@app.command()
+def probe(
+    checkpoint: Annotated[Path, typer.Option(help="a training checkpoint (RUN/last.pt)")],
+    shards: Annotated[Path, typer.Option(help="the build to probe on")],
+) -> None:
+    """Where-to-interact probe: a linear box head on the frozen aggregated feature, scored as mean IoU and AP@0.5."""
+    from mpi_data.train.probe import probe as run_probe
+
+    try:
+        r = run_probe(checkpoint, shards)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    console.print(f"probe ({r.val_source}, {r.n_train} train / {r.n_val} scored): mean IoU {r.mean_iou:.3f}, "
+                  f"AP@0.5 {r.ap50:.3f}; mean-box baseline: mean IoU {r.baseline_mean_iou:.3f}, "
+                  f"AP@0.5 {r.baseline_ap50:.3f}")
 
 
 @app.command()

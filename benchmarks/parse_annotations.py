@@ -25,14 +25,17 @@ ROOT = Path(__file__).resolve().parents[1]
 def _child_ours(root: str, out: str) -> dict:
     import resource
 
-    from mpi_data.ingest import ingest
-    from mpi_data.records import IngestConfig
+    import shutil
 
+    from mpi_data.ingest import ingest
+    from mpi_data.records import IngestConfig, Recipe
+
+    shutil.rmtree(out, ignore_errors=True)
     t = time.perf_counter()
-    result = ingest(IngestConfig(root=Path(root)), Path(out))
+    result = ingest(Recipe(ingest=IngestConfig(root=Path(root))), Path(out), manifest_only=True)
     dt = time.perf_counter() - t
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"seconds": dt, "actions": result.stats.items_read, "accepted": result.stats.accepted, "rss_mb": rss}
+    return {"seconds": dt, "actions": result.annotations.items_read, "accepted": result.accepted, "rss_mb": rss}
 
 
 def _child_baseline(root: str, out: str) -> dict:

@@ -63,6 +63,7 @@ class IngestResult:
     rejected_by_reason: dict[str, int]
     shards: list[ShardInfo] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    peak_worker_rss: int = 0  # bytes, largest peak RSS of a frame-extraction process this run (0: none ran)
 
     @property
     def rejected(self) -> int:
@@ -118,7 +119,7 @@ def ingest(
         shutil.rmtree(work)
         return IngestResult(out, False, stats, stats.accepted, by_reason, [], notes)
 
-    staged = _phase_frames(recipe, work, workers, progress)
+    staged, peak_rss = _phase_frames(recipe, work, workers, progress)
     plan, frame_rejects = _plan_shards(staged, recipe)
     shards = _phase_shards(out, plan, recipe, progress)
 
@@ -139,7 +140,7 @@ def ingest(
     write_card(out, index, _sheet_samples(out, shards))
     write_json_atomic(out / INDEX, index)
     shutil.rmtree(work)
-    return IngestResult(out, False, stats, len(records), by_reason, shards, notes)
+    return IngestResult(out, False, stats, len(records), by_reason, shards, notes, peak_rss)
 
 
 def _copy_atomic(src: Path, dst: Path) -> None:
@@ -307,7 +308,7 @@ def stage_video(root: str, video_file: str, records_json: list[str], frames: dic
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress) -> list[Path]:
+def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress) -> tuple[list[Path], int]:
     by_video: dict[str, list[str]] = defaultdict(list)
     for rec in read_records(work / "candidates.parquet", TripletRecord):
         by_video[rec.source.video_file].append(rec.model_dump_json())
@@ -318,21 +319,22 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
     args = [(str(recipe.ingest.root), v, by_video[v], recipe.frames.model_dump(mode="json"), recipe.shards.seed,
              str(staged[v])) for v in todo]
     workers = workers or os.cpu_count() or 1
+    peak = 0
     if workers == 1 or len(todo) <= 1:
         for i, a in enumerate(args):
-            stage_video(*a)
+            peak = max(peak, stage_video(*a))
             progress("frames", total - len(todo) + i + 1, total)
     else:
         with ProcessPoolExecutor(min(workers, len(todo)), mp_context=get_context("spawn")) as pool:
             futures = {pool.submit(stage_video, *a): a[1] for a in args}
             for i, fut in enumerate(as_completed(futures)):
                 try:
-                    fut.result()
+                    peak = max(peak, fut.result())
                 except Exception as e:
                     raise RuntimeError(f"frame extraction of {futures[fut]} failed: {e!r}; "
                                        "rerun to resume the build") from e
                 progress("frames", total - len(todo) + i + 1, total)
-    return list(staged.values())
+    return list(staged.values()), peak
 
 
 # ---- phase 3: shards -----------------------------------------------------------------------------------------------

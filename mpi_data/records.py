@@ -10,6 +10,7 @@ is the whole frame and `geometry.size` the source size); after frame extraction 
 
 from __future__ import annotations
 
+import hashlib
 import re
 from enum import StrEnum
 from pathlib import Path
@@ -24,6 +25,18 @@ SAMPLE_ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 ObjectType = Literal["left_hand", "right_hand", "object_of_change", "tool"]
 VideoKind = Literal["clips", "full_scale"]
 Split = Literal["train", "val", "test"]
+
+
+def in_fraction(sample_id: str, fraction: float, seed: int = 0) -> bool:
+    """Deterministic subset of samples: a hash of (seed, sample_id) in [0, 1) against `fraction`.
+
+    One threshold on one hash, so the 25 % subset lies inside the 50 % one; `autolabel --fraction` and the loader's
+    `data_fraction` pick the same samples for the same seed.
+    """
+    if fraction >= 1.0:
+        return True
+    h = hashlib.sha256(f"subset:{seed}:{sample_id}".encode()).digest()
+    return int.from_bytes(h[:8], "big") / 2**64 < fraction
 
 
 class _Record(BaseModel):

@@ -43,6 +43,7 @@ class LoaderConfig(BaseModel):
     image_size: int = Field(224, ge=16, description="side of the square images handed to the model")
     shuffle_buffer: int = Field(256, ge=1, description="samples in each consumer's shuffle buffer (1: no shuffle)")
     data_fraction: float = Field(1.0, gt=0.0, le=1.0, description="deterministic share of the split's samples")
+    subset_seed: int = Field(0, description="seed of the data_fraction subset (same subset as autolabel --fraction)")
     seed: int = Field(21, description="seed of shard order, shuffle, alpha and crops")
     format: Literal["auto", "parquet", "wds"] = Field("auto", description="shard format to read")
     drop_last: bool = Field(False, description="drop each consumer's last partial batch")
@@ -96,11 +97,14 @@ def _shuffled(items: Iterator[dict], buffer: int, rng: random.Random) -> Iterato
 
 # ---- per-sample transform ----------------------------------------------------------------------------------------------
 
+_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.10 decodes straight to RGB
+
+
 def decode_rgb(data: bytes) -> np.ndarray:
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), _RGB if _RGB is not None else cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError("image does not decode")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img if _RGB is not None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def _target_box(frame: dict) -> tuple[float, float, float, float] | None:
@@ -142,11 +146,11 @@ def make_sample(raw: dict, cfg: LoaderConfig, epoch: int) -> dict:
         x0, y0, side = _box_safe_square(w, h, boxes, rng)
     size = cfg.image_size
 
-    def prep(img: np.ndarray) -> torch.Tensor:
+    def prep(img: np.ndarray) -> np.ndarray:
         img = img[y0:y0 + side, x0:x0 + side]
         if side != size:
             img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
-        return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
+        return img
 
     box_frame = raw[target] if cfg.det_target == "unseen" else raw[seen]
     b = _target_box(box_frame)
@@ -159,9 +163,12 @@ def make_sample(raw: dict, cfg: LoaderConfig, epoch: int) -> dict:
     text = raw["text"]
     caption = {"active": text.get("caption"), "human": text.get("human_caption"),
                "auto": text.get("auto_caption")}[cfg.caption_source]
+    if caption is None and cfg.caption_source == "auto":
+        raise ValueError(f"{raw['sample_id']} has no auto caption: label the build with `mpi-data autolabel` "
+                         "(with --fraction matching data_fraction), or use caption_source active/human")
     return {
         "sample_id": raw["sample_id"],
-        "inputs": torch.stack([prep(images["init"]), prep(images[seen])]),
+        "inputs": (prep(images["init"]), prep(images[seen])),  # HWC uint8; collate makes [B, 2, 3, H, W]
         "target": prep(images[target]),
         "seen_slot": SLOT_INDEX[seen],
         "target_slot": SLOT_INDEX[target],
@@ -173,8 +180,9 @@ def make_sample(raw: dict, cfg: LoaderConfig, epoch: int) -> dict:
 def collate(samples: list[dict], tokenizer: Callable | None, max_len: int) -> dict:
     batch = {
         "sample_id": [s["sample_id"] for s in samples],
-        "inputs": torch.stack([s["inputs"] for s in samples]),
-        "target": torch.stack([s["target"] for s in samples]),
+        # one copy per batch: stack HWC arrays, then a channels-first view
+        "inputs": torch.from_numpy(np.stack([np.stack(s["inputs"]) for s in samples])).permute(0, 1, 4, 2, 3),
+        "target": torch.from_numpy(np.stack([s["target"] for s in samples])).permute(0, 3, 1, 2),
         "seen_slot": torch.tensor([s["seen_slot"] for s in samples], dtype=torch.long),
         "target_slot": torch.tensor([s["target_slot"] for s in samples], dtype=torch.long),
         "box": torch.stack([s["box"] for s in samples]),
@@ -205,7 +213,7 @@ class TripletStream(IterableDataset):
         self.rank, self.world_size = rank, world_size
         self.shards = list_shards(out, split, cfg.format)
         ids = sample_ids(out, split) if cfg.data_fraction < 1 else None
-        self.rows = select_rows(self.shards, ids, cfg.data_fraction, cfg.seed)
+        self.rows = select_rows(self.shards, ids, cfg.data_fraction, cfg.subset_seed)
         self.epoch = 0
         self.num_workers = 1  # set by TripletLoader before workers start
         self.roles: list[int] = [0]

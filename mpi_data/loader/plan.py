@@ -7,7 +7,6 @@ once per epoch whatever the shard sizes, and more consumers than shards simply c
 
 from __future__ import annotations
 
-import hashlib
 import json
 import random
 from dataclasses import dataclass
@@ -15,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+
+from mpi_data.records import in_fraction
 
 
 @dataclass(frozen=True)
@@ -56,18 +57,13 @@ def sample_ids(out: Path, split: str) -> list[str]:
     return [sid for sid, sp in zip(table["sample_id"].to_pylist(), table["split"].to_pylist()) if sp == split]
 
 
-def _unit(*parts: object) -> float:
-    digest = hashlib.sha256(":".join(map(str, parts)).encode()).digest()
-    return int.from_bytes(digest[:8], "big") / 2**64
-
-
 def select_rows(shards: list[ShardRef], ids: list[str] | None, fraction: float, seed: int) -> list[np.ndarray]:
     """Per shard, the row indices the run uses: all, or a deterministic `fraction` of samples by id hash."""
     if fraction >= 1.0:
         return [np.arange(s.samples) for s in shards]
     if ids is None or len(ids) != sum(s.samples for s in shards):
         raise ValueError("data_fraction < 1 needs manifest.parquet matching the shards")
-    keep = np.array([_unit(seed, "fraction", sid) < fraction for sid in ids])
+    keep = np.array([in_fraction(sid, fraction, seed) for sid in ids])
     out, start = [], 0
     for s in shards:
         out.append(np.flatnonzero(keep[start:start + s.samples]))

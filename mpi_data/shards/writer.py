@@ -25,7 +25,7 @@ from mpi_data.records import FRAME_SLOTS, TripletRecord
 from mpi_data.shards.tables import arrow_schema
 
 ROWS_PER_GROUP = 100  # bounded row groups: ~100 samples of three 224 JPEGs is a few MB
-TAR_MTIME = 0.0
+TAR_MTIME = 0  # an int: a float mtime makes tarfile add a PAX header to every member
 
 
 @dataclass(frozen=True)

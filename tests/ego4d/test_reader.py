@@ -302,20 +302,20 @@ def _good_text():
     [
         ("this is not json", ""),
         ("[1, 2, 3]", ""),
-        (_good_text()[:-200], "after videos[-1]"),
+        (_good_text()[:-200], "videos[0]"),
     ],
 )
 def test_unparseable_file_is_a_clear_error_and_writes_nothing(tmp_path, text, where):
     with pytest.raises(AnnotationError) as e:
         _ingest_file(tmp_path, text)
-    assert "fho_main.json" in str(e.value)
+    assert "fho_main.json" in str(e.value) and e.value.json_path == where
     assert not (tmp_path / "out").exists() or list((tmp_path / "out").iterdir()) == []
 
 
 def test_truncated_file_names_the_position(tmp_path):
     text = json.dumps(F.v2_file([F.video([F.interval([F.action()])], video_uid=f"v{i}") for i in range(3)]))
     cut = text[: text.rindex('"video_uid": "v2"')]
-    with pytest.raises(AnnotationError, match=r"after videos\[1\].*not valid JSON"):
+    with pytest.raises(AnnotationError, match=r"videos\[2\]: not valid JSON \(after videos\[1\]"):
         _ingest_file(tmp_path, cut)
     assert not (tmp_path / "out").exists() or list((tmp_path / "out").iterdir()) == []
 

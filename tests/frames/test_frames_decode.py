@@ -190,3 +190,27 @@ def test_error_is_raised_by_the_call_not_the_iteration(tmp_path, videos):
     it = decode_frames(path, [1, 2])
     path.unlink()  # the open file stays readable
     assert [read_index(img) for _, img in it] == [1, 2]
+
+
+def test_fps_override_counts_frames_at_that_rate(videos):
+    v = videos["plain"]
+    info = probe_video(v.path, fps=15)
+    assert info.fps == 15
+    assert info.num_frames == 81  # the last frame, 159 / 30 s, is 79.5 / 15 s: it rounds up to frame 80
+    got = decoded(v.path, [0, 7, 40], info=info)
+    assert [read_index(got[n]) for n in (0, 7, 40)] == [0, 14, 80]
+
+
+def test_audio_only_file_is_unreadable(tmp_path):
+    path = tmp_path / "sound.wav"
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream("pcm_s16le", rate=8000, layout="mono")
+        frame = av.AudioFrame.from_ndarray(np.zeros((1, 800), np.int16), format="s16", layout="mono")
+        frame.sample_rate = 8000
+        for packet in stream.encode(frame):
+            out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+    with pytest.raises(VideoError) as e:
+        probe_video(path)
+    assert e.value.reason == RejectReason.video_unreadable and "no video stream" in e.value.detail

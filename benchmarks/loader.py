@@ -1,0 +1,159 @@
+"""Loader throughput per core against plain webdataset and the JPEG-decode floor, and peak RSS while reading.
+
+    python benchmarks/loader.py [--samples 2000] [--batch 32]
+
+Writes WebDataset and Parquet shards of `--samples` synthetic samples (three 224x224 JPEGs at q95 with a textured,
+camera-like content, about the size of real frames) under --work, then, each in a fresh process pinned to one core
+(torch, OpenCV and the decoder single-threaded):
+  ours-wds / ours-parquet   TripletStream + TripletLoader, num_workers=0: read, shuffle, decode 3 JPEGs (cv2),
+                            choose the target, build uint8 tensors, the box, and batch
+  webdataset                webdataset.WebDataset(tars).map(decode the 3 JPEGs with cv2 + to tensors), batched
+  floor                     cv2.imdecode of the same JPEG bytes, already in memory, nothing else
+Prints samples/s, ours / webdataset, ours / floor, and the peak RSS of each reader at --samples and 4x --samples
+(the RSS should not grow with the dataset).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SLOTS = ("init", "trans", "final")
+
+
+def make_dataset(out: Path, n: int, per_shard: int = 500) -> None:
+    import cv2
+    import numpy as np
+
+    from mpi_data.records import Box, Frame, Geometry, Source, Text, TripletRecord
+    from mpi_data.shards.tables import write_records
+    from mpi_data.shards.writer import Sample, parquet_name, wds_name, write_parquet_shard, write_wds_shard
+
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.integers(0, 256, (448, 448, 3), dtype=np.uint8), (0, 0), 3)
+    records, shards, samples = [], [], []
+    nshards = -(-n // per_shard)
+    for i in range(n):
+        images = {}
+        for k, slot in enumerate(SLOTS):
+            y, x = rng.integers(0, 224, 2)
+            img = np.ascontiguousarray(base[y:y + 224, x:x + 224])
+            images[slot] = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+        box = Box(object_type="object_of_change", x0=50, y0=60, x1=120, y1=150)
+        rec = TripletRecord(
+            sample_id=f"v2_b{i:07d}", split="train",
+            source=Source(dataset="ego4d-fho-v2", annotation_file="a.json", video_uid="v", clip_uid="c",
+                          action_uid=f"b{i}", videos="clips", video_file="c.mp4", clip_offset=0, fps=30.0,
+                          width=224, height=224),
+            init=Frame(video_frame=i, clip_frame=i), trans=Frame(video_frame=i, clip_frame=i, boxes=[box]),
+            final=Frame(video_frame=i, clip_frame=i, boxes=[box]),
+            text=Text(caption="opens the drawer", caption_source="human"),
+            geometry=Geometry(crop=(0, 0, 224, 224), size=(224, 224)),
+        )
+        samples.append(Sample(rec, images))
+        records.append(rec)
+        if len(samples) == per_shard or i == n - 1:
+            k = len(shards) // 2
+            shards.append(write_wds_shard(out, wds_name("train", k), "train", samples))
+            shards.append(write_parquet_shard(out, parquet_name("train", k, nshards), "train", samples))
+            samples = []
+    write_records(out / "manifest.parquet", TripletRecord, records)
+    (out / "index.json").write_text(json.dumps({"shards": [s.to_json() for s in shards]}))
+
+
+def _pin() -> None:
+    import cv2
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+def _child(kind: str, out: str, batch: int) -> dict:
+    import resource
+
+    _pin()
+    import cv2
+    import numpy as np
+    import torch
+
+    tars = sorted(str(p) for p in Path(out, "wds").glob("*.tar"))
+    t = time.perf_counter()
+    n = 0
+    if kind.startswith("ours"):
+        from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
+
+        fmt = kind.split("-")[1]
+        cfg = LoaderConfig(batch_size=batch, format=fmt, shuffle_buffer=256)
+        for b in TripletLoader(TripletStream(Path(out), "train", cfg), num_workers=0):
+            n += len(b["sample_id"])
+    elif kind == "webdataset":
+        import webdataset as wds
+
+        def dec(sample):
+            imgs = [cv2.cvtColor(cv2.imdecode(np.frombuffer(sample[f"{s}.jpg"], np.uint8), cv2.IMREAD_COLOR),
+                                 cv2.COLOR_BGR2RGB) for s in SLOTS]
+            return torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2), json.loads(sample["json"])
+
+        ds = wds.WebDataset(tars, shardshuffle=False, nodesplitter=None, workersplitter=None).shuffle(256).map(dec)
+        for b in ds.batched(batch, collation_fn=lambda xs: torch.stack([x[0] for x in xs])):
+            n += len(b)
+    else:  # floor: decode only, bytes already in memory
+        from mpi_data.shards.writer import iter_wds
+
+        blobs = [s[f"{slot}.jpg"] for tar in tars for s in iter_wds(Path(tar)) for slot in SLOTS]
+        t = time.perf_counter()
+        for data in blobs:
+            cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        n = len(blobs) // 3
+    dt = time.perf_counter() - t
+    return {"samples": n, "seconds": dt, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def run(kind: str, out: Path, batch: int) -> dict:
+    code = (f"import json, sys; sys.path[:0] = [{str(ROOT)!r}, {str(ROOT / 'benchmarks')!r}]; import loader as b; "
+            f"print(json.dumps(b._child({kind!r}, {str(out)!r}, {batch})))")
+    res = subprocess.run(["taskset", "-c", "0", sys.executable, "-c", code], capture_output=True, text=True)
+    if res.returncode:
+        raise SystemExit(res.stderr)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--samples", type=int, default=2000)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved runs per reader; the best is kept")
+    ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "mpi-data-bench-loader")
+    args = ap.parse_args()
+    kinds = ("floor", "webdataset", "ours-wds", "ours-parquet")
+    results = {}
+    for n in (args.samples, 4 * args.samples):
+        out = args.work / f"ds-{n}"
+        if not (out / "index.json").exists():
+            make_dataset(out, n)
+        best: dict[str, dict] = {}
+        for _ in range(args.repeats):  # interleaved, best of N: the machine's load changes between runs
+            for k in kinds:
+                r = run(k, out, args.batch)
+                if k not in best or r["seconds"] < best[k]["seconds"]:
+                    best[k] = r
+        results[n] = best
+    small = results[args.samples]
+    rate = {k: r["samples"] / r["seconds"] for k, r in small.items()}
+    print(f"\none core, {args.samples} samples (3 x 224 JPEG q95 each), batch {args.batch}")
+    print(f"{'reader':<14} {'samples/s':>10} {'RSS MB':>8} {'RSS MB at 4x':>13}")
+    for k in kinds:
+        print(f"{k:<14} {rate[k]:>10.0f} {small[k]['rss_mb']:>8.0f} {results[4 * args.samples][k]['rss_mb']:>13.0f}")
+    for k in ("ours-wds", "ours-parquet"):
+        print(f"{k}: {rate[k] / rate['webdataset']:.2f}x webdataset, {rate[k] / rate['floor']:.0%} of the decode floor")
+
+
+if __name__ == "__main__":
+    main()
