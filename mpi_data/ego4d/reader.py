@@ -164,8 +164,9 @@ class Ego4DReader:
                 while reader.read(1 << 20):  # hash any bytes past the array
                     pass
             except ijson.JSONError as e:
-                after = f"after {head.list_key}[{index}]" if index >= 0 else f"in {head.list_key}"
-                raise AnnotationError(path, after, f"not valid JSON (truncated or corrupt): {e}") from None
+                where = f"{head.list_key}[{index + 1}]"
+                last = f"after {head.list_key}[{index}], " if index >= 0 else ""
+                raise AnnotationError(path, where, f"not valid JSON ({last}truncated or corrupt): {e}") from None
         dataset = "ego4d-fho-v2" if fmt == "v2" else "ego4d-fho-v1"
         self.sources.append(
             SourceFile(rel, fmt, dataset, reader.sha256.hexdigest(), reader.bytes_read,
