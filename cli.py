@@ -75,6 +75,12 @@ def ingest(
     min_visible: Annotated[
         float | None, typer.Option(help="min visible fraction of a trans/final target box after the crop [0.5]")
     ] = None,
+    variant: Annotated[
+        Literal["keyframes", "sequential"] | None,
+        typer.Option(help="keyframes (pre/pnr/post), or sequential: frames t-2D, t-D, t around the pnr and post "
+                          "frames, two samples per action [keyframes]"),
+    ] = None,
+    stride: Annotated[int | None, typer.Option(help="D of the sequential variant, in frames [1]")] = None,
     formats: Annotated[str | None, typer.Option("--format", help="shard formats, comma separated [parquet,wds]")] = None,
     shard_samples: Annotated[int | None, typer.Option(help="at most this many samples per shard [1000]")] = None,
     shard_bytes: Annotated[int | None, typer.Option(help="at most about this many image bytes per shard")] = None,
@@ -97,7 +103,7 @@ def ingest(
     overrides = {
         "ingest": {"videos": videos, "val_fraction": val_fraction, "keep_going": keep_going},
         "frames": {"image_size": image_size, "crop": crop, "image_format": image_format, "quality": quality,
-                   "min_visible": min_visible},
+                   "min_visible": min_visible, "variant": variant, "stride": stride},
         "shards": {"formats": formats.split(",") if formats else None, "shard_samples": shard_samples,
                    "shard_bytes": shard_bytes, "seed": seed},
     }
@@ -156,9 +162,18 @@ def _print_summary(result) -> None:
         console.print(f"[yellow]warning:[/] {name}: {n} (see the records' notes)")
     for s in result.shards:
         console.print(f"  {s.file}: {s.samples} samples, {s.bytes / 1e6:.1f} MB")
-    ok = read == result.accepted + result.rejected
-    mark = "[green]ok" if ok else "[red]BROKEN"
-    console.print(f"actions read {read} = accepted {result.accepted} + rejected {result.rejected}: {mark}")
+    ann = result.annotations
+    ann_rejected = sum(ann.rejected.values())
+    if result.candidates in (None, ann.accepted):
+        ok = read == result.accepted + result.rejected
+        console.print(f"actions read {read} = accepted {result.accepted} + rejected {result.rejected}: "
+                      f"{'[green]ok' if ok else '[red]BROKEN'}")
+        return
+    frame_rejected = result.rejected - ann_rejected
+    ok = read == ann.accepted + ann_rejected and result.candidates == result.accepted + frame_rejected
+    console.print(f"actions read {read} = accepted {ann.accepted} + rejected {ann_rejected} by the annotations; "
+                  f"{result.candidates} samples asked for = accepted {result.accepted} + rejected {frame_rejected} "
+                  f"by the frame stage: {'[green]ok' if ok else '[red]BROKEN'}")
 
 
 @app.command()

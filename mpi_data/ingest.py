@@ -64,6 +64,7 @@ class IngestResult:
     shards: list[ShardInfo] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     peak_worker_rss: int = 0  # bytes, largest peak RSS of a frame-extraction process this run (0: none ran)
+    candidates: int | None = None  # samples the annotations asked for (accepted actions x samples per action)
 
     @property
     def rejected(self) -> int:
@@ -140,7 +141,7 @@ def ingest(
     write_card(out, index, _sheet_samples(out, shards))
     write_json_atomic(out / INDEX, index)
     shutil.rmtree(work)
-    return IngestResult(out, False, stats, len(records), by_reason, shards, notes, peak_rss)
+    return IngestResult(out, False, stats, len(records), by_reason, shards, notes, peak_rss, candidates)
 
 
 def _copy_atomic(src: Path, dst: Path) -> None:
@@ -194,7 +195,8 @@ def _result_from_index(out: Path, index: dict) -> IngestResult:
     stats = ReadStats(items_read=t["actions_read"], accepted=t["annotations_accepted"],
                       rejected=Counter(t["annotation_rejected_by_reason"]), warnings=Counter(t["warnings"]))
     shards = [ShardInfo(**s) for s in index["shards"]]
-    return IngestResult(out, True, stats, t["accepted"], t["rejected_by_reason"], shards, [])
+    return IngestResult(out, True, stats, t["accepted"], t["rejected_by_reason"], shards, [],
+                        candidates=t.get("candidates"))
 
 
 def _index(key, sources, stats: ReadStats, accepted: int, by_reason: dict, shards: list[ShardInfo],

@@ -191,3 +191,24 @@ def test_missing_and_corrupt_videos_become_rejects_and_the_build_goes_on(synth, 
     assert result.accepted > 0
     assert result.annotations.items_read == result.accepted + result.rejected
     assert validate(tmp_path / "out").ok
+
+
+def test_sequential_variant_stores_t_minus_2d_t_minus_d_t(synth, tmp_path):
+    recipe = Recipe.model_validate({"ingest": {"root": synth.root, "val_fraction": VAL_FRACTION},
+                                    "frames": {"variant": "sequential", "stride": 3}})
+    result = ingest(recipe, tmp_path / "seq", workers=2)
+    truth = synth.truth["annotation_files"][V2]["accepted"]
+    assert result.candidates == 2 * result.annotations.accepted == result.accepted + (
+        result.rejected - sum(result.annotations.rejected.values()))
+    by_uid = {(a["action_uid"], a["frames"]["final"]["video_frame"]): a for a in truth}
+    by_uid.update({(a["action_uid"], a["frames"]["trans"]["video_frame"]): a for a in truth})
+    samples = samples_of(tmp_path / "seq", "parquet")
+    assert {r.sample_id.rsplit("_seq-", 1)[1] for r, _ in samples} == {"trans", "final"}
+    for rec, images in samples:
+        t = rec.final.video_frame
+        assert (rec.init.video_frame, rec.trans.video_frame) == (t - 6, t - 3)
+        for slot in SLOTS:
+            assert read_barcode(decode(images[slot])) == rec.frames()[slot].video_frame
+        assert rec.init.boxes == [] and rec.trans.boxes == [] and rec.final.target_boxes()
+        assert (rec.source.action_uid, t) in by_uid
+    assert validate(tmp_path / "seq").ok

@@ -158,8 +158,7 @@ def make_sample(raw: dict, cfg: LoaderConfig, epoch: int) -> dict:
         raise ValueError(f"{raw['sample_id']}: no object_of_change box in the {cfg.det_target} frame")
     bx0, by0 = np.clip(b[0] - x0, 0, side), np.clip(b[1] - y0, 0, side)
     bx1, by1 = np.clip(b[2] - x0, 0, side), np.clip(b[3] - y0, 0, side)
-    box = torch.tensor([(bx0 + bx1) / 2 / side, (by0 + by1) / 2 / side, (bx1 - bx0) / side, (by1 - by0) / side],
-                       dtype=torch.float32)
+    box = ((bx0 + bx1) / 2 / side, (by0 + by1) / 2 / side, (bx1 - bx0) / side, (by1 - by0) / side)
     text = raw["text"]
     caption = {"active": text.get("caption"), "human": text.get("human_caption"),
                "auto": text.get("auto_caption")}[cfg.caption_source]
@@ -178,14 +177,20 @@ def make_sample(raw: dict, cfg: LoaderConfig, epoch: int) -> dict:
 
 
 def collate(samples: list[dict], tokenizer: Callable | None, max_len: int) -> dict:
+    """Stack a batch; each image is copied once, into the batch array, then viewed channels-first."""
+    h, w = samples[0]["target"].shape[:2]
+    inputs = np.empty((len(samples), 2, h, w, 3), np.uint8)
+    target = np.empty((len(samples), h, w, 3), np.uint8)
+    for i, s in enumerate(samples):
+        inputs[i, 0], inputs[i, 1] = s["inputs"]
+        target[i] = s["target"]
     batch = {
         "sample_id": [s["sample_id"] for s in samples],
-        # one copy per batch: stack HWC arrays, then a channels-first view
-        "inputs": torch.from_numpy(np.stack([np.stack(s["inputs"]) for s in samples])).permute(0, 1, 4, 2, 3),
-        "target": torch.from_numpy(np.stack([s["target"] for s in samples])).permute(0, 3, 1, 2),
+        "inputs": torch.from_numpy(inputs).permute(0, 1, 4, 2, 3),
+        "target": torch.from_numpy(target).permute(0, 3, 1, 2),
         "seen_slot": torch.tensor([s["seen_slot"] for s in samples], dtype=torch.long),
         "target_slot": torch.tensor([s["target_slot"] for s in samples], dtype=torch.long),
-        "box": torch.stack([s["box"] for s in samples]),
+        "box": torch.tensor([s["box"] for s in samples], dtype=torch.float32),
         "caption": [s["caption"] for s in samples],
     }
     if tokenizer is not None:

@@ -160,8 +160,8 @@ def test_seen_box_ablation_uses_the_seen_frame(tmp_path):
     raw["final"]["boxes"][0].update(x0=10, x1=30)  # make the final box differ from the trans box
     unseen = make_sample(raw, LoaderConfig(p=0.0), epoch=0)  # target final
     seen = make_sample(raw, LoaderConfig(p=0.0, det_target="seen"), epoch=0)  # box of trans
-    assert unseen["box"].tolist() == pytest.approx([20 / 32, 12 / 32, 20 / 32, 12 / 32])
-    assert seen["box"].tolist() == pytest.approx([12 / 32, 12 / 32, 16 / 32, 12 / 32])
+    assert list(unseen["box"]) == pytest.approx([20 / 32, 12 / 32, 20 / 32, 12 / 32])
+    assert list(seen["box"]) == pytest.approx([12 / 32, 12 / 32, 16 / 32, 12 / 32])
 
 
 def test_caption_source(tmp_path):
