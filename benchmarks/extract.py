@@ -128,7 +128,8 @@ def own_video(folder: Path, seconds: int, width: int, height: int, gop: int) -> 
 
 def synth_video(folder: Path, seconds: int, width: int, height: int, gop: int) -> tuple[Path, Reader]:
     """The full-scale video of a one-video root from `mpi_data.synth` (textured background), and its barcode reader."""
-    from mpi_data.synth import SynthConfig, generate, read_barcode as synth_read
+    from mpi_data.synth import SynthConfig, generate
+    from mpi_data.synth import read_barcode as synth_read
 
     root = folder / f"synth_{width}x{height}_{seconds}s_gop{gop}"
     truth = root / "synth_truth.json"  # written last

@@ -24,7 +24,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _child_ours(root: str, out: str) -> dict:
     import resource
-
     import shutil
 
     from mpi_data.ingest import ingest

@@ -34,7 +34,7 @@ from mpi_data.ego4d.layout import find_annotations
 from mpi_data.ego4d.reader import Ego4DReader, ReadStats
 from mpi_data.frames.extract import VideoResult, extract_video
 from mpi_data.frames.variants import expand, samples_per_action
-from mpi_data.io import commit, sha256_file, temp_path, write_json_atomic
+from mpi_data.io import commit, remove_outputs, sha256_file, temp_path, write_json_atomic
 from mpi_data.records import SCHEMA_VERSION, FramesConfig, Recipe, Reject, TripletRecord
 from mpi_data.report.card import write_card
 from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
@@ -182,12 +182,7 @@ def _check_out(out: Path, key: dict, overwrite: bool) -> IngestResult | None:
 
 
 def _clear(out: Path) -> None:
-    for name in OUTPUTS:
-        p = out / name
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
+    remove_outputs(out, OUTPUTS)
 
 
 def _result_from_index(out: Path, index: dict) -> IngestResult:

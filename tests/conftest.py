@@ -51,3 +51,21 @@ def builds(synth: SynthRoot, tmp_path_factory: pytest.TempPathFactory):
         return made[videos]
 
     return get
+
+
+@pytest.fixture(scope="session")
+def tiny_text_encoder(tmp_path_factory) -> str:
+    """Folder with a 1-layer, 32-wide random BertModel and the bundled MiniLM tokenizer (same vocabulary)."""
+    import torch
+    from transformers import BertConfig, BertModel
+
+    from mpi_data.model.text import load_tokenizer
+
+    folder = tmp_path_factory.mktemp("tiny_bert")
+    tokenizer = load_tokenizer()
+    torch.manual_seed(0)
+    config = BertConfig(vocab_size=tokenizer.vocab_size, hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                        intermediate_size=64, max_position_embeddings=64)
+    BertModel(config).save_pretrained(folder)
+    tokenizer.save_pretrained(folder)
+    return str(folder)

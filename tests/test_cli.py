@@ -6,7 +6,6 @@ import json
 import shutil
 
 import pytest
-
 from typer.testing import CliRunner
 
 from cli import app

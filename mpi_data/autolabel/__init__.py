@@ -18,8 +18,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from mpi_data.autolabel.captions import Failure, in_fraction, select_caption
+from mpi_data.autolabel.captions import Failure, select_caption
 from mpi_data.autolabel.config import AutolabelConfig
+from mpi_data.records import in_fraction
 
 if TYPE_CHECKING:
     from mpi_data.autolabel.run import AutolabelResult, LabelFailure, OutputExists, autolabel

@@ -18,7 +18,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Literal
 
-from mpi_data.records import in_fraction, Text, TripletRecord
+from mpi_data.records import Text, TripletRecord
 
 PLACEHOLDERS = ("frames", "noun", "verb")
 FRAMES_TEXT = {

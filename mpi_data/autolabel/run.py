@@ -37,7 +37,6 @@ from mpi_data.autolabel.captions import (
     Template,
     caption_tag,
     clean_caption,
-    in_fraction,
     load_template,
     record_noun,
     record_verb,
@@ -45,8 +44,8 @@ from mpi_data.autolabel.captions import (
 )
 from mpi_data.autolabel.config import AutolabelConfig
 from mpi_data.autolabel.images import image_ext
-from mpi_data.io import commit, sha256_file, temp_path, write_bytes_atomic, write_json_atomic
-from mpi_data.records import TripletRecord
+from mpi_data.io import commit, remove_outputs, sha256_file, temp_path, write_bytes_atomic, write_json_atomic
+from mpi_data.records import TripletRecord, in_fraction
 from mpi_data.shards.tables import read_records, write_records
 from mpi_data.shards.writer import (
     Sample,
@@ -233,12 +232,7 @@ def _check_out(out: Path, key: dict, overwrite: bool) -> AutolabelResult | None:
 
 def _clear(out: Path) -> None:
     """Remove what a run writes, except the answer caches (keyed by what decides the answers, so still valid)."""
-    for name in OUTPUTS:
-        p = out / name
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
+    remove_outputs(out, OUTPUTS)
     for name in ("key.json", "labels.done"):
         (out / WORK / name).unlink(missing_ok=True)
 

@@ -33,7 +33,7 @@ from .config import ModelConfig
 from .decoders import BoxHead, MLPDecoder, PixelHead, PredictionTransformer
 from .features import FROZEN_TEXT_PREFIX, Encoder, load_into, preprocess, read_checkpoint
 from .layers import init_weights_mae
-from .losses import detection_loss, info_nce, patchify, patch_mse, unpatchify
+from .losses import detection_loss, info_nce, patch_mse, patchify, unpatchify
 
 logger = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ from mpi_data.records import TripletRecord
 from mpi_data.shards.tables import read_records
 from mpi_data.shards.validate import validate
 from mpi_data.shards.writer import read_parquet_shard, read_wds_shard
-from tests.autolabel.dataset import N, NO_CAPTION
+from tests.autolabel.dataset import NO_CAPTION, N
 
 REPO = Path(__file__).resolve().parents[2]
 

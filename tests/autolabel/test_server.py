@@ -148,8 +148,9 @@ def test_content_parts_and_helpers():
 
 def test_concurrency_limit_is_reached_and_never_exceeded():
     s = make_sample(2, "train")
-    reqs = [CaptionRequest(f"s{i}", "p", s.images["init"], s.images["final"]) for i in range(16)]
-    with FakeChatServer(say("ok", delay_s=0.25)) as srv:
+    reqs = [CaptionRequest(f"s{i}", "p", s.images["init"], s.images["final"]) for i in range(8)]
+    # a long reply time, so all four client threads are surely in flight at once even on a loaded machine
+    with FakeChatServer(say("ok", delay_s=1.0)) as srv:
         got = list(OpenAICaptioner(client(srv.url), concurrency=4).stream(reqs))
     assert sorted(r.sample_id for r, _ in got) == sorted(r.sample_id for r in reqs)
     assert all(a.text == "ok" for _, a in got)

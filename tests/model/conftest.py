@@ -7,8 +7,7 @@ import torch
 
 from mpi_data.model import mpi_tiny
 from mpi_data.model.config import ModelConfig
-from mpi_data.model.text import load_tokenizer, tokenize
-
+from mpi_data.model.text import tokenize
 
 
 @pytest.fixture(autouse=True)
@@ -21,21 +20,6 @@ def single_thread():
 
 
 NARRATIONS = ["opens the drawer", "picks up the knife from the table", "cuts the onion", "closes the lid of the pot"]
-
-
-@pytest.fixture(scope="session")
-def tiny_text_encoder(tmp_path_factory) -> str:
-    """Folder with a 1-layer, 32-wide random BertModel and the bundled MiniLM tokenizer (same vocabulary)."""
-    from transformers import BertConfig, BertModel
-
-    folder = tmp_path_factory.mktemp("tiny_bert")
-    tokenizer = load_tokenizer()
-    torch.manual_seed(0)
-    config = BertConfig(vocab_size=tokenizer.vocab_size, hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
-                        intermediate_size=64, max_position_embeddings=64)
-    BertModel(config).save_pretrained(folder)
-    tokenizer.save_pretrained(folder)
-    return str(folder)
 
 
 @pytest.fixture

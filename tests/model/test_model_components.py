@@ -4,8 +4,14 @@ import pytest
 import torch
 
 from mpi_data.model.aggregator import TokenAggregator
-from mpi_data.model.causality import (DeformableAttention, DeformableFusion, DualFrame, build_fusion,
-                                      deformable_attention, patch_centres)
+from mpi_data.model.causality import (
+    DeformableAttention,
+    DeformableFusion,
+    DualFrame,
+    build_fusion,
+    deformable_attention,
+    patch_centres,
+)
 from mpi_data.model.decoders import MLPDecoder, PredictionTransformer
 from mpi_data.model.encoder import VisionTransformer
 from mpi_data.model.layers import Attention, Skip, sincos_2d_position_embedding

@@ -4,8 +4,16 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mpi_data.model.losses import (box_cxcywh_to_xyxy, box_xyxy_to_cxcywh, detection_loss, generalized_box_iou,
-                                   info_nce, patch_mse, patchify, unpatchify)
+from mpi_data.model.losses import (
+    box_cxcywh_to_xyxy,
+    box_xyxy_to_cxcywh,
+    detection_loss,
+    generalized_box_iou,
+    info_nce,
+    patch_mse,
+    patchify,
+    unpatchify,
+)
 
 
 def giou_xyxy(a, b):

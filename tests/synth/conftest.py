@@ -1,20 +1,16 @@
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import av
-from av.video.frame import PictureType
 import numpy as np
 import pytest
-
+from av.video.frame import PictureType
 
 from tests.conftest import SMALL, SynthRoot  # noqa: F401  (the session `synth` fixture lives there)
 
 
-def decode(path: Path, wanted: set[int] | None = None) -> tuple[dict[int, np.ndarray], list[FrameInfo]]:
+def decode(path: Path, wanted: set[int] | None = None) -> tuple[dict[int, np.ndarray], list[tuple[int, float, str, bool]]]:
     """Decode a video: RGB images of the wanted frames (by pts) and (pts, time, pict_type, key_frame) of every frame."""
     images: dict[int, np.ndarray] = {}
     info: list[tuple[int, float, str, bool]] = []

@@ -5,7 +5,6 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mpi_data.model.text import load_tokenizer
 from mpi_data.train.config import TrainConfig
 from tests.train.helpers import make_build
 
@@ -17,21 +16,6 @@ def single_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="session")
-def tiny_text_encoder(tmp_path_factory) -> str:
-    """Folder with a 1-layer, 32-wide random BertModel and the bundled MiniLM tokenizer (same vocabulary)."""
-    from transformers import BertConfig, BertModel
-
-    folder = tmp_path_factory.mktemp("tiny_bert")
-    tokenizer = load_tokenizer()
-    torch.manual_seed(0)
-    config = BertConfig(vocab_size=tokenizer.vocab_size, hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
-                        intermediate_size=64, max_position_embeddings=64)
-    BertModel(config).save_pretrained(folder)
-    tokenizer.save_pretrained(folder)
-    return str(folder)
 
 
 @pytest.fixture(scope="session")
