@@ -413,9 +413,5 @@ def schema(
         console.print(f"wrote {path}")
 
 
-def main() -> None:  # pragma: no cover - console entry
-    app()
-
-
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(app())

@@ -127,7 +127,10 @@ class Ego4DReader:
         self.stats = ReadStats()
         self.sources: list[SourceFile] = []
         self._metadata: dict[str, VideoInfo] | None = None
-        self._seen: dict[tuple[str, str], dict[tuple, str]] = {}
+        # duplicate detection, kept small for millions of actions: hash of (dataset, uid) -> hashes of the frames
+        # of each accepted occurrence, in order (occurrence k has sample id <id>_dup<k+1>)
+        self._seen: dict[int, list[int]] = {}
+        self._video_files: dict[tuple[str, str, str], str] = {}
 
     # ---- files -------------------------------------------------------------------------------------------------
     def read(self, path: Path, progress=None) -> Iterator[TripletRecord | Reject]:
@@ -349,16 +352,18 @@ class Ego4DReader:
             frames[slot] = Frame(video_frame=kf.frame_number, clip_frame=kf.clip_frame_number, boxes=boxes)
         tag = version
         sample_id = sample_id_for(tag, a.action_uid)
-        signature = (a.clip_uid, *(frames[s].video_frame for s in KEYFRAME_TYPES))
-        seen = self._seen.setdefault((dataset, a.action_uid), {})
+        signature = _hash64(a.clip_uid, *(frames[s].video_frame for s in KEYFRAME_TYPES))
+        seen = self._seen.setdefault(_hash64(dataset, a.action_uid), [])
         if signature in seen:
-            return self._reject(R.duplicate_uid, f"same uid and frames as {seen[signature]}", **base)
+            k = seen.index(signature)
+            earlier = sample_id if k == 0 else f"{sample_id}_dup{k + 1}"
+            return self._reject(R.duplicate_uid, f"same uid and frames as {earlier}", **base)
         if seen:
-            first = next(iter(seen.values()))
+            first = sample_id
             sample_id = f"{sample_id}_dup{len(seen) + 1}"
             notes.append(f"uid also used by {first} with other frames: this one is {sample_id}")
             self.stats.warnings["duplicate_uid_different_frames"] += 1
-        seen[signature] = sample_id
+        seen.append(signature)
         caption, actor = clean_narration(a.narration)
         target = frames["trans"].target_boxes()[0]
         kind = self.cfg.videos
@@ -368,8 +373,7 @@ class Ego4DReader:
             split=a.split,
             source=Source(
                 dataset=dataset, annotation_file=rel, video_uid=a.video_uid, clip_uid=a.clip_uid, clip_id=a.clip_id,
-                action_uid=a.action_uid, videos=kind, video_file=layout.video_file(self.root, version, kind,
-                                                                                   uid_for_file),
+                action_uid=a.action_uid, videos=kind, video_file=self._video_file(version, kind, uid_for_file),
                 clip_offset=offset, fps=fps, width=w, height=h,
             ),
             **frames,
@@ -399,6 +403,12 @@ class Ego4DReader:
         for _ in range(count):
             yield self._reject(R.schema_error, f"{jp + where}: {msg}", json_path=jp, **base)
 
+    def _video_file(self, version: str, kind: str, uid: str) -> str:
+        key = (version, kind, uid)
+        if key not in self._video_files:
+            self._video_files[key] = layout.video_file(self.root, version, kind, uid)
+        return self._video_files[key]
+
     def _meta(self) -> dict[str, VideoInfo]:
         if self._metadata is None:
             self._metadata = layout.read_metadata(self.root)
@@ -413,8 +423,15 @@ def _clamp(b: InBox, w: int, h: int) -> Box | None:
     if b.bbox.width <= 0 or b.bbox.height <= 0 or x1 <= x0 or y1 <= y0:
         return None
     noun = b.structured_noun
-    return Box(object_type=b.object_type, noun=noun, noun_readable=readable(noun) or readable(b.freeform_noun),
-               instance_number=b.instance_number, x0=x0, y0=y0, x1=x1, y1=y1)
+    # fields checked above (known type, positive area, floats inside the frame): skip a second validation
+    return Box.model_construct(object_type=b.object_type, noun=noun,
+                               noun_readable=readable(noun) or readable(b.freeform_noun),
+                               instance_number=b.instance_number, x0=x0, y0=y0, x1=x1, y1=y1, visible=1.0,
+                               source="human", score=None)
+
+
+def _hash64(*parts: object) -> int:
+    return int.from_bytes(hashlib.blake2b(repr(parts).encode(), digest_size=8).digest(), "big")
 
 
 def _fmt_bbox(b: InBox) -> str:
