@@ -34,7 +34,7 @@ from mpi_data.ego4d.layout import find_annotations
 from mpi_data.ego4d.reader import Ego4DReader, ReadStats
 from mpi_data.frames.extract import VideoResult, extract_video
 from mpi_data.frames.variants import expand, samples_per_action
-from mpi_data.io import commit, remove_outputs, sha256_file, temp_path, write_json_atomic
+from mpi_data.io import commit, remove_outputs, remove_stale_temps, sha256_file, temp_path, write_json_atomic
 from mpi_data.records import SCHEMA_VERSION, FramesConfig, Recipe, Reject, TripletRecord
 from mpi_data.report.card import write_card
 from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
@@ -107,6 +107,7 @@ def ingest(
     if done is not None:
         return done
     work = out / WORK
+    remove_stale_temps(out)  # what a killed run was writing; its finished files stay and are reused
     write_json_atomic(work / "key.json", key)
 
     stats, sources, read_notes = _phase_annotations(recipe, files, work, progress)

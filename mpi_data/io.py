@@ -74,3 +74,12 @@ def remove_outputs(out: Path, names) -> None:
             shutil.rmtree(p)
         elif p.exists():
             p.unlink()
+
+
+def remove_stale_temps(out: Path) -> None:
+    """Delete the half-written temporary files (see `temp_path`) a killed run left anywhere under `out`."""
+    out = Path(out)
+    if out.is_dir():
+        for p in out.rglob(".*.tmp-*"):
+            if p.is_file():
+                p.unlink(missing_ok=True)

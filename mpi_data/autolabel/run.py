@@ -44,7 +44,15 @@ from mpi_data.autolabel.captions import (
 )
 from mpi_data.autolabel.config import AutolabelConfig
 from mpi_data.autolabel.images import image_ext
-from mpi_data.io import commit, remove_outputs, sha256_file, temp_path, write_bytes_atomic, write_json_atomic
+from mpi_data.io import (
+    commit,
+    remove_outputs,
+    remove_stale_temps,
+    sha256_file,
+    temp_path,
+    write_bytes_atomic,
+    write_json_atomic,
+)
 from mpi_data.records import TripletRecord, in_fraction
 from mpi_data.shards.tables import read_records, write_records
 from mpi_data.shards.writer import (
@@ -124,7 +132,7 @@ def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> Autolab
     if finished is not None:
         return finished
     work = out / WORK
-    _remove_temp_files(out)
+    remove_stale_temps(out)
     write_json_atomic(work / "key.json", key)
 
     records = list(read_records(src / MANIFEST, TripletRecord))
@@ -235,14 +243,6 @@ def _clear(out: Path) -> None:
     remove_outputs(out, OUTPUTS)
     for name in ("key.json", "labels.done"):
         (out / WORK / name).unlink(missing_ok=True)
-
-
-def _remove_temp_files(out: Path) -> None:
-    """Half-written files a killed run left under temporary names."""
-    for folder in (out, out / "parquet", out / "wds", out / WORK):
-        if folder.is_dir():
-            for p in folder.glob(".*.tmp-*"):
-                p.unlink(missing_ok=True)
 
 
 def _copy_atomic(src: Path, dst: Path) -> None:
