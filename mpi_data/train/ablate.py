@@ -193,6 +193,10 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
                 _notify(on_run, run.name, index, len(configs), "missing data")
                 continue
             data = Path(sequential_shards)
+        if cfg.loader.caption_source == "auto" and not _has_auto_captions(data):
+            rows.append({**row, "skipped": "needs a build labelled by `mpi-data autolabel`"})
+            _notify(on_run, run.name, index, len(configs), "missing data")
+            continue
         _notify(on_run, run.name, index, len(configs), "training")
         result = train(cfg, data, run_dir, resume=(run_dir / LAST).exists(), on_step=on_step)
         if not master:
@@ -207,6 +211,14 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
     if master:
         _atomic_text(table, render_table(rows))
     return table
+
+
+def _has_auto_captions(shards: Path) -> bool:
+    """Whether any record of the build carries an auto caption (from `mpi-data autolabel`)."""
+    import pyarrow.parquet as pq
+
+    text = pq.read_table(Path(shards) / "manifest.parquet", columns=["text"]).column("text")
+    return text.combine_chunks().field("auto_caption").null_count < len(text)
 
 
 def _probe(checkpoint: Path, shards: Path, cfg: ProbeConfig, threads: int | None) -> ProbeResult:

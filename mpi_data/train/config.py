@@ -104,6 +104,9 @@ class TrainConfig(BaseModel):
         if self.loader.text_max_len != self.model.text_max_len:
             raise ValueError(f"loader.text_max_len={self.loader.text_max_len} differs from model.text_max_len="
                              f"{self.model.text_max_len}; set text_max_len under [model] only")
+        if self.frames == "sequential" and self.loader.p != 0:
+            raise ValueError(f"frames=sequential with p={self.loader.p}: a sequential sample predicts frame t (the "
+                             "only annotated one) from t-2D and t-D, so set p = 0")
         if any(not 0 <= b < 1 for b in self.betas):
             raise ValueError(f"betas={self.betas}: each beta must be in [0, 1), e.g. (0.9, 0.95)")
         if self.effective_batch % self.loader.batch_size:

@@ -48,6 +48,7 @@ language = "off"
 [[runs]]
 name = "sequential"
 frames = "sequential"
+p = 0.0
 """)
     return path
 

@@ -84,7 +84,7 @@ def test_accumulation_needs_divisibility_by_world_size():
 
 
 @pytest.mark.parametrize("flag, value, path, expected", [
-    ("p", 0.0, "loader.p", 0.0),
+    ("p", 0.25, "loader.p", 0.25),
     ("p", 1.0, "loader.p", 1.0),
     ("frames", "sequential", "frames", "sequential"),
     ("decoder", "none", "model.decoder", "none"),
@@ -98,7 +98,7 @@ def test_accumulation_needs_divisibility_by_world_size():
     ("caption_source", "auto", "loader.caption_source", "auto"),
 ])
 def test_each_ablation_flag_changes_its_field_and_nothing_else(flag, value, path, expected):
-    base = TrainConfig(preset="tiny")
+    base = TrainConfig(preset="tiny", loader={"p": 0.0} if flag == "frames" else {})  # sequential needs p = 0
     cfg = apply_ablation(base, **{flag: value})
     get = lambda c: getattr(getattr(c, path.split(".")[0]), path.split(".")[1]) if "." in path else getattr(c, path)
     assert get(cfg) == expected != get(base)
@@ -135,3 +135,8 @@ def test_load_train_config_overrides(tmp_path):
     recipe.write_text('preset = "tiny"\nlearning_rate = 1\n')
     with pytest.raises(ValueError, match=r"(?s)r\.toml.*learning_rate"):
         load_train_config(recipe)
+
+
+def test_sequential_frames_need_p_0():
+    with pytest.raises(ValueError, match="set p = 0"):
+        apply_ablation(TrainConfig(preset="tiny"), frames="sequential")

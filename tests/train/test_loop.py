@@ -158,11 +158,11 @@ def test_tiny_recipe_trains_end_to_end(toy_build, tmp_path):
 
 def test_frames_must_match_the_build(tiny_train, toy_build, tmp_path):
     with pytest.raises(ValueError, match="sequential ingest variant"):
-        train(apply_ablation(tiny_train(), frames="sequential"), toy_build, tmp_path / "a")
+        train(apply_ablation(tiny_train(), frames="sequential", p=0.0), toy_build, tmp_path / "a")
     sequential = make_build(tmp_path / "seq", n_train=16, n_val=4, size=32, variant="sequential")
     with pytest.raises(ValueError, match="--frames sequential"):
         train(tiny_train(), sequential, tmp_path / "b")
-    result = train(apply_ablation(tiny_train(max_steps=1), frames="sequential"), sequential, tmp_path / "c")
+    result = train(apply_ablation(tiny_train(max_steps=1), frames="sequential", p=0.0), sequential, tmp_path / "c")
     assert result.step == 1
 
 
