@@ -82,20 +82,20 @@ def _child(kind: str, out: str, batch: int) -> dict:
     import cv2
     import numpy as np
     import torch
+    import webdataset as wds
+
+    from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
+    from mpi_data.shards.writer import iter_wds
 
     tars = sorted(str(p) for p in Path(out, "wds").glob("*.tar"))
-    t = time.perf_counter()
+    t = time.perf_counter()  # imports done: steady-state reading only
     n = 0
     if kind.startswith("ours"):
-        from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
-
         fmt = kind.split("-")[1]
         cfg = LoaderConfig(batch_size=batch, format=fmt, shuffle_buffer=256)
         for b in TripletLoader(TripletStream(Path(out), "train", cfg), num_workers=0):
             n += len(b["sample_id"])
     elif kind == "webdataset":
-        import webdataset as wds
-
         def dec(sample):
             imgs = [cv2.cvtColor(cv2.imdecode(np.frombuffer(sample[f"{s}.jpg"], np.uint8), cv2.IMREAD_COLOR),
                                  cv2.COLOR_BGR2RGB) for s in SLOTS]
@@ -105,8 +105,6 @@ def _child(kind: str, out: str, batch: int) -> dict:
         for b in ds.batched(batch, collation_fn=lambda xs: torch.stack([x[0] for x in xs])):
             n += len(b)
     else:  # floor: decode only, bytes already in memory
-        from mpi_data.shards.writer import iter_wds
-
         blobs = [s[f"{slot}.jpg"] for tar in tars for s in iter_wds(Path(tar)) for slot in SLOTS]
         t = time.perf_counter()
         for data in blobs:

@@ -15,7 +15,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import datasets
 import pyarrow as pa
 import pyarrow.parquet as pq
 import webdataset as wds
@@ -54,6 +53,8 @@ def image_column(slot: str) -> str:
 
 def parquet_schema() -> pa.Schema:
     """The shard schema with the `datasets` features metadata, so `load_dataset("parquet")` decodes images."""
+    import datasets  # heavy; readers of shards never need it
+
     features = datasets.Features.from_arrow_schema(arrow_schema(TripletRecord))
     for slot in FRAME_SLOTS:
         features[image_column(slot)] = datasets.Image()
