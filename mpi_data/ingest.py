@@ -284,14 +284,15 @@ STAGE_SCHEMA = pa.schema([
 ])
 
 
-def stage_video(root: str, video_file: str, records_json: list[str], frames: dict, seed: int, dest: str) -> int:
+def stage_video(root: str, video_file: str, records_json: list[str], frames: dict, seed: int, dest: str,
+                threads: int = 0) -> int:
     """Worker task: extract one video and write its staging file. Returns the peak RSS of the worker in bytes."""
     import resource
 
     cfg = FramesConfig.model_validate(frames)
     expanded = [x for r in records_json for x in expand(TripletRecord.model_validate_json(r), cfg)]
     records = [x for x in expanded if isinstance(x, TripletRecord)]
-    result = extract_video(Path(root), video_file, records, cfg) if records else VideoResult(video_file)
+    result = extract_video(Path(root), video_file, records, cfg, threads) if records else VideoResult(video_file)
     result.rejects[:0] = [x for x in expanded if isinstance(x, Reject)]
     rows = []
     for rec, images in result.samples:
@@ -320,11 +321,14 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
     peak = 0
     if workers == 1 or len(todo) <= 1:
         for i, a in enumerate(args):
-            peak = max(peak, stage_video(*a))
+            peak = max(peak, stage_video(*a))  # one process: the decoder's own threads use the cores
             progress("frames", total - len(todo) + i + 1, total)
     else:
-        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(stage_video, *a): a[1] for a in args}
+        ctx = get_context("forkserver")  # workers fork from a clean server with the modules already imported
+        ctx.set_forkserver_preload(["mpi_data.ingest"])
+        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx) as pool:
+            # parallelism comes from the processes: one decoder thread each, so cores are not oversubscribed
+            futures = {pool.submit(stage_video, *a, 1): a[1] for a in args}
             for i, fut in enumerate(as_completed(futures)):
                 try:
                     peak = max(peak, fut.result())

@@ -37,8 +37,12 @@ def _reject(rec: TripletRecord, reason: RejectReason, detail: str) -> Reject:
                   action_uid=s.action_uid, sample_id=rec.sample_id)
 
 
-def extract_video(root: Path, video_file: str, records: list[TripletRecord], cfg: FramesConfig) -> VideoResult:
-    """Decode the keyframes of `records` (all from `video_file`) and return stored samples and rejects."""
+def extract_video(root: Path, video_file: str, records: list[TripletRecord], cfg: FramesConfig,
+                  threads: int = 0) -> VideoResult:
+    """Decode the keyframes of `records` (all from `video_file`) and return stored samples and rejects.
+
+    `threads` is the decoder's thread count (0: FFmpeg's choice); one per process when processes run in parallel.
+    """
     result = VideoResult(video_file)
     path = Path(root) / video_file
     kind = records[0].source.videos
@@ -57,7 +61,7 @@ def extract_video(root: Path, video_file: str, records: list[TripletRecord], cfg
 
     images: dict[int, bytes | FrameFailure] = {}
     try:
-        for number, item in decode_frames(path, wanted, keep=keep, info=info):
+        for number, item in decode_frames(path, wanted, keep=keep, info=info, threads=threads):
             images[number] = item
     except VideoError as e:
         result.rejects = [_reject(r, e.reason, f"{video_file}: {e.detail}") for r in records]
