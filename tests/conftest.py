@@ -26,6 +26,17 @@ class SynthRoot:
         return json.loads((self.root / rel).read_text())
 
 
+@pytest.fixture(autouse=True)
+def single_thread():
+    """Tiny models run fastest on one thread, and much slower when a shared CPU is oversubscribed."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="session")
 def synth(tmp_path_factory: pytest.TempPathFactory) -> SynthRoot:
     root = tmp_path_factory.mktemp("synth_root")

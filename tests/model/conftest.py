@@ -9,16 +9,6 @@ from mpi_data.model import mpi_tiny
 from mpi_data.model.config import ModelConfig
 from mpi_data.model.text import tokenize
 
-
-@pytest.fixture(autouse=True)
-def single_thread():
-    """Tiny models run fastest on one thread, and much slower when a shared CPU is oversubscribed."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 NARRATIONS = ["opens the drawer", "picks up the knife from the table", "cuts the onion", "closes the lid of the pot"]
 
 

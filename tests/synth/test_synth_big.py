@@ -5,18 +5,9 @@ from collections import Counter
 from pathlib import Path
 
 from mpi_data.synth import write_big_fho_main
+from tests.synth.test_synth_annotations import ACTION, BOX, FRAME, INTERVAL  # the real schema's keys
 
 TOP = {"version", "date", "description", "metadata", "videos"}
-INTERVAL = {"clip_id", "clip_uid", "start_sec", "end_sec", "start_frame", "end_frame", "clip_parent_start_sec",
-            "clip_parent_end_sec", "clip_parent_start_frame", "clip_parent_end_frame", "redacted", "narrated_actions"}
-ACTION = {"warnings", "uid", "start_sec", "end_sec", "start_frame", "end_frame", "is_valid_action", "is_partial",
-          "clip_start_sec", "clip_end_sec", "clip_start_frame", "clip_end_frame", "narration_timestamp_sec",
-          "clip_narration_timestamp_sec", "narration_text", "narration_annotation_uid", "structured_verb",
-          "freeform_verb", "state_transition", "critical_frames", "clip_critical_frames", "frames", "is_rejected",
-          "is_invalid_annotation", "reject_reason", "stage"}
-FRAME = {"frame_number", "clip_frame_number", "frame_type", "boxes", "_pre_boxes", "_post_boxes"}
-BOX = {"object_type", "structured_noun", "freeform_noun", "instance_number", "unsure_noun", "_structured_noun",
-       "_freeform_noun", "bbox"}
 
 
 def test_big_file_schema_counts_and_edge_cases(tmp_path: Path) -> None:
