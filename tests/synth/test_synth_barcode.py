@@ -8,24 +8,13 @@ from hypothesis import strategies as st
 
 from mpi_data.synth import find_box, read_barcode
 from mpi_data.synth.barcode import MAX_VALUE, NUM_CELLS, draw_barcode_rgb, encode_bits
+from tests.synth.imaging import center_224, jpeg_round_trip
 
 
 def _frame(value: int, w: int = 640, h: int = 480, grey: int = 128) -> np.ndarray:
     img = np.full((h, w, 3), grey, dtype=np.uint8)
     draw_barcode_rgb(img, value)
     return img
-
-
-def _jpeg(img: np.ndarray, quality: int = 75) -> np.ndarray:
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    assert ok
-    return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-
-
-def _center_224(img: np.ndarray) -> np.ndarray:
-    h, w = img.shape[:2]
-    x0 = (w - h) // 2
-    return cv2.resize(img[:, x0 : x0 + h], (224, 224), interpolation=cv2.INTER_AREA)
 
 
 def test_layout_has_guards_and_check_bits() -> None:
@@ -45,10 +34,10 @@ def test_layout_has_guards_and_check_bits() -> None:
 def test_round_trip_through_crop_resize_jpeg(value: int, size: tuple[int, int], grey: int) -> None:
     img = _frame(value, *size, grey=grey)
     assert read_barcode(img) == value
-    assert read_barcode(_jpeg(_center_224(img))) == value
+    assert read_barcode(jpeg_round_trip(center_224(img))) == value
     w, h = size
     short = cv2.resize(img, (int(round(w * 224 / h)), 224), interpolation=cv2.INTER_AREA)
-    assert read_barcode(_jpeg(short)) == value
+    assert read_barcode(jpeg_round_trip(short)) == value
 
 
 @pytest.mark.parametrize(

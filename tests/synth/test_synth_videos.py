@@ -11,18 +11,7 @@ import pytest
 from mpi_data.synth import find_box, read_barcode
 from mpi_data.synth.plan import build_plan, draws_by_frame
 from mpi_data.synth.render import Renderer, encode
-
-
-def _jpeg(img: np.ndarray, quality: int = 75) -> np.ndarray:
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    assert ok
-    return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-
-
-def _crop224(img: np.ndarray) -> np.ndarray:
-    h, w = img.shape[:2]
-    x0 = (w - h) // 2
-    return cv2.resize(img[:, x0 : x0 + h], (224, 224), interpolation=cv2.INTER_AREA)
+from tests.synth.imaging import center_224, jpeg_round_trip
 
 
 def _short_side(img: np.ndarray, side: int = 224) -> np.ndarray:
@@ -64,9 +53,9 @@ def test_barcodes_full_crop_jpeg_short_side(synth: Any, decoded_videos: Any) -> 
         images, _ = decoded_videos[v["video_uid"]]
         for f, img in images.items():
             assert read_barcode(img) == f
-            assert read_barcode(_jpeg(_crop224(img))) == f
+            assert read_barcode(jpeg_round_trip(center_224(img))) == f
             assert read_barcode(_short_side(img)) == f
-            assert read_barcode(_jpeg(_short_side(img))) == f
+            assert read_barcode(jpeg_round_trip(_short_side(img))) == f
             checked += 1
     assert checked > 100
 
@@ -97,7 +86,7 @@ def test_boxes_survive_crop_resize_jpeg(synth: Any, decoded_videos: Any) -> None
     for a in synth.truth["annotation_files"]["v2/annotations/fho_main.json"]["accepted"]:
         images, _ = decoded_videos[a["video_uid"]]
         for f in a["frames"].values():
-            small = _jpeg(_crop224(images[f["video_frame"]]))
+            small = jpeg_round_trip(center_224(images[f["video_frame"]]))
             for b in f["boxes"]:
                 if b["visible_center_crop"] < 1.0:
                     continue
@@ -137,7 +126,7 @@ def test_clip_frames_are_video_frames(synth: Any, decoder: Any) -> None:
         assert "B" in {name for _, _, name, _ in info}
         for k, img in images.items():
             assert read_barcode(img) == clip["start_frame"] + k
-            assert read_barcode(_jpeg(_crop224(img))) == clip["start_frame"] + k
+            assert read_barcode(jpeg_round_trip(center_224(img))) == clip["start_frame"] + k
 
 
 def test_clip_boxes_match_video(synth: Any, decoder: Any) -> None:
@@ -192,4 +181,4 @@ def test_encoding_is_byte_deterministic(synth: Any, tmp_path: Path, texture: boo
                 if k % 17 == 0:
                     img = frame.to_ndarray(format="rgb24")
                     assert read_barcode(img) == 50 + k
-                    assert read_barcode(_jpeg(_crop224(img))) == 50 + k
+                    assert read_barcode(jpeg_round_trip(center_224(img))) == 50 + k
