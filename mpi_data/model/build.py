@@ -46,8 +46,12 @@ class MPI(nn.Module):
     configurable and defaults to the bundled all-MiniLM-L6-v2 (DistilBERT in the paper).
     """
 
+    frozen_text_prefix = FROZEN_TEXT_PREFIX
+
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
+        if cfg.arch != "paper":
+            raise ValueError(f"MPI is the arch='paper' network, got arch={cfg.arch!r}; build it with build_model.")
         self.cfg = cfg
         d, dd = cfg.encoder_width, cfg.decoder_width
         self.encoder = Encoder(cfg)
@@ -134,15 +138,28 @@ class MPI(nn.Module):
 
     def configure_optimizer(self, lr: float, weight_decay: float = 0.05, betas: tuple[float, float] = (0.9, 0.95)
                             ) -> torch.optim.AdamW:
-        """AdamW with weight decay on matrices only: biases, norms, latents and the logit scale (all < 2-D) are
-        not decayed (nanoGPT's `configure_optimizers`); the frozen text model is left out."""
-        params = [(n, p) for n, p in self.named_parameters() if p.requires_grad]
-        decay = [p for n, p in params if p.ndim >= 2 and not n.endswith(".bias")]
-        no_decay = [p for n, p in params if p.ndim < 2 or n.endswith(".bias")]
-        groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-        fused = ("fused" in inspect.signature(torch.optim.AdamW).parameters
-                 and bool(params) and all(p.is_cuda for _, p in params))
-        logger.info("optimizer: %d decayed tensors (%d values), %d not decayed (%d values), fused=%s",
-                    len(decay), sum(p.numel() for p in decay), len(no_decay), sum(p.numel() for p in no_decay),
-                    fused)
-        return torch.optim.AdamW(groups, lr=lr, betas=betas, **({"fused": True} if fused else {}))
+        return adamw(self, lr, weight_decay, betas)
+
+
+def adamw(model: nn.Module, lr: float, weight_decay: float = 0.05, betas: tuple[float, float] = (0.9, 0.95)
+          ) -> torch.optim.AdamW:
+    """AdamW with weight decay on matrices only: biases, norms, latents and the logit scale (all < 2-D) are not
+    decayed (nanoGPT's `configure_optimizers`, the official code's groups); frozen parameters are left out."""
+    params = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    decay = [p for n, p in params if p.ndim >= 2 and not n.endswith(".bias")]
+    no_decay = [p for n, p in params if p.ndim < 2 or n.endswith(".bias")]
+    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    fused = ("fused" in inspect.signature(torch.optim.AdamW).parameters
+             and bool(params) and all(p.is_cuda for _, p in params))
+    logger.info("optimizer: %d decayed tensors (%d values), %d not decayed (%d values), fused=%s",
+                len(decay), sum(p.numel() for p in decay), len(no_decay), sum(p.numel() for p in no_decay), fused)
+    return torch.optim.AdamW(groups, lr=lr, betas=betas, **({"fused": True} if fused else {}))
+
+
+def build_model(cfg: ModelConfig, text_weights: bool = True) -> nn.Module:
+    """The pre-training model of `cfg.arch`: `MPI` ("paper") or `official.OfficialMPI` ("official")."""
+    if cfg.arch == "official":
+        from .official import OfficialMPI
+
+        return OfficialMPI(cfg, text_weights=text_weights)
+    return MPI(cfg)

@@ -59,25 +59,38 @@ def tokenize(texts: list[str], max_len: int = 20, text_encoder: str = BUNDLED_TE
     return tokens["input_ids"].long(), tokens["attention_mask"].long()
 
 
+def load_text_model(name: str, weights: bool = True) -> nn.Module:
+    """The transformers model of text encoder `name`, frozen and in eval mode.
+
+    `weights=False` builds it from its config only (random weights), for a checkpoint that carries the text
+    model's weights itself, e.g. a released MPI state_dict with its `lm.*` entries; then the folder needs only
+    `config.json` (and the tokenizer files).
+    """
+    from transformers import AutoConfig, AutoModel
+
+    path = resolve_text_encoder(name)
+    try:
+        if weights:
+            model = AutoModel.from_pretrained(path, **_load_kwargs(path))
+        else:
+            model = AutoModel.from_config(AutoConfig.from_pretrained(path, **_load_kwargs(path)))
+    except OSError as err:
+        raise ValueError(f"cannot load text_encoder={name!r} from {path!r}: pass a local folder written by "
+                         "`save_pretrained` or an id already in the local HF cache (nothing is downloaded)."
+                         ) from err
+    model.requires_grad_(False)
+    return model.eval()
+
+
 class TextEncoder(nn.Module):
     """Frozen transformers encoder + trainable linear projection: ids [B, L] -> tokens [B, L, width]."""
 
     def __init__(self, name: str, width: int) -> None:
         super().__init__()
-        from transformers import AutoModel
-
-        path = resolve_text_encoder(name)
-        try:
-            self.model = AutoModel.from_pretrained(path, **_load_kwargs(path))
-        except OSError as err:
-            raise ValueError(f"cannot load text_encoder={name!r} from {path!r}: pass a local folder written by "
-                             "`save_pretrained` or an id already in the local HF cache (nothing is downloaded)."
-                             ) from err
-        self.model.requires_grad_(False)
-        self.model.eval()
+        self.model = load_text_model(name)
         self.hidden_size = int(self.model.config.hidden_size)
         self.proj = nn.Linear(self.hidden_size, width)
-        logger.debug("text encoder %s: hidden size %d", path, self.hidden_size)
+        logger.debug("text encoder %s: hidden size %d", name, self.hidden_size)
 
     def train(self, mode: bool = True) -> TextEncoder:
         super().train(mode)

@@ -34,12 +34,12 @@ def test_load_encoder_round_trip_matches_live_model(trained, make_batch):
     assert not encoder.training and encoder.text is None
     assert not any(p.requires_grad for p in encoder.parameters())
     images = make_batch(model.cfg)["inputs"][:, 0]
-    agg, tokens = encoder.encode(images)
-    live_agg, live_tokens = model.encoder.encode(images)
+    agg, tokens = encoder.encode(images, prepared=True)
+    live_agg, live_tokens = model.encoder.encode(images, prepared=True)
     assert agg.shape == (4, model.cfg.encoder_width) and tokens.shape == (4, model.cfg.num_patches, 64)
     torch.testing.assert_close(agg, live_agg)
     torch.testing.assert_close(tokens, live_tokens)
-    # same as the training path with the frame duplicated in slot 0
+    # prepared images take exactly the training path, with the frame duplicated in slot 0
     frames = preprocess(torch.stack([images, images], 1))
     train_tokens, train_agg = model.encoder.encode_frames(frames, torch.zeros(4, 2, dtype=torch.long))
     torch.testing.assert_close(agg, train_agg)
@@ -65,15 +65,30 @@ def test_text_without_text_branch_names_the_fix(trained):
         load_encoder(path).encode(torch.zeros(1, 3, 64, 64, dtype=torch.uint8), text=["x"])
 
 
-def test_hwc_chw_and_float_inputs_give_the_same_features(trained):
+def test_hwc_chw_numpy_and_float_inputs_give_the_same_features(trained):
     model, path = trained
     encoder = load_encoder(path)
     chw = torch.randint(0, 256, (3, 3, 64, 64), dtype=torch.uint8)
-    agg, tokens = encoder.encode(chw)
-    for images in (chw.permute(0, 2, 3, 1).contiguous(), chw.permute(0, 2, 3, 1), chw.float() / 255):
-        other_agg, other_tokens = encoder.encode(images)
+    agg, tokens = encoder.encode(chw, prepared=True)
+    for images in (chw.permute(0, 2, 3, 1).contiguous(), chw.permute(0, 2, 3, 1), chw.float() / 255,
+                   chw.permute(0, 2, 3, 1).numpy()):
+        other_agg, other_tokens = encoder.encode(images, prepared=True)
         torch.testing.assert_close(other_agg, agg)
         torch.testing.assert_close(other_tokens, tokens)
+    # unprepared images are resized and centre-cropped the same way whatever their layout
+    resized = encoder.encode(chw)
+    for images in (chw.numpy(), chw.permute(0, 2, 3, 1).numpy(), list(chw)):
+        torch.testing.assert_close(encoder.encode(images), resized)
+
+
+def test_any_size_is_resized_and_centre_cropped(trained):
+    _, path = trained
+    encoder = load_encoder(path)
+    wide = torch.randint(0, 256, (2, 96, 160, 3), dtype=torch.uint8)      # resized to 73 x 121, cropped 64 x 64
+    agg, tokens = encoder.encode(wide)
+    assert agg.shape == (2, 64) and tokens.shape == (2, 16, 64)
+    one_agg, _ = encoder.encode(wide[1].numpy())                         # one image alone: the same features
+    torch.testing.assert_close(one_agg[0], agg[1])
 
 
 def test_dual_frame_encoder_returns_both_frames_tokens(tiny_cfg, tmp_path):
