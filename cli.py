@@ -310,6 +310,9 @@ def train(
                                                       "mpi-small.toml, mpi-base.toml); options override it")] = None,
     run: Annotated[Path, typer.Option(help="run folder for checkpoints, metrics.jsonl and loss.png")] = Path("runs/mpi"),
     resume: Annotated[bool, typer.Option(help="continue from RUN/last.pt exactly")] = False,
+    init_from: Annotated[Path | None, typer.Option(help="start a new run from these weights: a checkpoint of ours, "
+                                                        "or a released MPI folder (checkpoints/mpi-small) with "
+                                                        "--config pipelines/mpi-small.toml")] = None,
     p: Annotated[float | None, typer.Option(help=_train_help("p"))] = None,
     frames: Annotated[Literal["keyframes", "sequential"] | None, typer.Option(help=_train_help("frames"))] = None,
     decoder: Annotated[Literal["none", "prediction", "detection", "both"] | None,
@@ -346,7 +349,8 @@ def train(
         _fail(f"training config: {e}")
     with _Bars() as bars:
         try:
-            result = run_train(cfg, shards, run, resume=resume, on_step=lambda s, t, m: bars.update("train", s, t))
+            result = run_train(cfg, shards, run, resume=resume, on_step=lambda s, t, m: bars.update("train", s, t),
+                               init_from=init_from)
         except (ValueError, FileNotFoundError, FileExistsError) as e:
             _fail(str(e))
     last = {k: round(v, 4) for k, v in result.last.items() if isinstance(v, float)}

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from .config import ModelConfig
+from .config import PAPER_ONLY_WIDTHS, ModelConfig
 from .features import _strip_wrappers, load_into
 from .official import FROZEN_LM_PREFIX, OfficialMPI
 
@@ -107,3 +107,22 @@ def load_official_model(cfg: ModelConfig, state: dict[str, Tensor], with_text: b
         state = {k: v for k, v in state.items() if not k.startswith((FROZEN_LM_PREFIX, "lang2encoder."))}
     load_into(model, state, FROZEN_LM_PREFIX)
     return model
+
+
+NOT_ARCHITECTURE = ("text_encoder", "text_max_len", "temperature_init")
+"""ModelConfig fields that do not change the weights' shapes or meaning: a run may set them differently."""
+
+
+def read_init_weights(path: str | Path, cfg: ModelConfig) -> tuple[dict[str, Tensor], bool]:
+    """(state dict, whether it carries the frozen text model) to start a run of architecture `cfg` from, read from
+    our checkpoint or a released folder; refused with the differing fields when the architectures differ."""
+    found, state, _ = read_any_checkpoint(path, cfg.text_encoder)
+    ignore = set(NOT_ARCHITECTURE) | (set(PAPER_ONLY_WIDTHS) if cfg.arch == "official" else set())
+    ours, theirs = cfg.model_dump(exclude=ignore), found.model_dump(exclude=ignore)
+    differ = [f"{name}={theirs[name]!r} (the run has {ours[name]!r})" for name in ours if ours[name] != theirs[name]]
+    if differ:
+        raise ValueError(f"--init-from {path}: its architecture differs from the run's: {', '.join(differ)}; train "
+                         "with the recipe of that model (pipelines/mpi-small.toml for MPI-Small, mpi-base.toml for "
+                         "MPI-Base)")
+    prefix = FROZEN_LM_PREFIX if cfg.arch == "official" else "encoder.text.model."
+    return state, any(k.startswith(prefix) for k in state)

@@ -57,7 +57,9 @@ from torch.nn.parallel import DistributedDataParallel
 
 from mpi_data.loader.dataset import TripletLoader, TripletStream
 from mpi_data.model import MPI
-from mpi_data.model.features import FROZEN_TEXT_PREFIX, checkpoint_dict, load_into
+from mpi_data.model.build import build_model
+from mpi_data.model.features import checkpoint_dict, load_into
+from mpi_data.model.official_ckpt import read_init_weights
 from mpi_data.model.text import load_tokenizer
 from mpi_data.train.config import TrainConfig
 from mpi_data.train.plot import draw_loss_curve
@@ -305,13 +307,15 @@ class TrainResult:
 # ---- the loop -------------------------------------------------------------------------------------------------------
 
 def train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool = False, on_step: OnStep | None = None, *,
-          on_batch: Callable[[dict], None] | None = None) -> TrainResult:
+          on_batch: Callable[[dict], None] | None = None, init_from: Path | None = None) -> TrainResult:
     """Pre-train MPI on the `cfg.split` split of the build `shards`, writing to `run_dir`; see the module docstring.
 
     `resume=True` continues from `run_dir/last.pt` (and fails when there is none); without it an existing run in
     `run_dir` is refused rather than overwritten. `on_step(step, total, metrics)` is called on rank 0 after every
     optimiser step (metrics hold step, epoch and lr, plus the loss terms and samples_per_s on logged steps);
     `on_batch(batch)` sees every micro-batch on every rank before it goes to the device (for audits and tests).
+    `init_from` starts a new run from the weights of a checkpoint of ours or of a released official folder (same
+    architecture as `cfg.model`; optimiser, schedule and data start afresh).
     """
     shards, run_dir = Path(shards), Path(run_dir)
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
@@ -321,7 +325,7 @@ def train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool = False, o
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     try:
-        return _train(cfg, shards, run_dir, resume, on_step, on_batch, procs)
+        return _train(cfg, shards, run_dir, resume, on_step, on_batch, procs, init_from)
     finally:
         torch.set_num_threads(threads)
         if procs.owns_group and dist.is_initialized():
@@ -329,8 +333,10 @@ def train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool = False, o
 
 
 def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step: OnStep | None,
-           on_batch: Callable[[dict], None] | None, procs: Processes) -> TrainResult:
+           on_batch: Callable[[dict], None] | None, procs: Processes, init_from: Path | None = None) -> TrainResult:
     rank, world, device = procs.rank, procs.world_size, procs.device
+    if resume and init_from is not None:
+        raise ValueError("--init-from starts a new run and --resume continues one: pass only one of them")
     accumulation = cfg.accumulation_steps(world)
     last_path = run_dir / LAST
     if resume and not last_path.exists():
@@ -357,13 +363,18 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
     schedule = make_schedule(cfg, spe)
 
     # model and optimiser
-    raw = MPI(cfg.model).to(device)
+    init_state, init_has_text = read_init_weights(init_from, cfg.model) if init_from is not None else (None, False)
+    raw = build_model(cfg.model, text_weights=not init_has_text).to(device)
+    if init_state is not None:
+        load_into(raw, init_state, raw.frozen_text_prefix)
+        logger.info("initialised from %s", init_from)
+        del init_state
     optimizer = raw.configure_optimizer(lr=schedule.peak_lr, weight_decay=cfg.weight_decay, betas=cfg.betas)
     step, resumed_from = 0, None
     if resume:
         ckpt = read_run_checkpoint(last_path)
         _check_resumable(cfg, ckpt, world, last_path)
-        load_into(raw, ckpt["model"], FROZEN_TEXT_PREFIX)
+        load_into(raw, ckpt["model"], raw.frozen_text_prefix)
         optimizer.load_state_dict(ckpt["optimizer"])
         loader.load_state_dict(ckpt["loader"])
         step = resumed_from = int(ckpt["step"])

@@ -105,7 +105,7 @@ def split_features(encoder: Encoder, shards: Path, split: str, cfg: ProbeConfig,
                               format=cfg.format, drop_last=False)
     feats, boxes, ids = [], [], []
     for batch in TripletLoader(TripletStream(shards, split, loader_cfg), num_workers=0):
-        aggregate, _ = encoder.encode(batch["inputs"][:, 0].to(device))
+        aggregate, _ = encoder.encode(batch["inputs"][:, 0].to(device), prepared=True)   # loader frames
         feats.append(aggregate.double().cpu())
         boxes.append(batch["box"].double())
         ids += batch["sample_id"]
