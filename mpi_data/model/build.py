@@ -1,5 +1,8 @@
 """The MPI pre-training model: encoder, decoders, heads and losses wired from one `ModelConfig`.
 
+`MPI` is the arch "paper" network; `build_model(cfg)` returns it or, for arch "official", `official.OfficialMPI`.
+Both take the batch below and return the same entries, so the trainer handles either.
+
 Batch contract (what the loader yields, all tensors on the model's device):
 
     inputs          uint8 [B, 2, 3, H, W]   slot 0 = F_init, slot 1 = the seen frame (F_trans or F_final)

@@ -81,7 +81,9 @@ def preprocess(images: Tensor, image_size: int | None = None) -> Tensor:
 
 def _as_frames(images: Any) -> Tensor:
     """numpy or torch images -> [B, F, 3, H, W] (F = 1 for single frames, 2 for pairs), dtype unchanged."""
-    x = torch.from_numpy(np.ascontiguousarray(images)) if isinstance(images, np.ndarray) else images
+    if isinstance(images, np.ndarray):   # a copy when read-only (e.g. np.asarray of a PIL image)
+        images = np.ascontiguousarray(images) if images.flags.writeable else np.array(images)
+    x = torch.from_numpy(images) if isinstance(images, np.ndarray) else images
     if not isinstance(x, Tensor):
         raise ValueError(f"images of type {type(images).__name__}: pass a numpy array, a torch tensor or a list "
                          "of them.")
