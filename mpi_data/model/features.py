@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 import torch
 from torch import Tensor, nn
 
@@ -265,9 +264,9 @@ def load_into(module: nn.Module, state: dict[str, Tensor], frozen_prefix: str) -
     """Load `state` strictly, except that entries under `frozen_prefix` (the frozen text model) may be absent."""
     try:
         missing, unexpected = module.load_state_dict(state, strict=False)
-    except RuntimeError as err:   # shapes differ: keep the first line, which names the parameter
-        first = str(err).strip().splitlines()[-1].strip()
-        raise ValueError(f"checkpoint does not match the model built from its config: {first}") from err
+    except RuntimeError as err:   # shapes differ: keep one line, "size mismatch for NAME: ..."
+        line = str(err).strip().splitlines()[-1].strip()
+        raise ValueError(f"checkpoint does not match the model built from its config: {line}") from err
     missing = [k for k in missing if not k.startswith(frozen_prefix)]
     if missing or unexpected:
         raise ValueError(f"checkpoint does not match the model built from its config: missing {missing[:5]}, "
