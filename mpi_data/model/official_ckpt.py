@@ -10,7 +10,8 @@ its run config `MPI-small.json`, whose `dataset` and `model` sections give the c
     model.language_model -> text_encoder        (a local DistilBERT folder, or an id in the local HF cache)
 
 As the official loader does, the first `*.pt` and the first `*.json` of the folder are used (sorted by name here,
-so the choice is stable). The path may also name the `.pt` itself; the JSON is then looked up beside it. The
+so the choice is stable). The path may also name the `.pt` itself; the JSON is then looked up beside it. A folder
+is always read as a released checkpoint: ours are named by their file (RUN/last.pt). The
 DistilBERT folder needs only its `config.json` and tokenizer files when the state_dict carries `lm.*`.
 
 Ours is a `torch.save`d dict with "model" and "model_config" (`features.checkpoint_dict`). Both load with
@@ -89,6 +90,9 @@ def read_any_checkpoint(path: str | Path, text_encoder: str | None = None
         cfg = official_config(_first(pt.parent, "*.json", "the run config"), text_encoder)
         state = {k: v for k, v in _strip_wrappers(obj).items() if k != LM_POSITION_IDS}
         return cfg, state, None
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder whose {pt.name} is not an official state_dict; a folder is read as a "
+                         "released checkpoint, so name our checkpoint file itself (e.g. RUN/last.pt)")
     if not isinstance(obj, dict) or "model" not in obj or "model_config" not in obj:
         raise ValueError(f"{pt} is not an MPI checkpoint: expected our dict with 'model' and 'model_config', or "
                          "an official state_dict (a released folder with its .pt and .json)")

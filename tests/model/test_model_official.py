@@ -69,6 +69,11 @@ def test_released_folder_loads_into_the_official_arch_strictly(released, officia
     assert all(torch.equal(loaded[k], v) and loaded[k].dtype == v.dtype for k, v in fixture.items())
     # the .pt inside the folder names the same checkpoint
     assert read_any_checkpoint(next(released.glob("*.pt")))[0] == cfg
+    # without text the language model is neither built nor needed; the visual features are the same
+    visual = load_encoder(released)
+    assert visual.lm is None and visual.lang2encoder is None
+    torch.testing.assert_close(visual.encode(feature_pairs(), prepared=True),
+                               official.encode(feature_pairs(), prepared=True), rtol=0, atol=0)
 
 
 def test_reference_boxes_are_the_official_ones(official, outputs):
@@ -238,6 +243,11 @@ def test_bad_checkpoints_and_configs_are_refused(released, tmp_path):
     (lonely / "x.pt").write_bytes(next(released.glob("*.pt")).read_bytes())
     with pytest.raises(ValueError, match=r"no \*\.json"):
         load_encoder(lonely)
+    run = tmp_path / "run"
+    run.mkdir()
+    save_checkpoint(run / "last.pt", load_encoder(released))
+    with pytest.raises(ValueError, match="name our checkpoint file itself"):
+        load_encoder(run)
     (tmp_path / "junk.pt").write_text("not a checkpoint")
     with pytest.raises(ValueError, match="not an MPI checkpoint"):
         load_encoder(tmp_path / "junk.pt")
