@@ -11,6 +11,38 @@ from mpi_data.report.sheet import contact_sheet, encode_png
 SHEET = "contact_sheet.png"
 
 
+def _wds_pattern(files: list[str]) -> str:
+    """`wds/train-{000000..000003}.tar` for consecutive shards of one split, the plain name for a single one."""
+    stem = files[0].rsplit("-", 1)[0]
+    numbers = sorted(f.rsplit("-", 1)[1].removesuffix(".tar") for f in files)
+    if len(numbers) == 1:
+        return f"{stem}-{numbers[0]}.tar"
+    return f"{stem}-{{{numbers[0]}..{numbers[-1]}}}.tar"
+
+
+def load_hint(shards: list[dict]) -> list[str]:
+    """Markdown lines with Python that loads this build's real shards, by paths relative to the card's folder.
+
+    The `datasets` mapping keeps the build's split names (`train`, `val`): without it `datasets` would call the
+    `val-*` files `validation`.
+    """
+    by_split: dict[str, dict[str, list[str]]] = {}
+    for s in shards:
+        fmt, name = s["file"].split("/", 1)
+        by_split.setdefault(name.split("-", 1)[0], {}).setdefault(fmt, []).append(s["file"])
+    lines = ["Load it from the folder that holds this card (the paths are relative to it):", "", "```python"]
+    parquet = {split: f"parquet/{split}-*.parquet" for split, f in by_split.items() if "parquet" in f}
+    if parquet:
+        mapping = ", ".join(f'"{k}": "{v}"' for k, v in parquet.items())
+        lines += ["import datasets", f'ds = datasets.load_dataset("parquet", data_files={{{mapping}}})']
+    wds = {split: _wds_pattern(f["wds"]) for split, f in by_split.items() if "wds" in f}
+    if wds:
+        lines.append("import webdataset")
+        lines += [f'{split} = webdataset.WebDataset("{pattern}", shardshuffle=False).decode("rgb")'
+                  for split, pattern in wds.items()]
+    return lines + ["```"]
+
+
 def render_card(index: dict, has_sheet: bool) -> str:
     t = index["totals"]
     lines = [
@@ -42,12 +74,7 @@ def render_card(index: dict, has_sheet: bool) -> str:
                   + ", ".join(f"`{k}` {v}" for k, v in t["warnings"].items())]
     lines += ["", "## Shards", "", "| file | samples | bytes |", "|---|---|---|"]
     lines += [f"| `{s['file']}` | {s['samples']} | {s['bytes']} |" for s in index["shards"]]
-    lines += [
-        "",
-        "Load with `datasets.load_dataset(\"parquet\", data_dir=\"parquet\")` or "
-        "`webdataset.WebDataset(\"wds/train-{000000..N}.tar\").decode(\"rgb\")`.",
-        "",
-        "## Recipe",
+    lines += ["", *load_hint(index["shards"]), "", "## Recipe",
         "",
         "```json",
         json.dumps(index["recipe"], indent=1, sort_keys=True),
