@@ -16,8 +16,27 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # help text is plain: brackets such as "[default: clips]" are text, not markup
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
-console = Console(stderr=True)
+# soft wrap: a long line stays one line in a log file, rather than being cut at 80 columns
+console = Console(stderr=True, soft_wrap=True)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        print(f"mpi-data {version('mpi-data')}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="print the version and exit")] = False,
+) -> None:
+    """Build validated, sharded keyframe-triplet datasets from Ego4D hand-object interactions, and train MPI."""
 
 
 def _fail(message: str) -> None:
@@ -414,4 +433,4 @@ def schema(
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(app())
+    sys.exit(app(prog_name="mpi-data"))

@@ -1,0 +1,38 @@
+"""What a newcomer reads first: help on every command (`-h`), the version, defaults shown, logs not hard-wrapped."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from importlib.metadata import version
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+
+runner = CliRunner()
+ROOT = Path(__file__).resolve().parents[1]
+COMMANDS = ["synth", "ingest", "validate", "inspect", "autolabel", "train", "ablate", "probe", "schema"]
+
+
+def test_version():
+    res = runner.invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.output.strip() == f"mpi-data {version('mpi-data')}"
+
+
+@pytest.mark.parametrize("command", [None, *COMMANDS])
+def test_dash_h_is_help(command):
+    args = [command] if command else []
+    short, long = runner.invoke(app, [*args, "-h"]), runner.invoke(app, [*args, "--help"])
+    assert short.exit_code == 0 and long.exit_code == 0
+    assert short.output == long.output and "Usage:" in short.output
+
+
+def test_log_lines_are_not_cut_at_80_columns(tmp_path):
+    out = tmp_path / ("a-folder-with-a-name-long-enough-to-pass-eighty-columns-" * 2)
+    res = subprocess.run([sys.executable, "-m", "cli", "schema", str(out)], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    wrote = [line for line in res.stderr.splitlines() if line.startswith("wrote ")]
+    assert wrote and all(Path(line.removeprefix("wrote ")).is_file() for line in wrote)
