@@ -1,0 +1,158 @@
+"""Every shell command the README shows runs as written, or is listed here with the reason it is not run.
+
+The README's ```bash blocks are read line by line (backslash continuations joined, comments dropped). Each command
+must match exactly one rule below. A rule runs the command in a subprocess with its placeholders bound to small real
+things (ROOT: a synthetic Ego4D root; OUT: a fresh folder for `ingest`, a finished build elsewhere; model folders:
+tiny random models; a vLLM URL: a loopback server) and tiny settings appended where a command would run for long;
+or it gives the reason the command cannot run here (a GPU, a 7B model, an external server, minutes of CPU).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import socket
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+# appended to commands that would otherwise train for minutes
+TINY_TRAIN = ["--max-steps", "1", "--batch-size", "1", "--effective-batch", "4", "--num-workers", "0",
+              "--device", "cpu", "--checkpoint-every", "1"]
+
+
+def readme_commands(text: str) -> list[str]:
+    """The shell commands of the README's bash blocks, continuations joined and comments dropped."""
+    commands = []
+    for block in re.findall(r"^```bash\n(.*?)^```", text, flags=re.S | re.M):
+        pending = ""
+        for line in block.splitlines():
+            line = pending + line.split(" #", 1)[0].strip() if not line.lstrip().startswith("#") else pending
+            if line.endswith("\\"):
+                pending = line[:-1].rstrip() + " "
+                continue
+            pending = ""
+            if line.strip():
+                commands.append(" ".join(line.split()))
+    return commands
+
+
+@dataclass(frozen=True)
+class Rule:
+    pattern: str  # a regex the whole command must match
+    skip: str | None = None  # why the command is not run here; None: run it
+
+
+RULES = [
+    Rule(r"make test", skip="the suite itself: CI runs it as .ci/run"),
+    Rule(r"make demo", skip="runs for minutes; its stages are each run here and by tests/test_cli.py"),
+    Rule(r"vllm serve .*", skip="an external GPU server; the client side runs against a loopback server below"),
+    Rule(r"python benchmarks/\S+\.py.*", skip="benchmarks run for minutes; each times our code against its baseline"),
+    Rule(r"mpi-data (synth|ingest|validate|inspect|probe|schema) .*"),
+    Rule(r"mpi-data autolabel .*"),
+    Rule(r"mpi-data train .*"),
+    Rule(r"torchrun .* -m cli train .*"),
+]
+
+
+def rule_for(command: str) -> Rule:
+    matches = [r for r in RULES if re.fullmatch(r.pattern, command)]
+    assert len(matches) == 1, (f"README command {command!r} matches {len(matches)} rules in tests/test_readme.py: "
+                               "give it exactly one (run it, or say why not)")
+    return matches[0]
+
+
+COMMANDS = readme_commands(README.read_text())
+
+
+def test_the_readme_has_commands_and_each_has_one_rule():
+    assert any(c.startswith("mpi-data ingest") for c in COMMANDS) and any(c.startswith("torchrun") for c in COMMANDS)
+    for command in COMMANDS:
+        rule_for(command)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def places(synth, builds, tmp_path_factory):
+    """What the README's placeholders stand for here."""
+    from tests.autolabel.tiny_models import build_tiny_llava
+
+    models = tmp_path_factory.mktemp("readme_models")
+    return {"ROOT": synth.root, "OUT": builds("clips"), "demo/out": builds("clips"),
+            "llava": build_tiny_llava(models / "tiny-llava")}
+
+
+def _bind(command: str, places: dict, work: Path) -> list[str]:
+    args = shlex.split(command)
+    ingest = args[:2] == ["mpi-data", "ingest"]
+    bound = []
+    for i, a in enumerate(args):
+        if a == "OUT" and ingest:
+            a = str(work / "out")
+        elif a in ("ROOT", "OUT", "demo/out"):
+            a = str(places[a])
+        elif a.startswith(("demo/", "runs/")):
+            a = str(work / a)
+        elif a.startswith("/models/"):
+            a = str(places["llava"])
+        elif args[i - 1] == "--device" and a == "cuda":
+            a = "cpu"
+        elif args[i - 1] == "--dtype":
+            a = "float32"
+        elif args[i - 1] == "--nproc-per-node":
+            a = "2"  # two CPU processes (gloo)
+        bound.append(a)
+    head = {"mpi-data": [sys.executable, "-m", "cli"], "torchrun": [sys.executable, "-m", "torch.distributed.run"]}
+    return head[bound[0]] + bound[1:]
+
+
+def _run(args: list[str], env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+
+
+RUN = [(i, c) for i, c in enumerate(COMMANDS) if rule_for(c).skip is None and "..." not in c]
+
+
+@pytest.mark.parametrize("command", [c for _, c in RUN], ids=[f"{i}:{c[:60]}" for i, c in RUN])
+def test_readme_command_runs_as_written(command, places, tmp_path):
+    args = _bind(command, places, tmp_path)
+    env = {}
+    if " train " in f" {command} ":
+        args += TINY_TRAIN
+    if command.startswith("torchrun"):
+        args[3:3] = ["--master-addr", "127.0.0.1", "--master-port", str(_free_port())]
+    if "--backend openai" in command:
+        from tests.autolabel.fake_server import FakeChatServer, say
+
+        with FakeChatServer(say("picks up a cup")) as server:
+            args = [server.url if a == "http://localhost:8000/v1" else a for a in args]
+            res = _run(args, env)
+    else:
+        res = _run(args, env)
+    assert res.returncode == 0, f"{command}\n→ {shlex.join(args)}\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
+    assert "Traceback" not in res.stderr
+
+
+def test_resume_command_continues_a_run(places, tmp_path):
+    """`mpi-data train ... --resume`: the `...` is the command that started the run."""
+    start = next(c for c in COMMANDS if c.startswith("mpi-data train") and "mpi-tiny" in c)
+    assert any(c.startswith("mpi-data train ...") and c.endswith("--resume") for c in COMMANDS)
+    args = _bind(start, places, tmp_path) + TINY_TRAIN
+    assert _run(args).returncode == 0
+    longer = [*args[:-len(TINY_TRAIN)], *TINY_TRAIN[:1], "2", *TINY_TRAIN[2:]]
+    res = _run([*longer, "--resume"])
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "trained 2/2 steps" in " ".join(res.stderr.split())
