@@ -23,7 +23,7 @@ demo: setup
 	$(BIN)/mpi-data ingest $(DEMO)/ego4d $(DEMO)/out --val-fraction 0.3
 	$(BIN)/mpi-data validate $(DEMO)/out
 	$(BIN)/mpi-data inspect $(DEMO)/out --n 8 --out $(DEMO)/sheet.png
-	$(BIN)/mpi-data train --shards $(DEMO)/out --config pipelines/mpi-tiny.toml --run $(DEMO)/run
+	$(BIN)/mpi-data train --shards $(DEMO)/out --config pipelines/mpi-tiny.toml --run-dir $(DEMO)/run
 	$(BIN)/mpi-data probe --checkpoint $(DEMO)/run/last.pt --shards $(DEMO)/out
 
 test: setup

@@ -327,8 +327,10 @@ def train(
     shards: Annotated[Path, typer.Option(help="a finished mpi-data build to train on")],
     config: Annotated[Path | None, typer.Option(help="TOML training recipe (pipelines/mpi-tiny.toml, "
                                                       "mpi-small.toml, mpi-base.toml); options override it")] = None,
-    run: Annotated[Path, typer.Option(help="run folder for checkpoints, metrics.jsonl and loss.png")] = Path("runs/mpi"),
-    resume: Annotated[bool, typer.Option(help="continue from RUN/last.pt exactly")] = False,
+    # not `--run`: torchrun would read that as an abbreviation of its own `--run-path` and stop
+    run: Annotated[Path, typer.Option("--run-dir", help="run folder for checkpoints, metrics.jsonl and loss.png")] = Path(
+        "runs/mpi"),
+    resume: Annotated[bool, typer.Option(help="continue from RUN_DIR/last.pt exactly")] = False,
     p: Annotated[float | None, typer.Option(help=_train_help("p"))] = None,
     frames: Annotated[Literal["keyframes", "sequential"] | None, typer.Option(help=_train_help("frames"))] = None,
     decoder: Annotated[Literal["none", "prediction", "detection", "both"] | None,

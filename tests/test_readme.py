@@ -23,6 +23,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 
+TINY_CONFIG = "pipelines/mpi-tiny.toml"
 # appended to commands that would otherwise train for minutes
 TINY_TRAIN = ["--max-steps", "1", "--batch-size", "1", "--effective-batch", "4", "--num-workers", "0",
               "--device", "cpu", "--checkpoint-every", "1"]
@@ -134,6 +135,9 @@ def test_readme_command_runs_as_written(command, places, tmp_path):
         args += TINY_TRAIN
     if command.startswith("torchrun"):
         args[3:3] = ["--master-addr", "127.0.0.1", "--master-port", str(_free_port())]
+        # two ViT-B processes on two cores take minutes; the launch path is the same with the tiny model, and
+        # tests/train/test_config.py loads the base recipe itself
+        args = [TINY_CONFIG if a.startswith("pipelines/mpi-") else a for a in args]
     if "--backend openai" in command:
         from tests.autolabel.fake_server import FakeChatServer, say
 

@@ -2,16 +2,16 @@
 
 One process (CPU or one GPU):
 
-    mpi-data train --shards OUT --config pipelines/mpi-tiny.toml --run runs/tiny
+    mpi-data train --shards OUT --config pipelines/mpi-tiny.toml --run-dir runs/tiny
 
 One node with 8 GPUs (DDP over NCCL; every rank reads its own share of the shards):
 
-    torchrun --standalone --nproc_per_node=8 -m cli train --shards OUT --config pipelines/mpi-small.toml --run runs/s
+    torchrun --standalone --nproc_per_node=8 -m cli train --shards OUT --config pipelines/mpi-small.toml --run-dir runs/s
 
 Several nodes (run on each, with that node's --node_rank):
 
     torchrun --nproc_per_node=8 --nnodes=2 --node_rank=0 --master_addr=HOST --master_port=29500 \
-        -m cli train --shards OUT --config pipelines/mpi-base.toml --run runs/b
+        -m cli train --shards OUT --config pipelines/mpi-base.toml --run-dir runs/b
 
 What a run writes under `run_dir` (rank 0 only):
 
