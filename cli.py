@@ -181,6 +181,10 @@ def _print_summary(result) -> None:
         console.print(f"[yellow]warning:[/] {name}: {n} (see the records' notes)")
     for s in result.shards:
         console.print(f"  {s.file}: {s.samples} samples, {s.bytes / 1e6:.1f} MB")
+    if result.shards and "val" not in result.by_split:
+        console.print("[yellow]warning:[/] no val split: every accepted sample is in train (splits are drawn by "
+                      "video, and no video fell in val); `probe` will score on held-out train samples. Raise "
+                      "--val-fraction to get one.")
     ann = result.annotations
     ann_rejected = sum(ann.rejected.values())
     if result.candidates in (None, ann.accepted):
@@ -414,6 +418,10 @@ def probe(
     console.print(f"probe ({r.val_source}, {r.n_train} train / {r.n_val} scored): mean IoU {r.mean_iou:.3f}, "
                   f"AP@0.5 {r.ap50:.3f}; mean-box baseline: mean IoU {r.baseline_mean_iou:.3f}, "
                   f"AP@0.5 {r.baseline_ap50:.3f}")
+    if r.val_source != "val":
+        console.print(f"[yellow]warning:[/] this build has no val split: the probe scored {r.n_val} train samples "
+                      f"({r.val_source}), which the encoder saw in pre-training, so the score flatters it. Rebuild "
+                      "with a larger --val-fraction for a held-out score.")
 
 
 @app.command()

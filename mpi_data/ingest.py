@@ -70,6 +70,11 @@ class IngestResult:
     def rejected(self) -> int:
         return sum(self.rejected_by_reason.values())
 
+    @property
+    def by_split(self) -> dict[str, int]:
+        """Accepted samples per split, as the shards hold them (empty for a manifest-only build)."""
+        return _by_split(self.shards)
+
 
 def annotation_files(recipe: Recipe) -> tuple[list[Path], list[str]]:
     cfg = recipe.ingest

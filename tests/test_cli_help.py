@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
+from tests.train.conftest import tiny_train  # noqa: F401  (a fixture)
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,3 +37,21 @@ def test_log_lines_are_not_cut_at_80_columns(tmp_path):
     assert res.returncode == 0, res.stderr
     wrote = [line for line in res.stderr.splitlines() if line.startswith("wrote ")]
     assert wrote and all(Path(line.removeprefix("wrote ")).is_file() for line in wrote)
+
+
+def test_a_build_without_val_says_so(synth, tmp_path):
+    res = runner.invoke(app, ["ingest", str(synth.root), str(tmp_path / "b"), "--val-fraction", "0"])
+    assert res.exit_code == 0, res.output
+    assert "warning: no val split" in " ".join(res.output.split())
+
+
+def test_probe_says_loudly_when_it_scores_train_samples(tiny_train, tmp_path):
+    from mpi_data.train.loop import train
+    from tests.train.helpers import make_build
+
+    shards = make_build(tmp_path / "b", n_train=40, n_val=0, size=32)
+    train(tiny_train(max_steps=1, model={"language": False}), shards, tmp_path / "run")
+    res = runner.invoke(app, ["probe", "--checkpoint", str(tmp_path / "run" / "last.pt"), "--shards", str(shards)])
+    assert res.exit_code == 0, res.output
+    text = " ".join(res.output.split())
+    assert "warning: this build has no val split" in text and "saw in pre-training" in text
