@@ -11,6 +11,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from mpi_data.records import FramesConfig, IngestConfig, ShardConfig
+
 app = typer.Typer(
     help="Build validated, sharded keyframe-triplet datasets from Ego4D hand-object interactions, and train MPI.",
     no_args_is_help=True,
@@ -44,9 +46,17 @@ def _fail(message: str) -> None:
     raise typer.Exit(1)
 
 
+def _recipe_option(model, name: str, *flags: str, note: str = ""):
+    """An option that overrides recipe field `name` of `model`: its help and shown default come from the field."""
+    field = model.model_fields[name]
+    default = field.default
+    shown = ",".join(default) if isinstance(default, list) else ("none" if default is None else str(default))
+    return typer.Option(*flags, help=(field.description or "") + note, show_default=shown)
+
+
 @app.command()
 def synth(
-    root: Annotated[Path, typer.Argument(help="folder to write the synthetic Ego4D root into")],
+    root: Annotated[Path, typer.Argument(metavar="ROOT", help="folder to write the synthetic Ego4D root into")],
     seed: Annotated[int, typer.Option(help="random seed: same seed, same data")] = 0,
     num_videos: Annotated[int, typer.Option(help="number of full-scale videos")] = 3,
     seconds: Annotated[float, typer.Option(help="length of each video in seconds")] = 60.0,
@@ -69,42 +79,28 @@ def synth(
 
 @app.command()
 def ingest(
-    root: Annotated[Path, typer.Argument(help="Ego4D root, as written by the Ego4D CLI")],
-    out: Annotated[Path, typer.Argument(help="output folder of the build")],
+    root: Annotated[Path, typer.Argument(metavar="ROOT", help="Ego4D root, as written by the Ego4D CLI")],
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder of the build")],
     recipe: Annotated[Path | None, typer.Option(help="TOML recipe (see pipelines/); options below override it")] = None,
     annotations: Annotated[
         list[Path] | None,
         typer.Option("--annotations", help="annotation file to read (repeatable); default: detect under ROOT"),
     ] = None,
-    videos: Annotated[
-        Literal["clips", "full_scale"] | None,
-        typer.Option(help="decode clips (clip_frame_number) or full-scale videos (frame_number) [default: clips]"),
-    ] = None,
-    val_fraction: Annotated[float | None, typer.Option(help="share of v2 videos in the val split [0.1]")] = None,
-    keep_going: Annotated[
-        bool | None, typer.Option(help="record malformed actions as schema_error rejects instead of stopping")
-    ] = None,
-    image_size: Annotated[int | None, typer.Option(help="output side, or short side with --crop full [224]")] = None,
-    crop: Annotated[
-        Literal["center", "full"] | None,
-        typer.Option(help="center: crop the longer side to the shorter; full: keep the whole frame [center]"),
-    ] = None,
-    image_format: Annotated[Literal["jpeg", "png"] | None, typer.Option(help="stored image format [jpeg]")] = None,
-    quality: Annotated[int | None, typer.Option(help="JPEG quality [95]")] = None,
-    min_visible: Annotated[
-        float | None, typer.Option(help="min visible fraction of a trans/final target box after the crop [0.5]")
-    ] = None,
-    variant: Annotated[
-        Literal["keyframes", "sequential"] | None,
-        typer.Option(help="keyframes (pre/pnr/post), or sequential: frames t-2D, t-D, t around the pnr and post "
-                          "frames, two samples per action [keyframes]"),
-    ] = None,
-    stride: Annotated[int | None, typer.Option(help="D of the sequential variant, in frames [1]")] = None,
-    formats: Annotated[str | None, typer.Option("--format", help="shard formats, comma separated [parquet,wds]")] = None,
-    shard_samples: Annotated[int | None, typer.Option(help="at most this many samples per shard [1000]")] = None,
-    shard_bytes: Annotated[int | None, typer.Option(help="at most about this many image bytes per shard")] = None,
-    seed: Annotated[int | None, typer.Option(help="seed of the global sample order [0]")] = None,
-    workers: Annotated[int | None, typer.Option(help="video decoding processes [number of cores]")] = None,
+    videos: Annotated[Literal["clips", "full_scale"] | None, _recipe_option(IngestConfig, "videos")] = None,
+    val_fraction: Annotated[float | None, _recipe_option(IngestConfig, "val_fraction")] = None,
+    keep_going: Annotated[bool | None, _recipe_option(IngestConfig, "keep_going")] = None,
+    image_size: Annotated[int | None, _recipe_option(FramesConfig, "image_size")] = None,
+    crop: Annotated[Literal["center", "full"] | None, _recipe_option(FramesConfig, "crop")] = None,
+    image_format: Annotated[Literal["jpeg", "png"] | None, _recipe_option(FramesConfig, "image_format")] = None,
+    quality: Annotated[int | None, _recipe_option(FramesConfig, "quality")] = None,
+    min_visible: Annotated[float | None, _recipe_option(FramesConfig, "min_visible")] = None,
+    variant: Annotated[Literal["keyframes", "sequential"] | None, _recipe_option(FramesConfig, "variant")] = None,
+    stride: Annotated[int | None, _recipe_option(FramesConfig, "stride")] = None,
+    formats: Annotated[str | None, _recipe_option(ShardConfig, "formats", "--format", note=", comma separated")] = None,
+    shard_samples: Annotated[int | None, _recipe_option(ShardConfig, "shard_samples")] = None,
+    shard_bytes: Annotated[int | None, _recipe_option(ShardConfig, "shard_bytes")] = None,
+    seed: Annotated[int | None, _recipe_option(ShardConfig, "seed")] = None,
+    workers: Annotated[int | None, typer.Option(help="video decoding processes", show_default="number of cores")] = None,
     manifest_only: Annotated[bool, typer.Option(help="read annotations only: manifest, rejects and index")] = False,
     overwrite: Annotated[bool, typer.Option(help="replace a build of another recipe in OUT")] = False,
 ) -> None:
@@ -200,7 +196,7 @@ def _print_summary(result) -> None:
 
 
 @app.command()
-def validate(out: Annotated[Path, typer.Argument(help="a built output folder")]) -> None:
+def validate(out: Annotated[Path, typer.Argument(metavar="OUT", help="a built output folder")]) -> None:
     """Check a build: index vs files (sha256, counts), schema, image sizes, boxes, unique ids, formats agree."""
     from mpi_data.shards.validate import CHECKS, MAX_LISTED
     from mpi_data.shards.validate import validate as run_validate
@@ -228,7 +224,7 @@ def validate(out: Annotated[Path, typer.Argument(help="a built output folder")])
 
 @app.command()
 def inspect(
-    out: Annotated[Path, typer.Argument(help="a built output folder")],
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="a built output folder")],
     n: Annotated[int, typer.Option("--n", help="number of samples on the sheet")] = 16,
     sheet: Annotated[Path | None, typer.Option("--out", help="PNG to write [OUT/inspect.png]")] = None,
     split: Annotated[str | None, typer.Option(help="only samples of this split")] = None,
@@ -256,8 +252,8 @@ def _autolabel_help(name: str) -> str:
 
 @app.command()
 def autolabel(
-    src: Annotated[Path, typer.Argument(help="a built dataset folder")],
-    out: Annotated[Path, typer.Argument(help="new folder for the labelled version (lineage in its index.json)")],
+    src: Annotated[Path, typer.Argument(metavar="SRC", help="a built dataset folder")],
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="new folder for the labelled version (lineage in its index.json)")],
     model: Annotated[str | None, typer.Option(help=_autolabel_help("model"))] = None,
     backend: Annotated[Literal["transformers", "openai"] | None, typer.Option(help=_autolabel_help("backend"))] = None,
     mode: Annotated[Literal["fill-missing", "replace", "add"] | None, typer.Option(help=_autolabel_help("mode"))] = None,
@@ -426,7 +422,8 @@ def probe(
 
 @app.command()
 def schema(
-    out: Annotated[Path, typer.Argument(help="folder to write the JSON Schema files into")] = Path("schemas"),
+    out: Annotated[Path, typer.Argument(metavar="OUT", help="folder to write the JSON Schema files into")] = Path(
+        "schemas"),
     check: Annotated[bool, typer.Option(help="compare with the files in OUT instead of writing; exit 1 on drift")] = False,
 ) -> None:
     """Export the JSON Schema of every public model (TripletRecord, Reject, configs, Ego4D inputs)."""

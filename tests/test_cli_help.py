@@ -31,6 +31,24 @@ def test_dash_h_is_help(command):
     assert short.output == long.output and "Usage:" in short.output
 
 
+def test_ingest_help_shows_every_recipe_default():
+    from mpi_data.records import FramesConfig, IngestConfig, ShardConfig
+
+    text = " ".join(runner.invoke(app, ["ingest", "-h"], terminal_width=200).output.split())
+    shown = {"videos": "clips", "val_fraction": "0.1", "image_size": "224", "crop": "center", "image_format": "jpeg",
+             "quality": "95", "min_visible": "0.5", "variant": "keyframes", "stride": "1", "formats": "parquet,wds",
+             "shard_samples": "1000", "seed": "0"}
+    for model in (IngestConfig, FramesConfig, ShardConfig):
+        for name, value in shown.items():
+            if name in model.model_fields:
+                assert str(model.model_fields[name].default).replace("['parquet', 'wds']", "parquet,wds") == value
+    for name, value in shown.items():
+        flag = "--format" if name == "formats" else "--" + name.replace("_", "-")
+        after = text.split(f" {flag} ", 1)[1]
+        assert after.split(" --", 1)[0].endswith(f"[default: ({value})]"), (flag, after[:200])
+    assert "[default: (number of cores)]" in text
+
+
 def test_log_lines_are_not_cut_at_80_columns(tmp_path):
     out = tmp_path / ("a-folder-with-a-name-long-enough-to-pass-eighty-columns-" * 2)
     res = subprocess.run([sys.executable, "-m", "cli", "schema", str(out)], cwd=ROOT, capture_output=True, text=True)
