@@ -9,6 +9,7 @@ name that is not a folder is looked up in the local Hugging Face cache only.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 from pathlib import Path
@@ -59,6 +60,20 @@ def tokenize(texts: list[str], max_len: int = 20, text_encoder: str = BUNDLED_TE
     return tokens["input_ids"].long(), tokens["attention_mask"].long()
 
 
+@contextlib.contextmanager
+def _no_progress_bars():
+    """transformers draws a "Loading weights" bar on every load; a frozen text model's load is not worth one."""
+    from transformers.utils import logging as hf_logging
+
+    was_on = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if was_on:
+            hf_logging.enable_progress_bar()
+
+
 def load_text_model(name: str, weights: bool = True) -> nn.Module:
     """The transformers model of text encoder `name`, frozen and in eval mode.
 
@@ -70,10 +85,11 @@ def load_text_model(name: str, weights: bool = True) -> nn.Module:
 
     path = resolve_text_encoder(name)
     try:
-        if weights:
-            model = AutoModel.from_pretrained(path, **_load_kwargs(path))
-        else:
-            model = AutoModel.from_config(AutoConfig.from_pretrained(path, **_load_kwargs(path)))
+        with _no_progress_bars():
+            if weights:
+                model = AutoModel.from_pretrained(path, **_load_kwargs(path))
+            else:
+                model = AutoModel.from_config(AutoConfig.from_pretrained(path, **_load_kwargs(path)))
     except OSError as err:
         raise ValueError(f"cannot load text_encoder={name!r} from {path!r}: pass a local folder written by "
                          "`save_pretrained` or an id already in the local HF cache (nothing is downloaded)."

@@ -41,3 +41,12 @@ def test_bundled_minilm_loads_offline():
 def test_missing_text_encoder_names_the_fix(tmp_path):
     with pytest.raises(ValueError, match="local folder"):
         TextEncoder(str(tmp_path / "nowhere"), width=8)
+
+
+def test_loading_draws_no_progress_bar_and_leaves_the_setting_as_it_was(capfd):
+    from transformers.utils import logging as hf_logging
+
+    assert hf_logging.is_progress_bar_enabled()
+    TextEncoder(BUNDLED_TEXT_ENCODER, width=16)
+    assert "Loading weights" not in capfd.readouterr().err
+    assert hf_logging.is_progress_bar_enabled()
