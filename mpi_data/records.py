@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 SCHEMA_VERSION = "1"
 FRAME_SLOTS = ("init", "trans", "final")
 SAMPLE_ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
+SAMPLE_ID_MAX = 100  # ids are at most 62 characters, plus `_dup<k>` and `_seq-<anchor>` suffixes
 
 ObjectType = Literal["left_hand", "right_hand", "object_of_change", "tool"]
 VideoKind = Literal["clips", "full_scale"]
@@ -128,7 +129,8 @@ class TripletRecord(_Record):
     """One accepted action: three keyframes, their boxes, the text, and where it all came from."""
 
     schema_version: Literal["1"] = SCHEMA_VERSION
-    sample_id: str = Field(description="stable id, only [A-Za-z0-9_-]: a WebDataset key and a file-name part")
+    sample_id: str = Field(max_length=SAMPLE_ID_MAX,
+                           description="stable id, only [A-Za-z0-9_-]: a WebDataset key and a file-name part")
     split: Split
     source: Source
     init: Frame
@@ -161,9 +163,10 @@ class RejectReason(StrEnum):
     no_target_box = "no_target_box"  # pnr or post frame without an object_of_change box
     degenerate_box = "degenerate_box"  # target boxes present but none with positive area after clamping
     inconsistent_frame_numbers = "inconsistent_frame_numbers"  # clip offset differs within the action / interval
+    keyframes_out_of_order = "keyframes_out_of_order"  # not pre_frame < pnr_frame < post_frame
     frame_out_of_range = "frame_out_of_range"  # a keyframe outside the video or the clip
     duplicate_uid = "duplicate_uid"  # the same action (uid and frames) seen before
-    unsafe_id = "unsafe_id"  # a uid that would name a path outside the Ego4D root
+    unsafe_id = "unsafe_id"  # a uid that would name a path outside the Ego4D root, or no file name at all
     missing_metadata = "missing_metadata"  # no fps / width / height for the video
     schema_error = "schema_error"  # a field of the wrong type or a required field missing (--keep-going)
     # frame stage

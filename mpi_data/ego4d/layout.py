@@ -3,16 +3,25 @@
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO, Literal
 
 import ijson
+import numpy as np
 
 V2_MAIN = Path("v2/annotations/fho_main.json")
 V1_SCOD = (Path("v1/annotations/fho_scod_train.json"), Path("v1/annotations/fho_scod_val.json"))
 METADATA = Path("ego4d.json")
 Format = Literal["v2", "v1"]
+# Bounds on what one annotation file may make the parser build. Real rows nest 12 levels deep (top object, videos,
+# intervals, actions, frames, boxes, bbox) and a real `videos[]` row is a few MB; past these the file is refused
+# before the parser sees the bytes, so memory stays flat whatever the input.
+MAX_DEPTH = 32
+MAX_ROW_BYTES = 256 << 20
+ROW_DEPTH = 2  # the items of the top-level `videos` / `clips` list start below this depth
+NAME_MAX = 255  # bytes in one file name on Linux, macOS and Windows file systems
 
 
 class AnnotationError(ValueError):
@@ -24,18 +33,101 @@ class AnnotationError(ValueError):
         super().__init__(f"{file}{where}: {message}")
 
 
-class HashingReader:
-    """A binary file wrapper that hashes and counts what the parser reads, so checksums cost no second pass."""
+class InputBoundError(ValueError):
+    """A JSON file nested deeper than MAX_DEPTH, or with a list item larger than MAX_ROW_BYTES."""
+
+
+_ESCAPE = re.compile(rb"\\.", re.DOTALL)
+_NOT_STRUCTURAL = bytes(range(256)).translate(None, b'"[]{}')
+_DEPTH_STEP = np.zeros(256, np.int8)
+_DEPTH_STEP[[ord("["), ord("{")]] = 1
+_DEPTH_STEP[[ord("]"), ord("}")]] = -1
+
+
+class BoundedReader:
+    """A binary file wrapper that refuses JSON nested deeper than `MAX_DEPTH` or rows larger than `MAX_ROW_BYTES`.
+
+    It tracks the nesting depth of the bytes before the parser gets them (brackets inside strings do not count), so
+    a file of 100,000 nested `[` is stopped at the 33rd instead of making the parser's memory grow with the square
+    of the depth. Cheap: escape pairs are dropped, the rest is reduced to quotes and brackets in C, and numpy walks
+    what is left (a few per cent of the bytes). A row's size is counted from the chunk where the depth last came
+    back to `ROW_DEPTH`, so it is exact to one read (64 KB).
+    """
 
     def __init__(self, f: BinaryIO):
         self._f = f
-        self.sha256 = hashlib.sha256()
         self.bytes_read = 0
+        self.depth = 0
+        self._in_string = False
+        self._escape = False  # the last chunk ended inside an escape pair (a backslash)
+        self._row_bytes = 0
 
     def read(self, n: int = -1) -> bytes:
         b = self._f.read(n)
-        self.sha256.update(b)
+        self._check(b)
         self.bytes_read += len(b)
+        return b
+
+    def _check(self, chunk: bytes) -> None:
+        raw, state = chunk, (self.depth, self._in_string, self._escape)
+        if self._escape and chunk:
+            chunk, self._escape = chunk[1:], False
+        if b"\\" in chunk:
+            chunk = _ESCAPE.sub(b"", chunk)
+            if chunk.endswith(b"\\"):
+                chunk, self._escape = chunk[:-1], True
+        size = len(chunk)
+        marks = chunk.translate(None, _NOT_STRUCTURAL)
+        if marks:
+            a = np.frombuffer(marks, np.uint8)
+            quotes = np.cumsum(a == ord('"'), dtype=np.int64)
+            step = _DEPTH_STEP[a]
+            step[(quotes & 1) == (0 if self._in_string else 1)] = 0  # brackets inside strings
+            depth = self.depth + np.cumsum(step, dtype=np.int64)
+            deepest, shallowest = int(depth.max()), int(depth.min())
+            if deepest > MAX_DEPTH:
+                at = self.bytes_read + _too_deep_at(raw, *state)
+                raise InputBoundError(f"JSON nested deeper than {MAX_DEPTH} levels at byte {at:,} (real annotation "
+                                      "files nest 12)")
+            self.depth = int(depth[-1])
+            self._in_string ^= bool(quotes[-1] & 1)
+            if shallowest <= ROW_DEPTH:
+                self._row_bytes = 0
+        if self.depth > ROW_DEPTH:
+            self._row_bytes += size
+            if self._row_bytes > MAX_ROW_BYTES:
+                raise InputBoundError(f"one list item is larger than {MAX_ROW_BYTES >> 20} MB at byte "
+                                      f"{self.bytes_read + size:,} (real rows are a few MB)")
+
+
+def _too_deep_at(chunk: bytes, depth: int, in_string: bool, escape: bool) -> int:
+    """Offset in `chunk` of the bracket that passes MAX_DEPTH: the slow, exact walk, run only once it is known to."""
+    for i, c in enumerate(chunk):
+        if escape:
+            escape = False
+        elif in_string:
+            escape, in_string = c == 92, c != 34
+        elif c == 34:
+            in_string = True
+        elif c in (91, 123):
+            depth += 1
+            if depth > MAX_DEPTH:
+                return i
+        elif c in (93, 125):
+            depth -= 1
+    return len(chunk)
+
+
+class HashingReader(BoundedReader):
+    """A bounded reader that also hashes what the parser reads, so checksums cost no second pass."""
+
+    def __init__(self, f: BinaryIO):
+        super().__init__(f)
+        self.sha256 = hashlib.sha256()
+
+    def read(self, n: int = -1) -> bytes:
+        b = super().read(n)
+        self.sha256.update(b)
         return b
 
 
@@ -47,12 +139,24 @@ class Head:
     list_key: str | None = None
 
 
+PARSE_ERRORS = (ijson.JSONError, InputBoundError, UnicodeDecodeError)
+
+
+def parse_failure(e: Exception, where: str = "") -> str:
+    """One line on why a file could not be parsed; `where` ("after videos[3], ") says how far it got."""
+    if isinstance(e, InputBoundError):
+        return f"refused: {where}{e}"
+    if isinstance(e, UnicodeDecodeError):
+        return f"text that is not Unicode ({where}a lone surrogate escape such as \\udc80?)"
+    return f"not valid JSON ({where}truncated or corrupt): {e}"
+
+
 def read_head(path: Path) -> Head:
     """Read top-level scalars up to the first top-level array without parsing the array."""
     head = Head()
     try:
         with open(path, "rb") as f:
-            for prefix, event, value in ijson.parse(f, use_float=True):
+            for prefix, event, value in ijson.parse(BoundedReader(f), use_float=True):
                 if prefix == "" and event != "map_key" and event != "start_map":
                     if event == "end_map":
                         break
@@ -64,8 +168,8 @@ def read_head(path: Path) -> Head:
                     break
                 if event in ("string", "number", "boolean", "null"):
                     head.scalars[prefix] = value
-    except ijson.JSONError as e:
-        raise AnnotationError(path, "", f"not valid JSON: {e}") from None
+    except PARSE_ERRORS as e:
+        raise AnnotationError(path, "", parse_failure(e)) from None
     return head
 
 
@@ -100,9 +204,23 @@ def find_annotations(root: Path) -> tuple[list[Path], str | None]:
     )
 
 
-def is_safe_uid(uid: str) -> bool:
-    """A uid is used as a file name under the root: it must not be able to name another folder."""
-    return bool(uid) and uid not in (".", "..") and not any(c in uid for c in "/\\\0") and uid.strip() == uid
+def uid_problem(uid: str) -> str | None:
+    """Why a uid cannot be a file name under the root (`<uid>.mp4`), or None when it can.
+
+    It must not be able to name another folder, and the file system must be able to hold the name: at most
+    NAME_MAX bytes in UTF-8, no control characters.
+    """
+    if not uid or uid in (".", "..") or any(c in uid for c in "/\\") or uid.strip() != uid:
+        return "could name a path outside the root"
+    if any(ord(c) < 32 for c in uid):
+        return "holds a control character"
+    try:
+        size = len(f"{uid}.mp4".encode())
+    except UnicodeEncodeError:
+        return "is not valid Unicode"
+    if size > NAME_MAX:
+        return f"is too long for a file name ({size} bytes as {uid[:8]}....mp4; file systems hold {NAME_MAX})"
+    return None
 
 
 def video_file(root: Path, version: str, kind: str, uid: str) -> str:
@@ -130,7 +248,7 @@ def read_metadata(root: Path) -> dict[str, VideoInfo]:
         return out
     try:
         with open(path, "rb") as f:
-            for v in ijson.items(f, "videos.item", use_float=True):
+            for v in ijson.items(BoundedReader(f), "videos.item", use_float=True):
                 md = (v or {}).get("video_metadata") or {}
                 uid = (v or {}).get("video_uid")
                 if isinstance(uid, str) and isinstance(md, dict):
@@ -138,8 +256,8 @@ def read_metadata(root: Path) -> dict[str, VideoInfo]:
                         _num(md.get("fps"), float), _num(md.get("width"), int), _num(md.get("height"), int),
                         _num(md.get("num_frames"), int),
                     )
-    except ijson.JSONError as e:
-        raise AnnotationError(path, "videos", f"not valid JSON: {e}") from None
+    except PARSE_ERRORS as e:
+        raise AnnotationError(path, "videos", parse_failure(e)) from None
     return out
 
 

@@ -1,7 +1,16 @@
 """Pydantic models of the Ego4D FHO annotation rows the reader uses.
 
-Strict on the fields we read (types, ranges; no silent "1" -> 1 coercion), tolerant of every other field: real files
-carry many more keys (`_pre_boxes`, `warnings`, `stage`, ...) and new ones appear between releases.
+The rule: strict only on what a sample is made of. Required, typed and never coerced ("1" is not 1): the uids, the
+flags that decide acceptance (`is_rejected`, `is_invalid_annotation`, `is_valid_action`, `redacted`), `frames[]`
+with `frame_type`, `frame_number`, `clip_frame_number` and `boxes`, the boxes' `object_type` and `bbox`, the
+interval's `clip_parent_start_frame`, the v1 keyframe entries. A required field may be nullable where null has a
+meaning the rules decide on (`frames: null` is `no_frames`, `boxes: null` is no box).
+
+Every other field is optional and nullable: `null` and absent both mean "not known", and the field is read where it is
+present (type-checked then). Video size and fps are typed strictly but may be null: they then come from
+`ego4d.json`, and an action without them is `missing_metadata`. Keys the models do not declare are ignored without
+being validated: real files carry many (`_pre_boxes`, `_post_boxes`, `_structured_noun`, `warnings`, `rotation`,
+`clip_critical_frames`, ...) and new ones appear between releases.
 """
 
 from __future__ import annotations
@@ -34,7 +43,7 @@ class InFrame(_In):
     frame_number: int
     clip_frame_number: int
     frame_type: str
-    boxes: list[InBox] | None = None
+    boxes: list[InBox] | None
 
 
 class NarratedAction(_In):
@@ -43,25 +52,25 @@ class NarratedAction(_In):
     uid: str = Field(min_length=1)
     is_rejected: bool
     is_invalid_annotation: bool
-    is_valid_action: bool = True
+    is_valid_action: bool
+    frames: list[InFrame] | None
     reject_reason: str | None = None
     stage: str | None = None
     narration_text: str | None = None
     structured_verb: str | None = None
     freeform_verb: str | None = None
-    critical_frames: dict[str, int] | None = None
-    frames: list[InFrame] | None
+    critical_frames: dict[str, int | None] | None = None  # `contact_frame` is null in about half of real actions
 
 
 class Interval(_In):
     """One `annotated_intervals[]` row, without its actions (those are validated one by one)."""
 
     clip_uid: str = Field(min_length=1)
-    clip_id: str | int | None = None
     clip_parent_start_frame: int
-    clip_parent_end_frame: int | None = None
-    redacted: bool = False
+    redacted: bool
     narrated_actions: list[object]
+    clip_id: str | int | None = None
+    clip_parent_end_frame: int | None = None
 
 
 class VideoMetadata(_In):
@@ -75,8 +84,8 @@ class Video(_In):
     """One `videos[]` row of v2 `fho_main.json`, without its intervals."""
 
     video_uid: str = Field(min_length=1)
-    video_metadata: VideoMetadata | None = None
     annotated_intervals: list[object]
+    video_metadata: VideoMetadata | None = None
 
 
 class V1Frame(_In):
@@ -84,9 +93,9 @@ class V1Frame(_In):
 
     frame_number: int
     clip_frame_number: int
+    bbox: list[InBox] | None
     width: int | None = Field(None, gt=0)
     height: int | None = Field(None, gt=0)
-    bbox: list[InBox] | None = None
 
 
 class V1Clip(_In):
@@ -94,9 +103,9 @@ class V1Clip(_In):
 
     video_uid: str = Field(min_length=1)
     clip_uid: str = Field(min_length=1)
-    clip_id: str | int | None = None
     clip_parent_start_frame: int
+    pre_frame: V1Frame | None
+    pnr_frame: V1Frame | None
+    post_frame: V1Frame | None
+    clip_id: str | int | None = None
     clip_parent_end_frame: int | None = None
-    pre_frame: V1Frame | None = None
-    pnr_frame: V1Frame | None = None
-    post_frame: V1Frame | None = None

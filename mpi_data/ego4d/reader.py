@@ -3,7 +3,10 @@
 Files are streamed (`ijson`, one `videos[]` / `clips[]` row in memory at a time) and hashed while they are read.
 Decision order for one action, first failing rule wins:
 unsafe_id, schema_error (with keep_going), rejected, invalid_annotation, no_frames, missing_keyframe,
-inconsistent_frame_numbers, frame_out_of_range, missing_metadata, no_target_box, degenerate_box, duplicate_uid.
+inconsistent_frame_numbers, keyframes_out_of_order, frame_out_of_range, missing_metadata, no_target_box,
+degenerate_box, duplicate_uid.
+A file nested deeper than `layout.MAX_DEPTH`, with a row larger than `layout.MAX_ROW_BYTES`, or with text that is
+not Unicode (a lone surrogate escape) stops the read with an `AnnotationError`, like a truncated file.
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ from mpi_data.records import (
 KEYFRAME_TYPES = {"init": "pre_frame", "trans": "pnr_frame", "final": "post_frame"}
 OBJECT_TYPES = ("left_hand", "right_hand", "object_of_change", "tool")
 DEFAULT_FPS = 30.0  # Ego4D canonical videos and clips are constant 30 fps
+SLUG_MAX = 48  # characters of a uid kept in a hashed sample id
+PLAIN_MAX = SLUG_MAX + 11  # a plain uid longer than this is slugged and hashed too (real uids are 36-char UUIDs)
 R = RejectReason
 
 
@@ -95,11 +100,12 @@ class _Action:
 
 
 def sample_id_for(tag: str, uid: str) -> str:
-    """`{tag}_{uid}` when the uid is made of [A-Za-z0-9-]; otherwise a slug plus a hash of the raw uid."""
+    """`{tag}_{uid}` when the uid is made of [A-Za-z0-9-] and at most PLAIN_MAX long; otherwise the first SLUG_MAX
+    characters of its slug plus a hash of the raw uid, so an id is never longer than 3 + PLAIN_MAX characters."""
     slug = re.sub(r"[^A-Za-z0-9-]+", "-", uid).strip("-")
-    if slug != uid or not slug:
-        digest = hashlib.sha1(uid.encode()).hexdigest()[:10]
-        slug = f"{slug[:48]}-{digest}" if slug else digest
+    if slug != uid or not slug or len(slug) > PLAIN_MAX:
+        digest = hashlib.sha1(uid.encode("utf-8", "surrogatepass")).hexdigest()[:10]
+        slug = f"{slug[:SLUG_MAX].rstrip('-')}-{digest}" if slug else digest
     return f"{tag}_{slug}"
 
 
@@ -115,7 +121,18 @@ def _loc(loc: tuple) -> str:
 
 def _first_error(e: ValidationError) -> tuple[str, str]:
     err = e.errors(include_url=False)[0]
-    return _loc(tuple(err["loc"])), f"{err['msg']} (got {err.get('input')!r:.80})"
+    return _loc(tuple(err["loc"])), f"{err['msg']} (got {_describe(err.get('input'))})"
+
+
+def _describe(value: object) -> str:
+    """A short, one-line account of a JSON value: never a repr of a whole nested or huge input."""
+    if isinstance(value, str):
+        return repr(value[:80] + "...") if len(value) > 80 else repr(value)
+    if isinstance(value, dict):
+        return f"an object with {len(value)} keys"
+    if isinstance(value, list):
+        return f"a list of {len(value)} items"
+    return repr(value)[:80]
 
 
 class Ego4DReader:
@@ -149,7 +166,7 @@ class Ego4DReader:
             if split not in ("train", "val"):
                 guess = "val" if "_val" in path.name else "train" if "_train" in path.name else None
                 if guess is None:
-                    raise AnnotationError(path, "split", f"v1 file without a train/val split (got {split!r})")
+                    raise AnnotationError(path, "split", f"v1 file without a train/val split (got {_describe(split)})")
                 split = guess
         with open(path, "rb") as f:
             reader = layout.HashingReader(f)
@@ -166,10 +183,10 @@ class Ego4DReader:
                         progress(reader.bytes_read)
                 while reader.read(1 << 20):  # hash any bytes past the array
                     pass
-            except ijson.JSONError as e:
+            except layout.PARSE_ERRORS as e:
                 where = f"{head.list_key}[{index + 1}]"
                 last = f"after {head.list_key}[{index}], " if index >= 0 else ""
-                raise AnnotationError(path, where, f"not valid JSON ({last}truncated or corrupt): {e}") from None
+                raise AnnotationError(path, where, layout.parse_failure(e, last)) from None
         dataset = "ego4d-fho-v2" if fmt == "v2" else "ego4d-fho-v1"
         self.sources.append(
             SourceFile(rel, fmt, dataset, reader.sha256.hexdigest(), reader.bytes_read,
@@ -218,9 +235,10 @@ class Ego4DReader:
         uid = arow.get("uid") if isinstance(arow, dict) else None
         uid = uid if isinstance(uid, str) else None
         for name, value in (("video_uid", video_uid), ("clip_uid", interval.clip_uid)):
-            if not layout.is_safe_uid(value):
-                return self._reject(R.unsafe_id, f"{name} {value!r} could name a path outside the root",
-                                    json_path=ajp, action_uid=uid, **ibase)
+            problem = layout.uid_problem(value)
+            if problem:
+                return self._reject(R.unsafe_id, f"{name} {_describe(value)} {problem}", json_path=ajp,
+                                    action_uid=uid, **ibase)
         try:
             a = NarratedAction.model_validate(arow)
         except ValidationError as e:
@@ -259,9 +277,9 @@ class Ego4DReader:
         if isinstance(row, dict):
             for key in ("video_uid", "clip_uid"):
                 v = row.get(key)
-                if isinstance(v, str) and not layout.is_safe_uid(v):
-                    yield self._reject(R.unsafe_id, f"{key} {v!r} could name a path outside the root", json_path=jp,
-                                       **base)
+                problem = layout.uid_problem(v) if isinstance(v, str) else None
+                if problem:
+                    yield self._reject(R.unsafe_id, f"{key} {_describe(v)} {problem}", json_path=jp, **base)
                     return
         try:
             c = V1Clip.model_validate(row)
@@ -309,6 +327,10 @@ class Ego4DReader:
             notes.append(f"clip offset {offset} is {drift:+d} frame from clip_parent_start_frame {a.interval_offset}"
                          " (rounding in the source); frame numbers used as annotated")
             self.stats.warnings["clip_offset_off_by_one"] += 1
+        order = [a.keyframes[s].frame_number for s in KEYFRAME_TYPES]
+        if not order[0] < order[1] < order[2]:
+            return self._reject(R.keyframes_out_of_order, "pre_frame < pnr_frame < post_frame does not hold "
+                                f"(frame_number {order[0]}, {order[1]}, {order[2]})", **base)
         clip_len = a.clip_end - a.interval_offset if a.clip_end is not None else None
         for slot, kf in a.keyframes.items():
             name = KEYFRAME_TYPES[slot]
