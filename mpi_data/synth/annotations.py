@@ -1,4 +1,12 @@
-"""JSON documents of a synthetic root: v2 fho_main.json, v1 fho_scod_*.json, ego4d.json and the truth file."""
+"""JSON documents of a synthetic root: v2 fho_main.json, v1 fho_scod_*.json, ego4d.json and the truth file.
+
+The v2 rows have the shapes of real ones, at about the rates measured on 109 actions of a real `fho_main.json`: keys
+present with `null` (`contact_frame` in about half, `critical_frames`, `structured_verb`, `state_transition`,
+`reject_reason`, box nouns and `instance_number`, `freeform_verb` always, `rotation` in some videos), the underscore
+keys the docs do not list (`_pre_boxes` / `_post_boxes` holding boxes, `_structured_noun` / `_freeform_noun`), and
+`bbox` values that mix integers and floats. Each choice is a hash of the item, so the files are deterministic, an
+exact duplicate action is written exactly like its original, and the truth file records what was written.
+"""
 
 from __future__ import annotations
 
@@ -24,6 +32,18 @@ V2_FILE = "v2/annotations/fho_main.json"
 V1_FILES = {"train": "v1/annotations/fho_scod_train.json", "val": "v1/annotations/fho_scod_val.json"}
 TRUTH_FILE = "synth_truth.json"
 
+# Rates of the real shapes (real rows: 109 actions, of which 12 rejected with critical_frames null).
+P_CONTACT_NULL = 0.5  # contact_frame null among critical_frames that are objects (real: 50 of 97)
+P_CRITICAL_NULL = 0.05  # critical_frames / clip_critical_frames null on an action that has frames
+P_VERB_NULL = 0.05  # structured_verb and state_transition null besides the rejected actions
+P_NOUN_NULL = 0.1  # structured_noun null on an object or tool box (hands: always), with _structured_noun kept
+P_FREEFORM_NULL = 0.7  # freeform_noun null on an object or tool box (hands: always)
+P_INSTANCE_NULL = 0.04  # instance_number null on a box whose object type is alone in its frame
+P_FLOAT_BOX = 0.3  # integral bbox values written as floats (12.0) in this share of boxes, as integers elsewhere
+P_SIDE_BOXES = 0.3  # frames whose _pre_boxes and _post_boxes hold (shifted) boxes instead of []
+# cases whose edge case is in the critical frames themselves: written as planned
+KEEP_CRITICAL = ("no_frames", "missing_keyframe", "contact_missing", "past_video_end", "inconsistent_frame_numbers")
+
 
 def video_file(uid: str) -> str:
     return f"v2/full_scale/{uid}.mp4"
@@ -33,24 +53,63 @@ def clip_file(uid: str) -> str:
     return f"v2/clips/{uid}.mp4"
 
 
-def _num(v: float) -> float:
-    return float(v)
+def _chance(*parts: object) -> float:
+    """A deterministic number in [0, 1) for one item and one choice."""
+    digest = hashlib.blake2b("/".join(map(str, parts)).encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "big") / 2**64
 
 
-def box_json(b: BoxPlan) -> dict[str, Any]:
+def _bbox(b: BoxPlan, as_float: bool, dx: float = 0.0) -> dict[str, int | float]:
+    values = {"x": b.x + dx, "y": b.y, "width": b.w, "height": b.h}
+    return {k: float(v) if as_float or not float(v).is_integer() else int(v) for k, v in values.items()}
+
+
+def written_instance(a: ActionPlan, b: BoxPlan) -> int | None:
+    """The `instance_number` written for a box of `a`: now and then null (in every frame of the action) where its
+    object type has one instance only."""
+    alone = all(sum(o.object_type == b.object_type for o in f.boxes) <= 1 for f in a.frames or ())
+    if alone and _chance(action_key(a), b.object_type, "instance") < P_INSTANCE_NULL:
+        return None
+    return b.instance
+
+
+def written_nouns(key: str, frame_type: str, b: BoxPlan) -> tuple[str | None, str | None]:
+    """`structured_noun`, `freeform_noun` written for a box: null on hands; on objects one is null now and then
+    (never both, as in real rows: a box keeps a readable noun)."""
+    if b.object_type.endswith("hand"):
+        return None, None
+    if _chance(key, frame_type, b.object_type, b.instance, "noun") < P_NOUN_NULL:
+        return None, b.freeform
+    if _chance(key, frame_type, b.object_type, b.instance, "freeform") < P_FREEFORM_NULL:
+        return b.noun, None
+    return b.noun, b.freeform
+
+
+def box_json(a: ActionPlan, frame_type: str, b: BoxPlan, dx: float = 0.0) -> dict[str, Any]:
+    """One box of a frame of `a` as real rows hold it; `dx` shifts it."""
+    hand = b.object_type.endswith("hand")
+    key = action_key(a)
+    noun, freeform = written_nouns(key, frame_type, b)
     return {
         "object_type": b.object_type,
-        "structured_noun": b.noun,
-        "freeform_noun": b.freeform,
-        "instance_number": b.instance,
+        "structured_noun": noun,
+        "freeform_noun": freeform,
+        "instance_number": written_instance(a, b),
         "unsure_noun": b.unsure,
-        "_structured_noun": b.noun,
-        "_freeform_noun": b.freeform,
-        "bbox": {"x": _num(b.x), "y": _num(b.y), "width": _num(b.w), "height": _num(b.h)},
+        "_structured_noun": None if hand else b.noun,
+        "_freeform_noun": None if hand else b.freeform,
+        "bbox": _bbox(b, _chance(key, frame_type, b.object_type, b.instance, "float") < P_FLOAT_BOX, dx),
     }
 
 
-def video_metadata(cfg: SynthConfig) -> dict[str, Any]:
+def _side_boxes(a: ActionPlan, f: Any, which: str) -> list[dict[str, Any]]:
+    """`_pre_boxes` / `_post_boxes`: boxes of the same shape, 7 px off the annotated ones (the reader ignores them)."""
+    if not f.boxes or _chance(action_key(a), f.frame_type, which) >= P_SIDE_BOXES:
+        return []
+    return [box_json(a, f.frame_type, b, dx=7.0) for b in f.boxes]
+
+
+def video_metadata(cfg: SynthConfig, rotation: int | None = 0) -> dict[str, Any]:
     return {
         "video_start_pts": 0,
         "video_base_numerator": 1,
@@ -60,8 +119,33 @@ def video_metadata(cfg: SynthConfig) -> dict[str, Any]:
         "fps": float(cfg.fps),
         "width": cfg.width,
         "height": cfg.height,
-        "rotation": 0,
+        "rotation": rotation,
     }
+
+
+def _rotation(v: VideoPlan) -> int | None:
+    return None if v.index % 2 else 0  # real rows hold 0 or null
+
+
+def action_key(a: ActionPlan) -> str:
+    """Names an action for the hashed choices; an exact duplicate shares it with its original."""
+    return f"{a.uid}@{a.narration_frame}"
+
+
+def written_verb(a: ActionPlan) -> str | None:
+    if a.is_rejected or _chance(action_key(a), "verb") < P_VERB_NULL:
+        return None
+    return a.narration.verb
+
+
+def _critical(a: ActionPlan, frames: dict[str, int] | None) -> dict[str, int | None] | None:
+    key = action_key(a)
+    if frames is None or (a.case not in KEEP_CRITICAL and a.frames and _chance(key, "critical") < P_CRITICAL_NULL):
+        return None
+    out: dict[str, int | None] = dict(frames)
+    if "contact_frame" in out and a.case not in KEEP_CRITICAL and _chance(key, "contact") < P_CONTACT_NULL:
+        out["contact_frame"] = None
+    return out
 
 
 def action_json(cfg: SynthConfig, clip: ClipPlan, a: ActionPlan) -> dict[str, Any]:
@@ -76,12 +160,17 @@ def action_json(cfg: SynthConfig, clip: ClipPlan, a: ActionPlan) -> dict[str, An
                 "frame_number": f.frame_number,
                 "clip_frame_number": f.clip_frame_number,
                 "frame_type": f.frame_type,
-                "boxes": [box_json(b) for b in f.boxes],
-                "_pre_boxes": [],
-                "_post_boxes": [],
+                "boxes": [box_json(a, f.frame_type, b) for b in f.boxes],
+                "_pre_boxes": _side_boxes(a, f, "pre"),
+                "_post_boxes": _side_boxes(a, f, "post"),
             }
             for f in a.frames
         ]
+    verb = written_verb(a)
+    critical = _critical(a, a.critical)
+    clip_critical = None
+    if critical is not None and a.clip_critical is not None:
+        clip_critical = {k: None if critical.get(k, 0) is None else f for k, f in a.clip_critical.items()}
     return {
         "warnings": list(a.warnings),
         "uid": a.uid,
@@ -99,11 +188,12 @@ def action_json(cfg: SynthConfig, clip: ClipPlan, a: ActionPlan) -> dict[str, An
         "clip_narration_timestamp_sec": (a.narration_frame - off) / fps,
         "narration_text": n.text,
         "narration_annotation_uid": _derived_uuid(a.uid, "narration", a.narration_frame),
-        "structured_verb": n.verb,
-        "freeform_verb": n.freeform_verb,
-        "state_transition": f"{n.freeform_noun}: before {n.freeform_verb} -> after {n.freeform_verb}",
-        "critical_frames": dict(a.critical) if a.critical is not None else None,
-        "clip_critical_frames": dict(a.clip_critical) if a.clip_critical is not None else None,
+        "structured_verb": verb,
+        "freeform_verb": None,
+        "state_transition": None if verb is None else f"{n.freeform_noun}: before {n.freeform_verb} -> after "
+        f"{n.freeform_verb}",
+        "critical_frames": critical,
+        "clip_critical_frames": clip_critical,
         "frames": frames,
         "is_rejected": a.is_rejected,
         "is_invalid_annotation": a.is_invalid_annotation,
@@ -144,7 +234,7 @@ def fho_main(cfg: SynthConfig, plan: Plan) -> dict[str, Any]:
         "videos": [
             {
                 "video_uid": v.uid,
-                "video_metadata": video_metadata(cfg),
+                "video_metadata": video_metadata(cfg, _rotation(v)),
                 "annotated_intervals": [interval_json(cfg, c, iv) for c in v.clips for iv in c.intervals],
             }
             for v in plan.videos
@@ -165,7 +255,7 @@ def _v1_frame(cfg: SynthConfig, f: Any) -> dict[str, Any] | None:
                 "object_type": b.object_type,
                 "structured_noun": b.noun,
                 "instance_number": b.instance,
-                "bbox": {"x": _num(b.x), "y": _num(b.y), "width": _num(b.w), "height": _num(b.h)},
+                "bbox": _bbox(b, as_float=False),
             }
             for b in f.boxes
         ],
@@ -205,7 +295,7 @@ def ego4d_json(cfg: SynthConfig, plan: Plan) -> dict[str, Any]:
     videos = []
     clips = []
     for v in plan.videos:
-        meta = video_metadata(cfg)
+        meta = video_metadata(cfg, _rotation(v))
         meta.update(
             {
                 "video_codec": "h264",
@@ -241,7 +331,7 @@ def ego4d_json(cfg: SynthConfig, plan: Plan) -> dict[str, Any]:
 
 
 # ---- truth ----------------------------------------------------------------------------------------------------
-def _truth_boxes(cfg: SynthConfig, boxes: list[BoxPlan]) -> list[dict[str, Any]]:
+def _truth_boxes(cfg: SynthConfig, boxes: list[BoxPlan], a: ActionPlan | None) -> list[dict[str, Any]]:
     W, H = cfg.width, cfg.height
     sx0, sx1 = cfg.square_x0, cfg.square_x0 + H
     out = []
@@ -254,7 +344,7 @@ def _truth_boxes(cfg: SynthConfig, boxes: list[BoxPlan]) -> list[dict[str, Any]]
         out.append(
             {
                 "object_type": b.object_type,
-                "instance_number": b.instance,
+                "instance_number": b.instance if a is None else written_instance(a, b),
                 "noun": b.noun,
                 "x0": x0,
                 "y0": y0,
@@ -267,12 +357,13 @@ def _truth_boxes(cfg: SynthConfig, boxes: list[BoxPlan]) -> list[dict[str, Any]]
     return out
 
 
-def _truth_frames(cfg: SynthConfig, get: Any) -> dict[str, Any]:
+def _truth_frames(cfg: SynthConfig, get: Any, a: ActionPlan | None = None) -> dict[str, Any]:
+    """The keyframes of an action; `a` is a v2 action, whose written instance numbers may be null."""
     out = {}
     for slot, ft in KEYFRAMES.items():
         f = get(ft)
         out[slot] = {"video_frame": f.frame_number, "clip_frame": f.clip_frame_number,
-                     "boxes": _truth_boxes(cfg, f.boxes)}
+                     "boxes": _truth_boxes(cfg, f.boxes, a)}
     return out
 
 
@@ -298,14 +389,22 @@ def _v2_truth(cfg: SynthConfig, plan: Plan) -> dict[str, Any]:
                     "duplicate_uid_of_different_action": a.duplicate_uid_of_different_action,
                     "narration": n.text,
                     "caption": n.caption,
-                    "verb": n.verb,
-                    "noun": n.noun,
+                    "verb": written_verb(a),
+                    "noun": _written_target_noun(a),
                     "case": a.case,
                     "json_path": a.json_path,
-                    "frames": _truth_frames(cfg, a.frame),
+                    "frames": _truth_frames(cfg, a.frame, a),
                 }
             )
     return {"accepted": accepted, "rejected": rejected}
+
+
+def _written_target_noun(a: ActionPlan) -> str | None:
+    """The structured noun of the pnr frame's first object-of-change box as written: the record's noun."""
+    pnr = a.frame("pnr_frame")
+    assert pnr is not None
+    target = next(b for b in pnr.boxes if b.object_type == "object_of_change")
+    return written_nouns(action_key(a), "pnr_frame", target)[0]
 
 
 def _v1_truth(cfg: SynthConfig, entries: list[V1EntryPlan]) -> dict[str, Any]:

@@ -108,10 +108,15 @@ def test_v2_schema(synth: Any) -> None:
             for b in f["boxes"]:
                 assert set(b) == BOX and set(b["bbox"]) == BBOX
                 if b["object_type"].endswith("hand"):
-                    assert b["structured_noun"] is None
+                    assert b["structured_noun"] is None and b["freeform_noun"] is None
                 else:
-                    assert b["structured_noun"].count("_(") == 1
-        assert a["structured_verb"].endswith(")") and "_(" in a["structured_verb"]
+                    assert b["_structured_noun"].count("_(") == 1
+                    assert b["structured_noun"] in (None, b["_structured_noun"])
+                    assert b["structured_noun"] or b["freeform_noun"], "an object keeps a readable noun"
+                for side in f["_pre_boxes"] + f["_post_boxes"]:
+                    assert set(side) == BOX and set(side["bbox"]) == BBOX
+        if a["structured_verb"] is not None:
+            assert a["structured_verb"].endswith(")") and "_(" in a["structured_verb"]
         assert len(a["uid"]) == 36 and a["uid"].count("-") == 4
 
 
@@ -282,8 +287,10 @@ def test_layout_rules(synth: Any) -> None:
     seen_frames: dict[tuple[str, int], str] = {}
     uid_frames: set[tuple[str, str]] = set()
     for v, _, a in _actions(doc):
-        cf = a["critical_frames"]
-        if cf is None:
+        # the planned frames: critical_frames where written (a null contact_frame left out), else the frames list
+        cf = a["critical_frames"] or {f["frame_type"]: f["frame_number"] for f in a["frames"] or ()}
+        cf = {k: f for k, f in cf.items() if f is not None}
+        if not cf:
             continue
         key = json.dumps([a["uid"], cf], sort_keys=True)
         if (v["video_uid"], key) in uid_frames:
@@ -333,8 +340,38 @@ def test_objects_move_between_keyframes(synth: Any) -> None:
         for slot, f in r["frames"].items():
             for b in f["boxes"]:
                 pos.setdefault((b["object_type"], b["instance_number"]), {})[slot] = (b["x0"], b["y0"])
-        ooc = pos.get(("object_of_change", 1), {})
+        ooc = pos.get(("object_of_change", 1)) or pos.get(("object_of_change", None), {})  # null: written so
         if len(ooc) >= 2:
             assert len(set(ooc.values())) == len(ooc), r["case"]
             moved += 1
     assert moved == len(rows)
+
+
+def test_v2_rows_have_the_real_shapes(synth: Any) -> None:
+    """Keys present with null, the underscore keys and mixed int/float boxes, at about the rates of real rows."""
+    doc = synth.load(V2)
+    acts = [a for _, _, a in _actions(doc)]
+    assert all((a["critical_frames"] is None) == (a["clip_critical_frames"] is None) for a in acts)
+    assert any(a["critical_frames"] is None and a["frames"] for a in acts), "null beside frames, not only on rejects"
+    crit = [a for a in acts if a["critical_frames"] is not None and "contact_frame" in a["critical_frames"]]
+    contact_null = [a for a in crit if a["critical_frames"]["contact_frame"] is None]
+    assert 0.3 < len(contact_null) / len(crit) < 0.7
+    assert all(a["clip_critical_frames"]["contact_frame"] is None for a in contact_null)
+    assert all(a["freeform_verb"] is None for a in acts)
+    no_verb = [a for a in acts if a["structured_verb"] is None]
+    assert all(a["state_transition"] is None for a in no_verb)
+    assert {a["uid"] for a in acts if a["is_rejected"]} < {a["uid"] for a in no_verb}
+    assert all((a["reject_reason"] is None) != a["is_rejected"] for a in acts)
+    frames = [f for a in acts for f in a["frames"] or ()]
+    boxes = [b for f in frames for b in f["boxes"]]
+    objects = [b for b in boxes if not b["object_type"].endswith("hand")]
+    assert 0.3 < sum(b["structured_noun"] is None for b in boxes) / len(boxes) < 0.7
+    assert 0.5 < sum(b["freeform_noun"] is None for b in boxes) / len(boxes)
+    assert any(b["structured_noun"] is None for b in objects)
+    assert 0 < sum(b["instance_number"] is None for b in boxes) / len(boxes) < 0.1
+    values = [v for b in boxes for v in b["bbox"].values()]
+    assert any(type(v) is int for v in values) and any(type(v) is float and v.is_integer() for v in values)
+    assert any(type(v) is float and not v.is_integer() for v in values)
+    assert 0.1 < sum(bool(f["_pre_boxes"]) for f in frames) / len(frames) < 0.5
+    assert any(f["_post_boxes"] for f in frames)
+    assert {v["video_metadata"]["rotation"] for v in doc["videos"]} == {0, None}
