@@ -3,7 +3,7 @@
 The rule: strict only on what a sample is made of. Required, typed and never coerced ("1" is not 1): the uids, the
 flags that decide acceptance (`is_rejected`, `is_invalid_annotation`, `is_valid_action`, `redacted`), `frames[]`
 with `frame_type`, `frame_number`, `clip_frame_number` and `boxes`, the boxes' `object_type` and `bbox`, the
-interval's `clip_parent_start_frame`, the v1 keyframe entries. A required field may be nullable where null has a
+interval's frame bounds (`clip_parent_start_frame`, `clip_parent_end_frame`), the v1 keyframe entries. A required field may be nullable where null has a
 meaning the rules decide on (`frames: null` is `no_frames`, `boxes: null` is no box).
 
 Every other field is optional and nullable: `null` and absent both mean "not known", and the field is read where it is
@@ -67,10 +67,10 @@ class Interval(_In):
 
     clip_uid: str = Field(min_length=1)
     clip_parent_start_frame: int
+    clip_parent_end_frame: int
     redacted: bool
     narrated_actions: list[object]
     clip_id: str | int | None = None
-    clip_parent_end_frame: int | None = None
 
 
 class VideoMetadata(_In):
@@ -104,8 +104,8 @@ class V1Clip(_In):
     video_uid: str = Field(min_length=1)
     clip_uid: str = Field(min_length=1)
     clip_parent_start_frame: int
+    clip_parent_end_frame: int
     pre_frame: V1Frame | None
     pnr_frame: V1Frame | None
     post_frame: V1Frame | None
     clip_id: str | int | None = None
-    clip_parent_end_frame: int | None = None

@@ -89,7 +89,7 @@ class _Action:
     clip_id: str | None
     action_uid: str
     interval_offset: int
-    clip_end: int | None  # clip_parent_end_frame, when known
+    clip_end: int  # clip_parent_end_frame
     info: VideoInfo
     split: str
     keyframes: dict[str, _KeyFrame] = field(default_factory=dict)
@@ -331,7 +331,7 @@ class Ego4DReader:
         if not order[0] < order[1] < order[2]:
             return self._reject(R.keyframes_out_of_order, "pre_frame < pnr_frame < post_frame does not hold "
                                 f"(frame_number {order[0]}, {order[1]}, {order[2]})", **base)
-        clip_len = a.clip_end - a.interval_offset if a.clip_end is not None else None
+        clip_len = a.clip_end - a.interval_offset
         for slot, kf in a.keyframes.items():
             name = KEYFRAME_TYPES[slot]
             if kf.frame_number < 0 or kf.clip_frame_number < 0:
@@ -339,7 +339,7 @@ class Ego4DReader:
             if a.info.num_frames is not None and kf.frame_number >= a.info.num_frames:
                 return self._reject(R.frame_out_of_range, f"{name} frame_number {kf.frame_number} is past the end "
                                     f"of the video ({a.info.num_frames} frames)", **base)
-            if clip_len is not None and kf.clip_frame_number > clip_len:
+            if kf.clip_frame_number > clip_len:
                 return self._reject(R.frame_out_of_range, f"{name} clip_frame_number {kf.clip_frame_number} is past "
                                     f"the end of the clip ({clip_len} frames)", **base)
         if a.info.width is None or a.info.height is None:
