@@ -50,8 +50,9 @@ class BoundedReader:
     It tracks the nesting depth of the bytes before the parser gets them (brackets inside strings do not count), so
     a file of 100,000 nested `[` is stopped at the 33rd instead of making the parser's memory grow with the square
     of the depth. Cheap: escape pairs are dropped, the rest is reduced to quotes and brackets in C, and numpy walks
-    what is left (a few per cent of the bytes). A row's size is counted from the chunk where the depth last came
-    back to `ROW_DEPTH`, so it is exact to one read (64 KB).
+    what is left (a few per cent of the bytes). Past the depth bound the parser still gets the bytes before the
+    offending bracket, so it finishes the rows before it and the error names the right one. A row's size is counted
+    from the chunk where the depth last came back to `ROW_DEPTH`, so it is exact to one read (64 KB).
     """
 
     def __init__(self, f: BinaryIO):
@@ -61,14 +62,17 @@ class BoundedReader:
         self._in_string = False
         self._escape = False  # the last chunk ended inside an escape pair (a backslash)
         self._row_bytes = 0
+        self._refused: InputBoundError | None = None  # raised at the next read
 
     def read(self, n: int = -1) -> bytes:
-        b = self._f.read(n)
-        self._check(b)
+        if self._refused is not None:
+            raise self._refused
+        b = self._check(self._f.read(n))
         self.bytes_read += len(b)
         return b
 
-    def _check(self, chunk: bytes) -> None:
+    def _check(self, chunk: bytes) -> bytes:
+        """`chunk`, or the part of it before a bracket past the depth bound (the next read raises)."""
         raw, state = chunk, (self.depth, self._in_string, self._escape)
         if self._escape and chunk:
             chunk, self._escape = chunk[1:], False
@@ -86,9 +90,12 @@ class BoundedReader:
             depth = self.depth + np.cumsum(step, dtype=np.int64)
             deepest, shallowest = int(depth.max()), int(depth.min())
             if deepest > MAX_DEPTH:
-                at = self.bytes_read + _too_deep_at(raw, *state)
-                raise InputBoundError(f"JSON nested deeper than {MAX_DEPTH} levels at byte {at:,} (real annotation "
-                                      "files nest 12)")
+                at = _too_deep_at(raw, *state)
+                self._refused = InputBoundError(f"JSON nested deeper than {MAX_DEPTH} levels at byte "
+                                                f"{self.bytes_read + at:,} (real annotation files nest 12)")
+                if at == 0:  # an empty read would look like the end of the file
+                    raise self._refused
+                return raw[:at]
             self.depth = int(depth[-1])
             self._in_string ^= bool(quotes[-1] & 1)
             if shallowest <= ROW_DEPTH:
@@ -96,8 +103,9 @@ class BoundedReader:
         if self.depth > ROW_DEPTH:
             self._row_bytes += size
             if self._row_bytes > MAX_ROW_BYTES:
-                raise InputBoundError(f"one list item is larger than {MAX_ROW_BYTES >> 20} MB at byte "
-                                      f"{self.bytes_read + size:,} (real rows are a few MB)")
+                raise InputBoundError(f"one list item is larger than {MAX_ROW_BYTES:,} bytes at byte "
+                                      f"{self.bytes_read + len(raw):,} (real rows are a few MB)")
+        return raw
 
 
 def _too_deep_at(chunk: bytes, depth: int, in_string: bool, escape: bool) -> int:
