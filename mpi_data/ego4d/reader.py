@@ -104,8 +104,8 @@ def sample_id_for(tag: str, uid: str) -> str:
     characters of its slug plus a hash of the raw uid, so an id is never longer than 3 + PLAIN_MAX characters."""
     slug = re.sub(r"[^A-Za-z0-9-]+", "-", uid).strip("-")
     if slug != uid or not slug or len(slug) > PLAIN_MAX:
-        digest = hashlib.sha1(uid.encode("utf-8", "surrogatepass")).hexdigest()[:10]
-        slug = f"{slug[:SLUG_MAX].rstrip('-')}-{digest}" if slug else digest
+        digest = hashlib.sha1(uid.encode()).hexdigest()[:10]
+        slug = f"{slug[:SLUG_MAX]}-{digest}" if slug else digest
     return f"{tag}_{slug}"
 
 

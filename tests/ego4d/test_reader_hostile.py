@@ -17,7 +17,7 @@ import pytest
 
 from mpi_data.ego4d import layout
 from mpi_data.ego4d.layout import AnnotationError
-from mpi_data.ego4d.reader import Ego4DReader
+from mpi_data.ego4d.reader import Ego4DReader, sample_id_for
 from mpi_data.ingest import ingest
 from mpi_data.records import SAMPLE_ID_MAX, SAMPLE_ID_RE, IngestConfig, Recipe, Reject, TripletRecord
 from tests.ego4d import factory as F
@@ -243,3 +243,11 @@ def test_v1_keyframes_out_of_order_are_rejected(tmp_path):
     path = F.write(tmp_path / "v1/annotations/fho_scod_train.json", F.v1_file([F.v1_clip(pre=150)]))
     (rej,) = Ego4DReader(IngestConfig(root=tmp_path)).read(path)
     assert rej.reason == "keyframes_out_of_order"
+
+
+def test_sample_id_length_is_capped_and_real_uids_keep_theirs():
+    uuid = "3f9e11aa-0b7c-4d2e-9a51-6c0d2b8e7f10"
+    assert sample_id_for("v2", uuid) == f"v2_{uuid}"
+    assert sample_id_for("v2", "a" * 59) == "v2_" + "a" * 59
+    ids = {sample_id_for("v2", "a" * n) for n in (60, 61, 10_000)}
+    assert len(ids) == 3 and all(len(i) == 62 and i.startswith("v2_" + "a" * 48 + "-") for i in ids)
