@@ -34,7 +34,8 @@ class AnnotationError(ValueError):
 
 
 class InputBoundError(ValueError):
-    """A JSON file nested deeper than MAX_DEPTH, or with a list item larger than MAX_ROW_BYTES."""
+    """A JSON file nested deeper than MAX_DEPTH, or with a list item (or a top-level value) larger than
+    MAX_ROW_BYTES."""
 
 
 _ESCAPE = re.compile(rb"\\.", re.DOTALL)
@@ -52,7 +53,8 @@ class BoundedReader:
     of the depth. Cheap: escape pairs are dropped, the rest is reduced to quotes and brackets in C, and numpy walks
     what is left (a few per cent of the bytes). Past the depth bound the parser still gets the bytes before the
     offending bracket, so it finishes the rows before it and the error names the right one. A row's size is counted
-    from the chunk where the depth last came back to `ROW_DEPTH`, so it is exact to one read (64 KB).
+    from the chunk where the depth last came back to `ROW_DEPTH`, so it is exact to one read (64 KB); a string or a
+    number outside the rows (a top-level `description`) is bounded the same way.
     """
 
     def __init__(self, f: BinaryIO):
@@ -100,10 +102,10 @@ class BoundedReader:
             self._in_string ^= bool(quotes[-1] & 1)
             if shallowest <= ROW_DEPTH:
                 self._row_bytes = 0
-        if self.depth > ROW_DEPTH:
+        if self.depth > ROW_DEPTH or self._in_string or not marks:  # in a row, a string, or a number / blank run
             self._row_bytes += size
             if self._row_bytes > MAX_ROW_BYTES:
-                raise InputBoundError(f"one list item is larger than {MAX_ROW_BYTES:,} bytes at byte "
+                raise InputBoundError(f"one list item or value is larger than {MAX_ROW_BYTES:,} bytes at byte "
                                       f"{self.bytes_read + len(raw):,} (real rows are a few MB)")
         return raw
 

@@ -120,6 +120,14 @@ def test_a_row_past_the_size_bound_is_refused(tmp_path, monkeypatch):
     assert e.value.json_path == "videos[1]" and len(items) == 1 and isinstance(items[0], TripletRecord)
 
 
+def test_a_huge_top_level_value_is_refused(tmp_path, monkeypatch):
+    monkeypatch.setattr(layout, "MAX_ROW_BYTES", 300_000)
+    doc = F.v2_file([F.video([F.interval([F.action("a1")])])])
+    path = write_main(tmp_path, json.dumps({"notes": "d" * 400_000, **doc}))
+    with pytest.raises(AnnotationError, match=r"fho_main.json: refused: one list item or value is larger than 300,000"):
+        list(Ego4DReader(IngestConfig(root=tmp_path)).read(path))
+
+
 def test_depth_bound_ignores_brackets_inside_strings(tmp_path):
     """Brackets, quotes and backslashes inside strings are text, whatever the read boundaries."""
     narration = '#C C types [[[[ \\" {{{{ \\\\' + "[" * 200 + '" \\\\\\" {'
