@@ -66,3 +66,35 @@ def test_each_v2_edge_case_is_present(synth):
     assert reasons >= {"rejected", "invalid_annotation", "no_frames", "missing_keyframe", "no_target_box",
                        "degenerate_box", "duplicate_uid", "redacted_interval", "frame_out_of_range",
                        "inconsistent_frame_numbers"}
+
+
+def test_real_shapes_are_in_accepted_actions(synth, manifests):
+    """The nulls and extra keys of real rows sit in actions the reader accepts, so the truth tests above cover them."""
+    doc = synth.load(FILES[0])
+    _, rows, _ = manifests[FILES[0]]
+    accepted = {(r["source"]["action_uid"], r["trans"]["video_frame"]) for r in rows}
+    shapes = Counter()
+    for t in synth.truth["annotation_files"][FILES[0]]["accepted"]:
+        assert (t["action_uid"], t["frames"]["trans"]["video_frame"]) in accepted
+        a = _at(doc, t["json_path"])
+        boxes = [b for f in a["frames"] for b in f["boxes"]]
+        shapes["critical_frames null"] += a["critical_frames"] is None
+        shapes["contact_frame null"] += (a["critical_frames"] or {}).get("contact_frame", 0) is None
+        shapes["structured_verb null"] += a["structured_verb"] is None
+        shapes["freeform_verb null"] += a["freeform_verb"] is None
+        shapes["object noun null"] += any(b["structured_noun"] is None and b["_structured_noun"] for b in boxes)
+        shapes["instance_number null"] += any(b["instance_number"] is None for b in boxes)
+        shapes["_pre_boxes"] += any(f["_pre_boxes"] for f in a["frames"])
+        kinds = {type(v) for b in boxes for v in b["bbox"].values()}
+        shapes["int and float bbox"] += kinds == {int, float}
+    assert all(shapes[k] for k in ("critical_frames null", "contact_frame null", "structured_verb null",
+                                   "freeform_verb null", "object noun null", "instance_number null", "_pre_boxes",
+                                   "int and float bbox")), shapes
+
+
+def _at(doc: dict, json_path: str):
+    node = doc
+    for part in json_path.split("."):
+        name, _, idx = part.partition("[")
+        node = node[name][int(idx[:-1])]
+    return node
