@@ -3,8 +3,9 @@
 The rule: strict only on what a sample is made of. Required, typed and never coerced ("1" is not 1): the uids, the
 flags that decide acceptance (`is_rejected`, `is_invalid_annotation`, `is_valid_action`, `redacted`), `frames[]`
 with `frame_type`, `frame_number`, `clip_frame_number` and `boxes`, the boxes' `object_type` and `bbox`, the
-interval's frame bounds (`clip_parent_start_frame`, `clip_parent_end_frame`), the v1 keyframe entries. A required field may be nullable where null has a
-meaning the rules decide on (`frames: null` is `no_frames`, `boxes: null` is no box).
+interval's frame bounds (`clip_parent_start_frame`, `clip_parent_end_frame`), the v1 keyframe entries. A required
+field may be nullable where null has a meaning the rules decide on (`frames: null` is `no_frames`, `boxes: null` is
+no box).
 
 Every other field is optional and nullable: `null` and absent both mean "not known", and the field is read where it is
 present (type-checked then). Video size and fps are typed strictly but may be null: they then come from

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tarfile
@@ -102,7 +103,8 @@ def test_memory_bomb_is_refused_with_flat_memory(tmp_path, clean_rss, where, kee
     assert sum(p.stat().st_size for p in root.rglob("*.json")) > 200_000
     rc, output, rss = run_cli("ingest", root, out, "--manifest-only", *(["--keep-going"] if keep_going else []))
     line = assert_one_line_error(rc, output, "refused", "nested deeper than 32 levels at byte")
-    assert {"first_row": "fho_main.json at videos[0]: refused: JSON", "later_row": "fho_main.json at videos[2]: refused: after videos[1]",
+    assert {"first_row": "fho_main.json at videos[0]: refused: JSON",
+            "later_row": "fho_main.json at videos[2]: refused: after videos[1]",
             "ego4d_json": "ego4d.json at videos:"}[where] in line
     assert rss < clean_rss + RSS_SLACK_MB, f"peak RSS {rss:.0f} MB, clean run {clean_rss:.0f} MB"
     assert not out.exists() or not list(out.iterdir())
@@ -226,8 +228,12 @@ def test_10000_char_uid_gets_a_capped_id_that_tar_extracts(synth, tmp_path):
     sid = row["sample_id"]
     assert SAMPLE_ID_RE.match(sid) and len(sid) <= 62 <= SAMPLE_ID_MAX and sid.startswith("v2_" + "u" * 48 + "-")
     (tar,) = (out / "wds").glob("*.tar")
-    with tarfile.open(tar) as t:
-        t.extractall(tmp_path / "x", filter="data")
+    (tmp_path / "x").mkdir()
+    if shutil.which("tar"):
+        subprocess.run(["tar", "-xf", str(tar), "-C", str(tmp_path / "x")], check=True)
+    else:
+        with tarfile.open(tar) as t:
+            t.extractall(tmp_path / "x", filter="data")
     assert sorted(p.name for p in (tmp_path / "x").iterdir()) == [f"{sid}.{k}" for k in
                                                                   ("final.jpg", "init.jpg", "json", "trans.jpg")]
 
