@@ -190,7 +190,9 @@ def validate(out: Annotated[Path, typer.Argument(help="a built output folder")])
     table.add_column("result")
     for check in CHECKS:
         errs = report.errors.get(check, [])
-        table.add_row(check, str(report.checked.get(check, 0)), f"[red]{len(errs)} failed" if errs else "[green]ok")
+        result = (f"[red]{len(errs)} failed" if errs else
+                  f"[yellow]not run: {report.not_run[check]}" if check in report.not_run else "[green]ok")
+        table.add_row(check, str(report.checked.get(check, 0)), result)
     console.print(table)
     for check in CHECKS:
         for msg in report.errors.get(check, [])[:MAX_LISTED]:
@@ -328,6 +330,9 @@ def train(
     device: Annotated[str | None, typer.Option(help=_train_help("device"))] = None,
     seed: Annotated[int | None, typer.Option(help=_train_help("seed"))] = None,
     checkpoint_every: Annotated[int | None, typer.Option(help=_train_help("checkpoint_every"))] = None,
+    on_corrupt: Annotated[Literal["stop", "skip"] | None, typer.Option(
+        help="a shard or sample failing its checks (sha256, size, count, decode): stop, or skip and count it "
+             "[stop]")] = None,
 ) -> None:
     """Pre-train MPI on a build's shards; each ablation of the paper is one flag. Multi-GPU: torchrun -m cli train."""
     from pydantic import ValidationError
@@ -339,7 +344,7 @@ def train(
                  "det_target": det_target, "data_fraction": data_fraction, "caption_source": caption_source,
                  "max_steps": max_steps, "epochs": epochs, "loader.batch_size": batch_size,
                  "effective_batch": effective_batch, "num_workers": num_workers, "device": device, "seed": seed,
-                 "checkpoint_every": checkpoint_every}
+                 "checkpoint_every": checkpoint_every, "loader.on_corrupt": on_corrupt}
     try:
         cfg = load_train_config(config, overrides)
     except (ValidationError, ValueError, OSError) as e:
@@ -352,6 +357,9 @@ def train(
     last = {k: round(v, 4) for k, v in result.last.items() if isinstance(v, float)}
     console.print(f"trained {result.step}/{result.total_steps} steps → {result.checkpoint}")
     console.print(f"last logged: {last}")
+    if result.corrupt:
+        console.print(f"[yellow]skipped {len(result.corrupt)} corrupt sample(s)[/] (first: {result.corrupt[0]})",
+                      soft_wrap=True, highlight=False)
 
 
 @app.command()

@@ -64,7 +64,9 @@ def make_dataset(out: Path, n: int, per_shard: int = 500) -> None:
             shards.append(write_parquet_shard(out, parquet_name("train", k, nshards), "train", samples))
             samples = []
     write_records(out / "manifest.parquet", TripletRecord, records)
-    (out / "index.json").write_text(json.dumps({"shards": [s.to_json() for s in shards]}))
+    n_samples = sum(s.samples for s in shards if s.format == "wds")
+    totals = {"actions_read": n_samples, "accepted": n_samples, "rejected": 0, "rejected_by_reason": {}}
+    (out / "index.json").write_text(json.dumps({"totals": totals, "shards": [s.to_json() for s in shards]}))
 
 
 def _pin() -> None:

@@ -54,15 +54,9 @@ from mpi_data.io import (
     write_json_atomic,
 )
 from mpi_data.records import TripletRecord, in_fraction
+from mpi_data.shards.index import CorruptShard, ShardEntry, read_index_bytes, read_samples
 from mpi_data.shards.tables import read_records, write_records
-from mpi_data.shards.writer import (
-    Sample,
-    ShardInfo,
-    read_parquet_shard,
-    read_wds_shard,
-    write_parquet_shard,
-    write_wds_shard,
-)
+from mpi_data.shards.writer import Sample, ShardInfo, write_parquet_shard, write_wds_shard
 
 INDEX = "index.json"
 MANIFEST = "manifest.parquet"
@@ -178,18 +172,10 @@ def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> Autolab
 # ---- source and OUT ------------------------------------------------------------------------------------------------
 
 def _read_parent(src: Path) -> tuple[dict, str]:
-    path = src / INDEX
-    try:
-        data = path.read_bytes()
-        index = json.loads(data)
-        missing = [k for k in ("shards", "totals") if k not in index]
-    except (OSError, ValueError) as e:
-        raise FileNotFoundError(f"{src} is not a built dataset ({path}: {e}); pass a folder written by "
-                                "`mpi-data ingest`") from e
-    if missing:
-        raise FileNotFoundError(f"{src} is not a built dataset ({path} has no {missing}); pass a folder written by "
-                                "`mpi-data ingest`")
-    if not index["shards"]:
+    """The parent's index (checked by `read_index`: shard paths confined to src), as a dict, and its sha256."""
+    checked, data = read_index_bytes(src)
+    index = json.loads(data)
+    if not checked.shards:
         raise ValueError(f"{src} has no shards (a --manifest-only build?): autolabel needs the stored images; "
                          "build the dataset with frames first")
     for name in (MANIFEST, REJECTS):
@@ -269,20 +255,20 @@ class _Group:
     """One shard's worth of samples: the same records in every format's file."""
 
     split: str
-    entries: tuple[dict, ...]  # index.json shard entries, one per format
+    entries: tuple[ShardEntry, ...]  # index.json shard entries, one per format
 
     @property
-    def read_entry(self) -> dict:
-        return next((e for e in self.entries if e["format"] == "parquet"), self.entries[0])
+    def read_entry(self) -> ShardEntry:
+        return next((e for e in self.entries if e.format == "parquet"), self.entries[0])
 
 
 def _shard_groups(index: dict) -> list[_Group]:
-    by_split_fmt: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    by_split_fmt: dict[tuple[str, str], list[ShardEntry]] = defaultdict(list)
     splits: list[str] = []
-    for e in index["shards"]:
-        by_split_fmt[(e["split"], e["format"])].append(e)
-        if e["split"] not in splits:
-            splits.append(e["split"])
+    for e in map(ShardEntry.model_validate, index["shards"]):
+        by_split_fmt[(e.split, e.format)].append(e)
+        if e.split not in splits:
+            splits.append(e.split)
     groups = []
     for split in splits:
         lists = [v for (s, _), v in sorted(by_split_fmt.items()) if s == split]
@@ -294,11 +280,10 @@ def _shard_groups(index: dict) -> list[_Group]:
 
 
 def _read_group(src: Path, group: _Group) -> list[tuple[TripletRecord, dict[str, bytes]]]:
-    e = group.read_entry
-    path = src / e["file"]
-    if sha256_file(path) != e["sha256"]:
-        raise ValueError(f"{path}: sha256 differs from {src / INDEX}; run `mpi-data validate {src}`")
-    return (read_parquet_shard if e["format"] == "parquet" else read_wds_shard)(path)
+    try:
+        return read_samples(src, group.read_entry)
+    except CorruptShard as e:
+        raise CorruptShard(f"{src}: {e}; run `mpi-data validate {src}`") from None
 
 
 # ---- phase 1: label ------------------------------------------------------------------------------------------------
@@ -470,18 +455,18 @@ def _phase_shards(src: Path, out: Path, groups: list[_Group], updated: dict[str,
     infos: dict[str, ShardInfo] = {}
     for group in groups:
         samples = None
-        for e in group.entries:
-            path = out / e["file"]
+        for e in group.entries:  # e.file is a plain name in parquet/ or wds/ (checked by read_index)
+            path = out / e.file
             if path.exists():  # written by an interrupted run of this config, from the same labels
-                infos[e["file"]] = ShardInfo(e["file"], e["format"], e["split"], e["samples"], path.stat().st_size,
-                                             sha256_file(path))
+                infos[e.file] = ShardInfo(e.file, e.format, e.split, e.samples, path.stat().st_size,
+                                          sha256_file(path))
                 continue
             if samples is None:
                 samples = [Sample(updated[rec.sample_id], images, image_ext(images["init"]))
                            for rec, images in _read_group(src, group)]
-            write = write_parquet_shard if e["format"] == "parquet" else write_wds_shard
-            infos[e["file"]] = write(out, e["file"], e["split"], samples)
-    return [infos[e["file"]] for g in groups for e in g.entries]
+            write = write_parquet_shard if e.format == "parquet" else write_wds_shard
+            infos[e.file] = write(out, e.file, e.split, samples)
+    return [infos[e.file] for g in groups for e in g.entries]
 
 
 # ---- phase 4: finish -----------------------------------------------------------------------------------------------

@@ -4,6 +4,10 @@ One request per sample: a user message with the images as base64 data URLs in `i
 At most `concurrency` requests are in flight (a thread pool; the standard library's `urllib`, no client package).
 A 429, a 5xx, a timeout or a connection error is retried up to `max_retries` times with exponential backoff and
 jitter, waiting at least what a `Retry-After` header asks; any other 4xx and a malformed reply are not retried.
+
+Redirects are never followed: a 3xx is an `http_error` failure naming where it pointed, so the key (sent only in
+the `Authorization` header) goes to the host the user named and to no other, and every stored answer came from that
+endpoint (a reply from any other URL is refused as well).
 """
 
 from __future__ import annotations
@@ -32,6 +36,17 @@ log = logging.getLogger(__name__)
 MAX_BACKOFF_S = 60.0
 MAX_RETRY_AFTER_S = 600.0
 LOOPBACK = {"localhost", "127.0.0.1", "::1"}
+
+
+class _Elsewhere(Exception):
+    """A reply that came from another URL than the endpoint."""
+
+
+class _NoRedirect(urllib.request.HTTPRedirectHandler):
+    """Turns every redirect into the 3xx `HTTPError` it is, instead of re-sending the request (and key) elsewhere."""
+
+    def redirect_request(self, req, fp, code, msg, headers, newurl):
+        return None
 
 
 def chat_endpoint(url: str) -> str:
@@ -76,7 +91,7 @@ class ChatClient:
         host = urllib.parse.urlsplit(self.endpoint).hostname or ""
         # a proxy from the environment must not capture a server on this machine
         handlers = [urllib.request.ProxyHandler({})] if host in LOOPBACK or host.startswith("127.") else []
-        self._opener = urllib.request.build_opener(*handlers)
+        self._opener = urllib.request.build_opener(_NoRedirect, *handlers)
 
     @classmethod
     def from_config(cls, cfg) -> ChatClient:
@@ -95,6 +110,9 @@ class ChatClient:
             wait_at_least = 0.0
             try:
                 status, headers, body = self._post(data)
+            except _Elsewhere as e:
+                return Answer(error=Failure.http_error, detail=f"reply came from {e}, not {self.endpoint}: refused",
+                              attempts=attempt + 1)
             except (TimeoutError, socket.timeout) as e:
                 error, detail = Failure.timeout, f"no reply within {self.timeout_s:g} s ({e})"
             except urllib.error.URLError as e:
@@ -108,6 +126,10 @@ class ChatClient:
                 if 200 <= status < 300:
                     return _parse(body, attempt + 1)
                 excerpt = body[:200].decode("utf-8", "replace")
+                if 300 <= status < 400:
+                    where = headers.get("Location") or headers.get("location") or "nowhere"
+                    return Answer(error=Failure.http_error, detail=f"HTTP {status}: redirect to {where[:200]} not "
+                                  f"followed (the key is sent to {self.endpoint} only)", attempts=attempt + 1)
                 if status == 429 or status >= 500:
                     error = Failure.rate_limited if status == 429 else Failure.server_error
                     detail = f"HTTP {status}: {excerpt}"
@@ -132,6 +154,8 @@ class ChatClient:
         req = urllib.request.Request(self.endpoint, data=data, headers=headers, method="POST")
         try:
             with self._opener.open(req, timeout=self.timeout_s) as resp:
+                if resp.geturl() != self.endpoint:  # no handler here follows redirects; never store a foreign answer
+                    raise _Elsewhere(resp.geturl())
                 return resp.status, dict(resp.headers), resp.read()
         except urllib.error.HTTPError as e:
             with e:

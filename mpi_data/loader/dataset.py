@@ -7,11 +7,20 @@ the device, inside the model. Shards holding uncropped frames get a random squar
 
 Every random choice is a function of (seed, epoch, sample_id) or (seed, epoch, consumer), never of a global RNG, so a
 run repeats exactly and a resumed run yields exactly the remaining samples.
+
+Nothing is trusted that the index does not vouch for: each shard is read once, hashed while read, and used only when
+its size and sha256 match index.json and its sample count matches the entry; each image must decode at the size its
+record gives. A mismatch is a `CorruptShard` naming the shard and the sample. With `on_corrupt="stop"` (the default)
+it stops the run; with `"skip"` the sample (or the whole shard) is left out of its batch, logged, and reported in the
+batch's `corrupt` list, which `TripletLoader.corrupt` collects. Batches are cut by stream position, so skipping never
+moves a later sample into another batch; a batch all of whose samples were skipped is not yielded.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+import logging
 import random
 from collections.abc import Callable, Iterator
 from typing import Literal
@@ -24,7 +33,10 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mpi_data.loader.plan import ShardRef, consumer_sizes, epoch_pieces, list_shards, sample_ids, select_rows
 from mpi_data.records import FRAME_SLOTS
-from mpi_data.shards.writer import image_column, iter_wds
+from mpi_data.shards.index import CorruptShard, iter_tar_samples, read_shard
+from mpi_data.shards.writer import image_column
+
+log = logging.getLogger(__name__)
 
 SLOT_INDEX = {"init": 0, "trans": 1, "final": 2}
 RECORD_COLUMNS = ["sample_id", "init", "trans", "final", "text", "geometry"]
@@ -46,7 +58,11 @@ class LoaderConfig(BaseModel):
     subset_seed: int = Field(0, description="seed of the data_fraction subset (same subset as autolabel --fraction)")
     seed: int = Field(21, description="seed of shard order, shuffle, alpha and crops")
     format: Literal["auto", "parquet", "wds"] = Field("auto", description="shard format to read")
-    drop_last: bool = Field(False, description="drop each consumer's last partial batch")
+    drop_last: bool = Field(False, description="cut each consumer's share to whole batches; the samples left out "
+                                              "change from epoch to epoch")
+    on_corrupt: Literal["stop", "skip"] = Field("stop", description="a shard or sample that fails its checks (sha256, "
+                                                "size, sample count, decode, image size): stop with an error, or "
+                                                "skip it and count it")
 
 
 def _rng(*parts: object) -> random.Random:
@@ -56,30 +72,48 @@ def _rng(*parts: object) -> random.Random:
 # ---- reading ---------------------------------------------------------------------------------------------------------
 
 def _read_piece(shard: ShardRef, rows: tuple[int, ...]) -> Iterator[dict]:
-    """Raw samples ({record fields..., images: {slot: bytes}}) of some rows of one shard, in row order."""
+    """Raw samples ({record fields..., images: {slot: bytes}, shard}) of some rows of one verified shard, in row
+    order; `CorruptShard` before any sample when the shard is not the one the index lists."""
+    entry = shard.entry
+    data = read_shard(shard.out, entry)
     wanted = set(rows)
-    if shard.format == "parquet":
-        import pyarrow.parquet as pq
+    try:
+        if shard.format == "parquet":
+            import pyarrow as pa
+            import pyarrow.parquet as pq
 
-        pf = pq.ParquetFile(shard.file)
-        columns = RECORD_COLUMNS + [image_column(s) for s in FRAME_SLOTS]
-        start = 0
-        for g in range(pf.num_row_groups):
-            n = pf.metadata.row_group(g).num_rows
-            if any(start <= r < start + n for r in rows):
-                for i, row in enumerate(pf.read_row_group(g, columns=columns).to_pylist()):
-                    if start + i in wanted:
-                        row["images"] = {s: row.pop(image_column(s))["bytes"] for s in FRAME_SLOTS}
-                        yield row
-            start += n
-        return
-    import json
-
-    for i, sample in enumerate(iter_wds(shard.file)):
-        if i in wanted:
-            row = json.loads(sample["json"])
-            row["images"] = {s: next(v for k, v in sample.items() if k.startswith(f"{s}.")) for s in FRAME_SLOTS}
-            yield row
+            pf = pq.ParquetFile(pa.BufferReader(data))
+            if pf.metadata.num_rows != entry.samples:
+                raise CorruptShard(f"{entry.file}: {pf.metadata.num_rows} samples, index.json says {entry.samples}")
+            columns = RECORD_COLUMNS + [image_column(s) for s in FRAME_SLOTS]
+            start = 0
+            for g in range(pf.num_row_groups):
+                n = pf.metadata.row_group(g).num_rows
+                if any(start <= r < start + n for r in rows):
+                    for i, row in enumerate(pf.read_row_group(g, columns=columns).to_pylist()):
+                        if start + i in wanted:
+                            row["images"] = {s: (row.pop(image_column(s)) or {}).get("bytes") for s in FRAME_SLOTS}
+                            row["shard"] = entry.file
+                            yield row
+                start += n
+            return
+        count = 0
+        for i, sample in enumerate(iter_tar_samples(data)):
+            count += 1
+            if i in wanted:
+                row = json.loads(sample["json"])
+                row["images"] = {s: next((v for k, v in sample.items() if k.startswith(f"{s}.")), None)
+                                 for s in FRAME_SLOTS}
+                row["shard"] = entry.file
+                yield row
+        if count != entry.samples:
+            raise CorruptShard(f"{entry.file}: {count} samples, index.json says {entry.samples}")
+    except CorruptShard:
+        raise
+    except Exception as e:  # noqa: BLE001 - a parser's failure on verified bytes: the index itself was edited
+        text = str(e).strip().splitlines()
+        raise CorruptShard(f"{entry.file}: does not parse ({type(e).__name__}: {text[0][:200] if text else ''})"
+                           ) from None
 
 
 def _shuffled(items: Iterator[dict], buffer: int, rng: random.Random) -> Iterator[dict]:
@@ -101,10 +135,24 @@ _RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.10 decodes straight
 
 
 def decode_rgb(data: bytes) -> np.ndarray:
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), _RGB if _RGB is not None else cv2.IMREAD_COLOR)
+    img = None if not data else cv2.imdecode(np.frombuffer(data, np.uint8),
+                                             _RGB if _RGB is not None else cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError("image does not decode")
     return img if _RGB is not None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _decode_checked(raw: dict, slot: str) -> np.ndarray:
+    """An image of a sample, decoded; `CorruptShard` when it does not decode or is not the size its record gives."""
+    where = f"{raw.get('shard', 'shard')}: sample {raw['sample_id']} {slot}"
+    try:
+        img = decode_rgb(raw["images"][slot])
+    except ValueError:
+        raise CorruptShard(f"{where}: image does not decode") from None
+    w, h = raw["geometry"]["size"]
+    if img.shape[:2] != (h, w):
+        raise CorruptShard(f"{where}: image is {img.shape[1]}x{img.shape[0]}, the record says {w}x{h}")
+    return img
 
 
 def _target_box(frame: dict) -> tuple[float, float, float, float] | None:
@@ -137,7 +185,7 @@ def make_sample(raw: dict, cfg: LoaderConfig, epoch: int) -> dict:
     rng = _rng(cfg.seed, epoch, raw["sample_id"])
     alpha = rng.random() < cfg.p
     seen, target = ("final", "trans") if alpha else ("trans", "final")
-    images = {s: decode_rgb(raw["images"][s]) for s in ("init", seen, target)}
+    images = {s: _decode_checked(raw, s) for s in ("init", seen, target)}
     h, w = images["init"].shape[:2]
     x0 = y0 = 0
     side = w
@@ -245,21 +293,54 @@ class TripletStream(IterableDataset):
             raise RuntimeError(f"dataset prepared for {workers} workers, DataLoader has {info.num_workers}")
         role = self.roles[wid] if wid < len(self.roles) else wid
         consumer = self.rank * workers + role
-        pieces = epoch_pieces(self.rows, self.cfg.seed, self.epoch, self.consumers())[consumer]
-        raw = (row for p in pieces for row in _read_piece(self.shards[p.shard], p.rows))
-        stream = _shuffled(raw, self.cfg.shuffle_buffer, _rng(self.cfg.seed, self.epoch, "shuffle", consumer))
         bs = self.cfg.batch_size
+        pieces = epoch_pieces(self.rows, self.cfg.seed, self.epoch, self.consumers(),
+                              bs if self.cfg.drop_last else None)[consumer]
+        corrupt: list[str] = []  # skipped since the last yielded batch
+        raw = (row for p in pieces for row in self._read_or_skip(p, corrupt))
+        stream = _shuffled(raw, self.cfg.shuffle_buffer, _rng(self.cfg.seed, self.epoch, "shuffle", consumer))
         to_skip = self.skip.get(role, 0) * bs
         batch: list[dict] = []
+        rows = 0
         for i, row in enumerate(stream):
             if i < to_skip:
                 continue
-            batch.append(make_sample(row, self.cfg, self.epoch))
-            if len(batch) == bs:
-                yield collate(batch, self.tokenizer, self.cfg.text_max_len)
-                batch = []
+            rows += 1
+            try:
+                batch.append(make_sample(row, self.cfg, self.epoch))
+            except CorruptShard as e:
+                self._corrupt(e, corrupt)
+            if rows == bs:
+                if batch:
+                    yield self._collate(batch, corrupt)
+                batch, rows = [], 0
         if batch and not self.cfg.drop_last:
-            yield collate(batch, self.tokenizer, self.cfg.text_max_len)
+            yield self._collate(batch, corrupt)
+        elif corrupt:  # skipped after the last batch: still reported
+            yield {"sample_id": [], "corrupt": corrupt}
+
+    def _collate(self, batch: list[dict], corrupt: list[str]) -> dict:
+        out = collate(batch, self.tokenizer, self.cfg.text_max_len)
+        out["corrupt"] = corrupt[:]
+        corrupt.clear()
+        return out
+
+    def _corrupt(self, e: CorruptShard, corrupt: list[str], samples: int = 1) -> None:
+        if self.cfg.on_corrupt == "stop":
+            raise e
+        message = f"{e} ({samples} samples skipped)" if samples > 1 else str(e)
+        log.warning("skipped: %s", message)
+        corrupt.extend([message] * samples)
+
+    def _read_or_skip(self, piece, corrupt: list[str]) -> Iterator[dict]:
+        """The piece's rows; a shard that fails its checks has the piece's remaining rows skipped (or stops)."""
+        done = 0
+        try:
+            for row in _read_piece(self.shards[piece.shard], piece.rows):
+                done += 1
+                yield row
+        except CorruptShard as e:
+            self._corrupt(e, corrupt, len(piece.rows) - done)
 
 
 def batch_order(counts: list[int]) -> list[int]:
@@ -298,6 +379,7 @@ class TripletLoader:
         dataset.num_workers = max(1, num_workers)
         self.epoch = 0
         self.consumed = 0
+        self.corrupt: list[str] = []  # one line per sample skipped (on_corrupt="skip"), over this loader's life
 
     def set_epoch(self, epoch: int) -> None:
         if epoch != self.epoch:
@@ -312,11 +394,21 @@ class TripletLoader:
         ds.roles, ds.skip = resume_plan(ds.worker_batches(), self.consumed)
         kwargs = {"prefetch_factor": self.prefetch_factor, "persistent_workers": False} if self.num_workers else {}
         loader = DataLoader(ds, batch_size=None, num_workers=self.num_workers, **kwargs)
-        for batch in loader:
-            self.consumed += 1
-            yield batch
+        try:
+            yield from self._batches(loader)
+        except CorruptShard as e:  # from a worker, the message carries the worker's traceback: keep its last line
+            raise CorruptShard(str(e).strip().splitlines()[-1].split("CorruptShard: ", 1)[-1]) from None
         self.epoch += 1
         self.consumed = 0
+
+    def _batches(self, loader: DataLoader) -> Iterator[dict]:
+        for batch in loader:
+            if batch.get("corrupt"):
+                self.corrupt += batch["corrupt"]
+            if not batch["sample_id"]:  # only reports samples skipped at the end of a worker's share
+                continue
+            self.consumed += 1
+            yield batch
 
     def state_dict(self) -> dict:
         return {"epoch": self.epoch, "consumed": self.consumed}

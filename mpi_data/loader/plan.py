@@ -3,11 +3,15 @@
 The epoch's samples are the split's rows in a shard order shuffled by (seed, epoch); that sequence is cut into
 `num_consumers` contiguous pieces of equal size (differing by at most one sample). So every sample is read exactly
 once per epoch whatever the shard sizes, and more consumers than shards simply cut shards finer.
+
+With `drop_last`, each consumer's share is cut down to whole batches before the pieces are made, and the samples
+left out are chosen by one permutation of the split (fixed by the seed) read as a ring: epoch e leaves out the next
+window of it after epoch e - 1's. So consecutive epochs leave out different samples, and every sample is seen in
+all but about one in (samples / left out) epochs.
 """
 
 from __future__ import annotations
 
-import json
 import random
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,13 +20,21 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from mpi_data.records import in_fraction
+from mpi_data.shards.index import ShardEntry, read_index
 
 
 @dataclass(frozen=True)
 class ShardRef:
-    file: Path
-    format: str
-    samples: int
+    out: Path  # the build folder
+    entry: ShardEntry  # as index.json lists it (path, size, sha256, samples)
+
+    @property
+    def format(self) -> str:
+        return self.entry.format
+
+    @property
+    def samples(self) -> int:
+        return self.entry.samples
 
 
 @dataclass(frozen=True)
@@ -34,18 +46,14 @@ class Piece:
 
 
 def list_shards(out: Path, split: str, fmt: str = "auto") -> list[ShardRef]:
-    """The shards of one split of a build, in index order; `auto` prefers Parquet."""
-    index_path = Path(out) / "index.json"
-    if not index_path.exists():
-        raise FileNotFoundError(f"{index_path} not found: --shards must name a finished mpi-data build")
-    shards = json.loads(index_path.read_text())["shards"]
-    formats = {s["format"] for s in shards}
+    """The shards of one split of a build, in index order; `auto` prefers Parquet. `BadIndex` for a bad index."""
+    shards = read_index(out).shards
+    formats = {s.format for s in shards}
     if fmt == "auto":
         fmt = "parquet" if "parquet" in formats else "wds"
     if fmt not in formats:
         raise ValueError(f"{out} has no {fmt} shards (it has: {', '.join(sorted(formats)) or 'none'})")
-    refs = [ShardRef(Path(out) / s["file"], fmt, s["samples"]) for s in shards
-            if s["format"] == fmt and s["split"] == split]
+    refs = [ShardRef(Path(out), s) for s in shards if s.format == fmt and s.split == split]
     if not refs:
         raise ValueError(f"{out} has no {split} samples")
     return refs
@@ -71,12 +79,30 @@ def select_rows(shards: list[ShardRef], ids: list[str] | None, fraction: float, 
     return out
 
 
-def epoch_pieces(rows: list[np.ndarray], seed: int, epoch: int, num_consumers: int) -> list[list[Piece]]:
-    """For each consumer, the pieces it reads this epoch, in order."""
+def dropped_rows(rows: list[np.ndarray], seed: int, epoch: int, keep: int) -> list[np.ndarray]:
+    """Per shard, a mask of the rows an epoch leaves out so that `keep` samples remain (see the module docstring)."""
+    sizes = [len(r) for r in rows]
+    total = sum(sizes)
+    drop = total - keep
+    if drop <= 0:
+        return [np.zeros(n, bool) for n in sizes]
+    position = np.random.default_rng([seed, 0x64726F70]).permutation(total)  # fixed ring over the split's samples
+    left_out = (position - epoch * drop) % total < drop
+    return np.split(left_out, np.cumsum(sizes)[:-1])
+
+
+def epoch_pieces(rows: list[np.ndarray], seed: int, epoch: int, num_consumers: int,
+                 batch_size: int | None = None) -> list[list[Piece]]:
+    """For each consumer, the pieces it reads this epoch, in order; `batch_size` (drop_last) cuts each consumer's
+    share down to whole batches, leaving out this epoch's window of samples."""
+    sizes = consumer_sizes(rows, num_consumers)
+    if batch_size is not None:
+        sizes = [n // batch_size * batch_size for n in sizes]
+        masks = dropped_rows(rows, seed, epoch, sum(sizes))
+        rows = [r[~m] for r, m in zip(rows, masks, strict=True)]
     order = list(range(len(rows)))
     random.Random(f"{seed}:{epoch}:shards").shuffle(order)
-    total = sum(len(rows[i]) for i in order)
-    bounds = [c * total // num_consumers for c in range(num_consumers + 1)]
+    bounds = np.concatenate([[0], np.cumsum(sizes)]).tolist()
     pieces: list[list[Piece]] = [[] for _ in range(num_consumers)]
     pos = 0
     for i in order:

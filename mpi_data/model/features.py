@@ -169,8 +169,10 @@ def save_checkpoint(path: str | Path, model: nn.Module, include_frozen_text: boo
 
 def read_checkpoint(path: str | Path) -> tuple[ModelConfig, dict[str, Tensor], dict[str, Any]]:
     """(config, model state dict without DDP/compile prefixes, whole checkpoint), loaded with weights_only=True."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "model_config" not in ckpt:
+    from mpi_data.train.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    if "model" not in ckpt or "model_config" not in ckpt:
         raise ValueError(f"{path} is not an MPI checkpoint: expected a dict with 'model' and 'model_config'.")
     return ModelConfig.model_validate(ckpt["model_config"]), _strip_wrappers(ckpt["model"]), ckpt
 

@@ -1,18 +1,24 @@
 """`mpi-data validate OUT`: check a build against its index, the schema, its images and itself.
 
 Checks, each reported with the items that fail it:
-  index      index.json present, parseable, totals consistent (read = accepted + rejected)
-  files      every listed shard present with its size, sha256 and sample count; no unlisted shard files
+  index      index.json present and well-formed (`shards.index.BuildIndex`, every shard path confined to the
+             build's parquet/ or wds/ folder), totals consistent (read = accepted + rejected)
+  files      every listed shard present with its size, sha256 and sample count (one read per shard, hashed while
+             read); no unlisted shard files
   schema     every row of every shard is a valid TripletRecord
   images     every image decodes, at the size the record gives
   boxes      every box lies inside its image with positive area and a visible fraction in [0, 1]
   ids        sample_ids unique within each format
   formats    Parquet and WebDataset shards hold the same records and image bytes, shard by shard
   manifest   manifest.parquet holds exactly the shards' records; rejects.parquet holds the rejected count
+
+A check that cannot run (no usable index, no readable shard, a single shard format) says why in `Report.not_run`
+instead of passing with nothing checked.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -20,10 +26,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
-from mpi_data.io import sha256_file
 from mpi_data.records import FRAME_SLOTS, TripletRecord
+from mpi_data.shards.index import BadIndex, ShardEntry, Totals, iter_tar_samples, read_index, shard_path
 
 CHECKS = ("index", "files", "schema", "images", "boxes", "ids", "formats", "manifest")
 MAX_LISTED = 20
@@ -34,6 +41,7 @@ class Report:
     out: Path
     errors: dict[str, list[str]] = field(default_factory=lambda: defaultdict(list))
     checked: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    not_run: dict[str, str] = field(default_factory=dict)  # check -> why it could not run
 
     def fail(self, check: str, message: str) -> None:
         self.errors[check].append(message)
@@ -43,41 +51,40 @@ class Report:
         return not any(self.errors.values())
 
 
-def _read_shard(report: Report, path: Path, fmt: str):
-    """Rows of a shard as (record or None, images); unreadable content is reported, not raised."""
+def _read_shard(report: Report, data: bytes, entry: ShardEntry):
+    """Rows of a shard's bytes as (record or None, images); unreadable content is reported, not raised."""
     from mpi_data.shards.writer import image_column
 
     rows = []
-    if fmt == "parquet":
+    name = entry.file
+    if entry.format == "parquet":
         try:
-            table = pq.read_table(path)
+            table = pq.read_table(pa.BufferReader(data))
         except Exception as e:  # noqa: BLE001 - any reader failure is a finding
-            report.fail("files", f"{path.name}: unreadable Parquet: {e}")
+            report.fail("files", f"{name}: unreadable Parquet: {e}")
             return None
         for i, row in enumerate(table.to_pylist()):
             images = {s: (row.pop(image_column(s), None) or {}).get("bytes") for s in FRAME_SLOTS}
-            rows.append((_record(report, f"{path.name} row {i}", row), images))
+            rows.append((_record(report, f"{name} row {i}", row), images))
         return rows
-    from mpi_data.shards.writer import iter_wds
-
     try:
-        for sample in iter_wds(path):
+        for sample in iter_tar_samples(data):
             key = sample["__key__"]
             images = {s: next((v for k, v in sample.items() if k.startswith(f"{s}.")), None) for s in FRAME_SLOTS}
             raw = sample.get("json")
             rec = None
             if raw is None:
-                report.fail("schema", f"{path.name} key {key}: no json member")
+                report.fail("schema", f"{name} key {key}: no json member")
             else:
                 try:
-                    rec = _record(report, f"{path.name} key {key}", json.loads(raw))
-                except json.JSONDecodeError as e:
-                    report.fail("schema", f"{path.name} key {key}: json member does not parse: {e}")
+                    rec = _record(report, f"{name} key {key}", json.loads(raw))
+                except ValueError as e:
+                    report.fail("schema", f"{name} key {key}: json member does not parse: {e}")
             if rec is not None and rec.sample_id != key:
-                report.fail("ids", f"{path.name}: key {key} holds record {rec.sample_id}")
+                report.fail("ids", f"{name}: key {key} holds record {rec.sample_id}")
             rows.append((rec, images))
     except Exception as e:  # noqa: BLE001 - a truncated or corrupt tar is a finding
-        report.fail("files", f"{path.name}: unreadable tar: {e}")
+        report.fail("files", f"{name}: unreadable tar: {e}")
         return None
     return rows
 
@@ -112,48 +119,53 @@ def _check_sample(report: Report, where: str, rec: TripletRecord, images: dict) 
 def validate(out: Path) -> Report:
     out = Path(out)
     report = Report(out)
-    index_path = out / "index.json"
     try:
-        index = json.loads(index_path.read_text())
-        shards = index["shards"]
-        totals = index["totals"]
-    except (OSError, ValueError, KeyError) as e:
-        report.fail("index", f"{index_path}: missing or unreadable: {e}")
+        index = read_index(out)
+    except BadIndex as e:
+        report.fail("index", str(e))
+        for check in CHECKS[1:]:
+            report.not_run[check] = "no usable index.json"
         return report
     report.checked["index"] += 1
+    totals = index.totals
     _check_accounting(report, totals)
-    if sum(totals["rejected_by_reason"].values()) != totals["rejected"]:
+    if sum(totals.rejected_by_reason.values()) != totals.rejected:
         report.fail("index", "rejected_by_reason does not add up to rejected")
 
-    listed = {s["file"] for s in shards}
+    listed = {s.file for s in index.shards}
     for folder, suffix in (("parquet", ".parquet"), ("wds", ".tar")):
-        for p in sorted((out / folder).glob(f"*{suffix}")) if (out / folder).exists() else []:
+        for p in sorted((out / folder).glob(f"*{suffix}")) if (out / folder).is_dir() else []:
             if f"{folder}/{p.name}" not in listed:
                 report.fail("files", f"{folder}/{p.name} is not listed in index.json")
 
     by_format: dict[str, list[tuple]] = defaultdict(list)  # fmt -> [(shard, rows)]
-    for s in shards:
-        path = out / s["file"]
+    for s in index.shards:
         report.checked["files"] += 1
-        if not path.exists():
-            report.fail("files", f"{s['file']}: listed in index.json but missing")
+        try:
+            data = shard_path(out, s).read_bytes()
+        except BadIndex as e:
+            report.fail("files", str(e))
             continue
-        size = path.stat().st_size
-        if size != s["bytes"]:
-            report.fail("files", f"{s['file']}: {size} bytes, index says {s['bytes']}")
-        if sha256_file(path) != s["sha256"]:
-            report.fail("files", f"{s['file']}: sha256 differs from index.json")
-        rows = _read_shard(report, path, s["format"])
+        except OSError as e:
+            what = "missing" if isinstance(e, FileNotFoundError) else f"unreadable ({e.strerror})"
+            report.fail("files", f"{s.file}: listed in index.json but {what}")
+            continue
+        if len(data) != s.bytes:
+            report.fail("files", f"{s.file}: {len(data)} bytes, index says {s.bytes}")
+        if hashlib.sha256(data).hexdigest() != s.sha256:
+            report.fail("files", f"{s.file}: sha256 differs from index.json")
+        rows = _read_shard(report, data, s)
+        del data
         if rows is None:
             continue
-        if len(rows) != s["samples"]:
-            report.fail("files", f"{s['file']}: {len(rows)} samples, index says {s['samples']}")
+        if len(rows) != s.samples:
+            report.fail("files", f"{s.file}: {len(rows)} samples, index says {s.samples}")
         for rec, images in rows:
             if rec is not None:
-                _check_sample(report, f"{s['file']} {rec.sample_id}", rec, images)
-                if rec.split != s["split"]:
-                    report.fail("schema", f"{s['file']} {rec.sample_id}: split {rec.split} in a {s['split']} shard")
-        by_format[s["format"]].append((s, rows))
+                _check_sample(report, f"{s.file} {rec.sample_id}", rec, images)
+                if rec.split != s.split:
+                    report.fail("schema", f"{s.file} {rec.sample_id}: split {rec.split} in a {s.split} shard")
+        by_format[s.format].append((s, rows))
 
     for fmt, items in by_format.items():
         seen: dict[str, str] = {}
@@ -163,31 +175,36 @@ def validate(out: Path) -> Report:
                 if rec is None:
                     continue
                 if rec.sample_id in seen:
-                    report.fail("ids", f"{rec.sample_id} appears in {seen[rec.sample_id]} and {s['file']}")
-                seen.setdefault(rec.sample_id, s["file"])
-        if sum(len(r) for _, r in items) != totals["accepted"]:
+                    report.fail("ids", f"{rec.sample_id} appears in {seen[rec.sample_id]} and {s.file}")
+                seen.setdefault(rec.sample_id, s.file)
+        if sum(len(r) for _, r in items) != totals.accepted:
             report.fail("index", f"{fmt} shards hold {sum(len(r) for _, r in items)} samples, index says "
-                                 f"{totals['accepted']} accepted")
+                                 f"{totals.accepted} accepted")
 
+    why = "no shards listed (a --manifest-only build)" if not index.shards else "no shard could be read"
+    for check in ("schema", "images", "boxes", "ids"):
+        if not report.checked.get(check) and not report.errors.get(check):
+            report.not_run[check] = why if not by_format else "the shards hold no samples"
+    if len(by_format) < 2:
+        report.not_run["formats"] = why if not by_format else f"only {next(iter(by_format))} shards to compare"
     _compare_formats(report, by_format)
     _check_manifest(report, out, by_format, totals)
     return report
 
 
-def _check_accounting(report: Report, t: dict) -> None:
+def _check_accounting(report: Report, t: Totals) -> None:
     """actions read = accepted + rejected (keyframes); with several samples per action, the two halves of it."""
-    if "candidates" not in t:
-        if t["actions_read"] != t["accepted"] + t["rejected"]:
-            report.fail("index", f"actions read {t['actions_read']} != accepted {t['accepted']} + rejected "
-                                 f"{t['rejected']}")
+    if t.candidates is None:
+        if t.actions_read != t.accepted + t.rejected:
+            report.fail("index", f"actions read {t.actions_read} != accepted {t.accepted} + rejected {t.rejected}")
         return
-    ann_rejected = sum(t["annotation_rejected_by_reason"].values())
-    if t["actions_read"] != t["annotations_accepted"] + ann_rejected:
-        report.fail("index", f"actions read {t['actions_read']} != {t['annotations_accepted']} accepted + "
+    ann_rejected = sum(t.annotation_rejected_by_reason.values())
+    if t.actions_read != t.annotations_accepted + ann_rejected:
+        report.fail("index", f"actions read {t.actions_read} != {t.annotations_accepted} accepted + "
                              f"{ann_rejected} rejected by the annotation stage")
-    if t["candidates"] != t["accepted"] + t["rejected"] - ann_rejected:
-        report.fail("index", f"{t['candidates']} candidates != accepted {t['accepted']} + "
-                             f"{t['rejected'] - ann_rejected} rejected by the frame stage")
+    if t.candidates != t.accepted + t.rejected - ann_rejected:
+        report.fail("index", f"{t.candidates} candidates != accepted {t.accepted} + "
+                             f"{t.rejected - ann_rejected} rejected by the frame stage")
 
 
 def _flat(items) -> list[tuple]:
@@ -211,7 +228,7 @@ def _compare_formats(report: Report, by_format: dict) -> None:
             report.fail("formats", f"{x.sample_id}: image bytes differ between {fa} and {fb}")
 
 
-def _check_manifest(report: Report, out: Path, by_format: dict, totals: dict) -> None:
+def _check_manifest(report: Report, out: Path, by_format: dict, totals: Totals) -> None:
     report.checked["manifest"] += 1
     try:
         manifest = [TripletRecord.model_validate(r) for r in pq.read_table(out / "manifest.parquet").to_pylist()]
@@ -219,8 +236,8 @@ def _check_manifest(report: Report, out: Path, by_format: dict, totals: dict) ->
     except Exception as e:  # noqa: BLE001
         report.fail("manifest", f"manifest.parquet / rejects.parquet unreadable: {e}")
         return
-    if rejected != totals["rejected"]:
-        report.fail("manifest", f"rejects.parquet has {rejected} rows, index says {totals['rejected']} rejected")
+    if rejected != totals.rejected:
+        report.fail("manifest", f"rejects.parquet has {rejected} rows, index says {totals.rejected} rejected")
     if by_format:
         shard_records = {r.sample_id: r for r, _ in _flat(next(iter(sorted(by_format.items())))[1]) if r}
         mine = {r.sample_id: r for r in manifest}

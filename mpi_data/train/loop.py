@@ -17,6 +17,7 @@ What a run writes under `run_dir` (rank 0 only):
 
     config.json           the TrainConfig of the run
     metrics.jsonl         one line per logged step: step, epoch, lr, loss and each loss term, samples_per_s
+                          (and corrupt_skipped, the samples skipped so far, with loader.on_corrupt = "skip")
     loss.png              the loss curves
     ckpt-{step:07d}.pt    every `checkpoint_every` steps and at the end, written atomically
     last.pt               a copy of the newest checkpoint: what `resume=True` continues from, and what
@@ -29,8 +30,8 @@ the learning rate is a pure function of the step (`lr_at`) and the loader resume
 
 Steps per epoch are the same on every rank: ranks' shares of the split differ by at most one sample, so their
 loaders may differ by one batch; each epoch every rank takes `steps_per_epoch x accumulation` batches, with
-`steps_per_epoch` derived from the smallest rank (the loader drops each worker's partial batch by default, and the
-few batches past that count are skipped for that epoch). No rank waits for a collective the others never reach.
+`steps_per_epoch` derived from the smallest rank (the loader cuts each worker's share to whole batches by default,
+leaving out other samples each epoch, and the few batches past that count are skipped for that epoch). No rank waits for a collective the others never reach.
 """
 
 from __future__ import annotations
@@ -59,6 +60,8 @@ from mpi_data.loader.dataset import TripletLoader, TripletStream
 from mpi_data.model import MPI
 from mpi_data.model.features import FROZEN_TEXT_PREFIX, checkpoint_dict, load_into
 from mpi_data.model.text import load_tokenizer
+from mpi_data.shards.index import read_index
+from mpi_data.train.checkpoint import load_checkpoint
 from mpi_data.train.config import TrainConfig
 from mpi_data.train.plot import draw_loss_curve
 
@@ -162,11 +165,7 @@ def setup_processes(device: str = "auto") -> Processes:
 
 def build_frames_variant(shards: Path) -> str:
     """The frames variant a build was made with: its index.json `recipe.frames.variant` (default 'keyframes')."""
-    index_path = Path(shards) / "index.json"
-    if not index_path.exists():
-        raise FileNotFoundError(f"{index_path} not found: --shards must name a finished mpi-data build")
-    recipe = json.loads(index_path.read_text()).get("recipe") or {}
-    return (recipe.get("frames") or {}).get("variant", "keyframes")
+    return read_index(shards).frames_variant
 
 
 def check_frames(shards: Path, frames: str) -> None:
@@ -256,7 +255,7 @@ def _atomic_text(path: Path, text: str) -> None:
 
 def read_run_checkpoint(path: Path) -> dict:
     """A training checkpoint, loaded with weights_only=True onto the CPU."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt = load_checkpoint(path)
     missing = [k for k in ("model", "model_config", "optimizer", "step", "loader", "config") if k not in ckpt]
     if missing:
         raise ValueError(f"{path} is not a training checkpoint (missing {missing}); resume needs a last.pt "
@@ -265,8 +264,10 @@ def read_run_checkpoint(path: Path) -> dict:
 
 
 def _check_resumable(cfg: TrainConfig, ckpt: dict, world_size: int, path: Path) -> None:
-    saved = ckpt["config"]
+    saved = copy.deepcopy(ckpt["config"])
     now = cfg.model_dump(mode="json")
+    for c in (saved, now):  # what to do with a corrupt sample may change on resume
+        (c.get("loader") or {}).pop("on_corrupt", None)
     differ = [k for k in RESUME_MUST_MATCH if saved.get(k) != now.get(k)]
     if differ:
         raise ValueError(f"{path} was written with other settings for {differ}; resume with the run's own "
@@ -299,6 +300,7 @@ class TrainResult:
     checkpoint: Path | None = None
     metrics: Path | None = None
     plot: Path | None = None
+    corrupt: list[str] = field(default_factory=list)  # samples skipped by loader.on_corrupt="skip", one line each
     model: MPI | None = field(default=None, repr=False, compare=False)
 
 
@@ -403,7 +405,8 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
                     lr = lr_at(step, schedule)
                     for group in optimizer.param_groups:
                         group["lr"] = lr
-                    sums, samples = _accumulate(model, batches, accumulation, procs, autocast, on_batch)
+                    sums, samples = _accumulate(model, batches, accumulation, procs, autocast, on_batch,
+                                                loader.corrupt)
                     window_samples += samples
                     if cfg.grad_clip is not None:
                         torch.nn.utils.clip_grad_norm_(raw.parameters(), cfg.grad_clip)
@@ -416,6 +419,8 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
                         record.update(_reduce_losses(sums, procs))
                         now = time.perf_counter()
                         record["samples_per_s"] = window_samples / max(now - window_start, 1e-9)
+                        if cfg.loader.on_corrupt == "skip":
+                            record["corrupt_skipped"] = len(loader.corrupt)
                         window_start, window_samples = now, 0
                         if procs.master:
                             history.append(record)
@@ -442,18 +447,26 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
     if procs.distributed:
         dist.barrier()
     result.step = step
+    result.corrupt = list(loader.corrupt)
+    if loader.corrupt:
+        logger.warning("%d corrupt sample(s) skipped on rank %d; first: %s", len(loader.corrupt), rank,
+                       loader.corrupt[0])
     result.model = raw
     return result
 
 
 def _accumulate(model: torch.nn.Module, batches: Iterator[dict], accumulation: int, procs: Processes, autocast,
-                on_batch: Callable[[dict], None] | None) -> tuple[dict[str, torch.Tensor], int]:
+                on_batch: Callable[[dict], None] | None, corrupt: list[str]) -> tuple[dict[str, torch.Tensor], int]:
     """Forward and backward over `accumulation` micro-batches; (mean loss terms as tensors, samples over ranks)."""
     sums: dict[str, torch.Tensor] = {}
     samples = 0
     for micro in range(accumulation):
         batch = next(batches, None)
         if batch is None:
+            if corrupt:
+                raise ValueError(f"the loader ran short of this epoch's batches after {len(corrupt)} corrupt "
+                                 f"sample(s) were skipped (first: {corrupt[0]}); repair or rebuild the shards "
+                                 "(`mpi-data validate` lists every damaged one)")
             raise RuntimeError(f"the loader ran out after {micro} of {accumulation} micro-batches: the steps per "
                                "epoch do not match the loader's length")
         if on_batch is not None:

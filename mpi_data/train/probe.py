@@ -21,7 +21,6 @@ order, fixed crops, a closed-form fit, and the ridge strength chosen by k-fold c
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,6 +33,7 @@ from torch import Tensor
 from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
 from mpi_data.model.features import Encoder, load_encoder
 from mpi_data.model.losses import box_cxcywh_to_xyxy
+from mpi_data.shards.index import read_index
 
 logger = logging.getLogger(__name__)
 
@@ -149,10 +149,7 @@ def choose_ridge(x: Tensor, y: Tensor, folds: int) -> float:
 
 def build_splits(shards: Path) -> set[str]:
     """The splits that have shards in a build."""
-    index_path = Path(shards) / "index.json"
-    if not index_path.exists():
-        raise FileNotFoundError(f"{index_path} not found: --shards must name a finished mpi-data build")
-    return {s["split"] for s in json.loads(index_path.read_text())["shards"] if s["samples"]}
+    return {s.split for s in read_index(shards).shards if s.samples}
 
 
 def in_holdout(sample_id: str, share: float = HOLDOUT) -> bool:

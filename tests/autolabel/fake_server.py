@@ -2,7 +2,8 @@
 
 `behave(n, body)` decides each reply from the request number (0, 1, ...) and its parsed JSON body and returns a
 `Reply` (status, body, headers, delay before answering). The server records every request (body, headers, arrival
-time) and the peak number of requests being handled at once.
+time, method, path) and the peak number of requests being handled at once. `host` picks the loopback address it
+listens on (127.0.0.1, 127.0.0.2, ...), so a test can stand up two distinct hosts.
 """
 
 from __future__ import annotations
@@ -38,10 +39,11 @@ class Seen:
     body: dict
     headers: dict
     at: float
+    method: str = "POST"
 
 
 class FakeChatServer:
-    def __init__(self, behave: Callable[[int, dict], Reply]):
+    def __init__(self, behave: Callable[[int, dict], Reply], host: str = "127.0.0.1"):
         self.behave = behave
         self.requests: list[Seen] = []
         self.in_flight = 0
@@ -65,7 +67,7 @@ class FakeChatServer:
                         body = json.loads(raw)
                     except ValueError:
                         body = {}
-                    server.requests.append(Seen(body, dict(self.headers), time.monotonic()))
+                    server.requests.append(Seen(body, dict(self.headers), time.monotonic(), self.command))
                 try:
                     if self.path != "/v1/chat/completions":
                         reply = Reply(404, {"error": f"no route {self.path}"})
@@ -86,12 +88,14 @@ class FakeChatServer:
                     with server._lock:
                         server.in_flight -= 1
 
+            do_GET = do_POST  # a client that follows a redirect may turn the POST into a GET
+
         class Server(ThreadingHTTPServer):
             daemon_threads = True
             request_queue_size = 256
 
-        self.httpd = Server(("127.0.0.1", 0), Handler)
-        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
+        self.httpd = Server((host, 0), Handler)
+        self.url = f"http://{host}:{self.httpd.server_address[1]}/v1"
         self._thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
 
     def __enter__(self) -> FakeChatServer:

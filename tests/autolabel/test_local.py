@@ -188,7 +188,7 @@ def test_output_folder_rules(source, tmp_path):
         autolabel(config(source, foreign, "unused"))
     with pytest.raises(ValueError, match="new folder"):
         autolabel(config(source, source, "unused"))
-    with pytest.raises(FileNotFoundError, match="not a built dataset"):
+    with pytest.raises(BadIndex, match="not a finished mpi-data build"):
         autolabel(config(tmp_path / "nothing", tmp_path / "o", "unused"))
     assert not (tmp_path / "o").exists()
 

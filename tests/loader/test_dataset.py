@@ -21,6 +21,7 @@ from mpi_data.loader.dataset import (
 from mpi_data.records import Box, Frame, Geometry, Source, Text, TripletRecord
 from mpi_data.shards.tables import write_records
 from mpi_data.shards.writer import Sample, parquet_name, wds_name, write_parquet_shard, write_wds_shard
+from tests.shards.helpers import index_of
 
 SLOT_VALUE = {"init": 40, "trans": 120, "final": 200}  # grey level of each slot's background
 
@@ -64,7 +65,7 @@ def build(tmp_path, sizes, fmt="parquet", **kw):
         else:
             shards.append(write_wds_shard(out, wds_name("train", k), "train", samples))
     write_records(out / "manifest.parquet", TripletRecord, records)
-    (out / "index.json").write_text(json.dumps({"shards": [s.to_json() for s in shards]}))
+    (out / "index.json").write_text(json.dumps(index_of(shards)))
     return out, i
 
 

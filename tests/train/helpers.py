@@ -17,6 +17,7 @@ import numpy as np
 from mpi_data.records import Box, Frame, Geometry, Source, Text, TripletRecord
 from mpi_data.shards.tables import write_records
 from mpi_data.shards.writer import Sample, parquet_name, write_parquet_shard
+from tests.shards.helpers import index_of
 
 COLOURS = {"red": (220, 40, 40), "green": (40, 200, 60), "blue": (40, 70, 220), "yellow": (230, 210, 40)}
 
@@ -66,6 +67,6 @@ def make_build(out: Path, n_train: int = 48, n_val: int = 16, size: int = 32, sh
         records += [s.record for s in samples]
     write_records(out / "manifest.parquet", TripletRecord, records)
     frames = {"image_size": size, "crop": "center"} | ({"variant": variant} if variant else {})
-    index = {"recipe": {"frames": frames}, "shards": [s.to_json() for s in shards]}
+    index = {"recipe": {"frames": frames}, **index_of(shards)}
     (out / "index.json").write_text(json.dumps(index))
     return out

@@ -1,0 +1,193 @@
+"""`index.json` of a build, read one way by every command, and shards read only as the index vouches for them.
+
+A build folder is data: it can be copied, edited or damaged. `read_index(OUT)` parses the index into `BuildIndex`
+and refuses, with one line naming the entry, anything malformed and any shard path that is not a plain file name in
+the build's own `parquet/` (for Parquet shards) or `wds/` (for tars): no absolute path, no `..`, no hidden or nested
+name, no symlink that resolves outside that folder. So nothing outside OUT is opened or written because of what an
+index says.
+
+`read_shard(OUT, entry)` reads a shard once, hashing while it reads, and returns its bytes only when their size and
+sha256 are the ones the index records; `CorruptShard` otherwise. Parsing then works on those bytes (no second pass).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import re
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+INDEX = "index.json"
+FOLDERS = {"parquet": ("parquet", ".parquet"), "wds": ("wds", ".tar")}  # format -> (folder, suffix)
+NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+READ_CHUNK = 1 << 20
+
+
+class BadIndex(ValueError):
+    """index.json is missing, malformed, or names a path the build does not own."""
+
+
+class CorruptShard(ValueError):
+    """A shard or one of its samples is not what the index and the record say (one line: shard, sample, reason)."""
+
+
+class ShardEntry(BaseModel):
+    """One shard file as the index lists it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    file: str = Field(description="path relative to OUT: parquet/NAME.parquet or wds/NAME.tar")
+    format: Literal["parquet", "wds"]
+    split: str = Field(min_length=1)
+    samples: int = Field(ge=0)
+    bytes: int = Field(ge=0)
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+    @model_validator(mode="after")
+    def _plain_name_in_its_folder(self) -> ShardEntry:
+        folder, suffix = FOLDERS[self.format]
+        head, sep, name = self.file.partition("/")
+        if head != folder or not sep or not NAME_RE.match(name) or not name.endswith(suffix):
+            raise ValueError(f"file {self.file!r} is not a plain name in the build's {folder}/ folder "
+                             f"({folder}/NAME{suffix})")
+        return self
+
+
+class Totals(BaseModel):
+    """What ingest counted; the fields `validate` reconciles with the shards, manifest and rejects."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+    actions_read: int = Field(ge=0)
+    accepted: int = Field(ge=0)
+    rejected: int = Field(ge=0)
+    rejected_by_reason: dict[str, int]
+    annotations_accepted: int | None = Field(None, ge=0)
+    candidates: int | None = Field(None, ge=0)
+    annotation_rejected_by_reason: dict[str, int] | None = None
+
+    @model_validator(mode="after")
+    def _stage_counts_together(self) -> Totals:
+        if self.candidates is not None and (self.annotations_accepted is None
+                                            or self.annotation_rejected_by_reason is None):
+            raise ValueError("candidates is given without annotations_accepted and annotation_rejected_by_reason")
+        return self
+
+
+class BuildIndex(BaseModel):
+    """The parts of index.json readers rely on; every other entry (recipe, sources, lineage, ...) is kept as is."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+    totals: Totals
+    shards: list[ShardEntry]
+    recipe: dict | None = None
+
+    @field_validator("shards")
+    @classmethod
+    def _unique_files(cls, v: list[ShardEntry]) -> list[ShardEntry]:
+        seen: set[str] = set()
+        for i, s in enumerate(v):
+            if s.file in seen:
+                raise ValueError(f"shards[{i}]: {s.file} is listed twice")
+            seen.add(s.file)
+        return v
+
+    @property
+    def frames_variant(self) -> str:
+        return ((self.recipe or {}).get("frames") or {}).get("variant", "keyframes")
+
+
+def _one_line(e: ValidationError) -> str:
+    first = e.errors()[0]
+    where = ".".join(str(p) for p in first["loc"]) or "top level"
+    more = f" (and {e.error_count() - 1} more)" if e.error_count() > 1 else ""
+    return f"{where}: {first['msg']}{more}"
+
+
+def read_index(out: Path) -> BuildIndex:
+    """The build's index, checked; `BadIndex` with one line naming the file and the bad entry otherwise."""
+    return read_index_bytes(out)[0]
+
+
+def read_index_bytes(out: Path) -> tuple[BuildIndex, bytes]:
+    """`read_index` and the exact bytes it parsed (for lineage hashes and copies of the whole index)."""
+    path = Path(out) / INDEX
+    if not path.is_file():
+        raise BadIndex(f"{path} not found: {out} is not a finished mpi-data build")
+    try:
+        data = path.read_bytes()
+        index = BuildIndex.model_validate(json.loads(data))
+    except (OSError, ValueError) as e:
+        reason = _one_line(e) if isinstance(e, ValidationError) else f"{type(e).__name__}: {e}"
+        raise BadIndex(f"{path}: {reason}") from None
+    for i, s in enumerate(index.shards):
+        _confined(out, s, f"{path}: shards[{i}]")
+    return index, data
+
+
+def _confined(out: Path, entry: ShardEntry, where: str) -> Path:
+    folder = (Path(out) / FOLDERS[entry.format][0]).resolve()
+    target = (Path(out) / entry.file).resolve()
+    if target.parent != folder or Path(out).resolve() not in folder.parents:
+        raise BadIndex(f"{where}: {entry.file} resolves to {target}, outside the build's "
+                       f"{FOLDERS[entry.format][0]}/ folder")
+    return target
+
+
+def shard_path(out: Path, entry: ShardEntry) -> Path:
+    """Where a listed shard lives, confined to OUT (checked again: the folder may have changed since the read)."""
+    return _confined(out, entry, f"{Path(out) / INDEX}")
+
+
+def read_shard(out: Path, entry: ShardEntry) -> bytes:
+    """The shard's bytes, read once and hashed while read; `CorruptShard` when size or sha256 differ from the index."""
+    path = shard_path(out, entry)
+    h, chunks, size = hashlib.sha256(), [], 0
+    try:
+        with open(path, "rb") as f:
+            while chunk := f.read(READ_CHUNK):
+                h.update(chunk)
+                chunks.append(chunk)
+                size += len(chunk)
+    except OSError as e:
+        raise CorruptShard(f"{entry.file}: cannot be read ({e.strerror or e})") from None
+    if size != entry.bytes:
+        raise CorruptShard(f"{entry.file}: {size} bytes, index.json says {entry.bytes}")
+    if h.hexdigest() != entry.sha256:
+        raise CorruptShard(f"{entry.file}: sha256 differs from index.json (the file changed after the build)")
+    return b"".join(chunks)
+
+
+def iter_tar_samples(data: bytes) -> Iterator[dict]:
+    """Raw samples ({__key__, member: bytes}) of a tar held in memory, grouped by webdataset's own rules."""
+    from webdataset.tariterators import group_by_keys, tar_file_iterator
+
+    members = ({**m, "__url__": "memory"} for m in tar_file_iterator(io.BytesIO(data)))
+    for sample in group_by_keys(members):
+        sample.pop("__url__", None)
+        yield sample
+
+
+def read_samples(out: Path, entry: ShardEntry) -> list:
+    """(record, images) of every sample of a verified shard; `CorruptShard` when it cannot be trusted or parsed."""
+    from mpi_data.shards.writer import read_parquet_shard, read_wds_shard
+
+    data = read_shard(out, entry)
+    try:
+        samples = (read_parquet_shard if entry.format == "parquet" else read_wds_shard)(data)
+    except Exception as e:  # noqa: BLE001 - whatever the parser says, it is about this shard
+        raise CorruptShard(f"{entry.file}: does not parse: {_first_line(e)}") from None
+    if len(samples) != entry.samples:
+        raise CorruptShard(f"{entry.file}: {len(samples)} samples, index.json says {entry.samples}")
+    return samples
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0][:200] if text else ''}"
