@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +17,7 @@ from mpi_data.autolabel.backend import Answer, CaptionRequest
 from mpi_data.autolabel.captions import Failure
 from mpi_data.autolabel.local import TransformersCaptioner
 from mpi_data.records import TripletRecord
+from mpi_data.shards.index import BadIndex
 from mpi_data.shards.tables import read_records
 from mpi_data.shards.validate import validate
 from mpi_data.shards.writer import read_parquet_shard, read_wds_shard
@@ -219,3 +221,17 @@ def test_a_failing_batch_costs_only_its_bad_sample():
     got = {r.sample_id: a for r, a in cap.stream(reqs)}
     assert got["a"] == Answer(text="caption of a") and got["d"].text == "caption of d"
     assert got["bad"].error == Failure.model_error and "out of memory" in got["bad"].detail
+
+
+@pytest.mark.parametrize("name", ["../../../x/s/src/parquet/train-00000-of-00001.parquet", "/etc/passwd"])
+def test_an_index_naming_files_outside_the_parent_is_refused_before_anything_is_written(source, tmp_path, name):
+    src = tmp_path / "x" / "s" / "src"
+    shutil.copytree(source, src)
+    index = json.loads((src / "index.json").read_text())
+    index["shards"][0]["file"] = name
+    (src / "index.json").write_text(json.dumps(index))
+    out = tmp_path / "a" / "b" / "c" / "out"
+    before = sorted(p for p in tmp_path.rglob("*"))
+    with pytest.raises(BadIndex, match=r"index.json: shards\.0: .*not a plain name"):
+        autolabel(config(src, out, "unused"))
+    assert sorted(p for p in tmp_path.rglob("*")) == before

@@ -200,3 +200,31 @@ def test_autolabel_through_a_server(source, tmp_path, monkeypatch):
     sent = {base64.b64decode(p["image_url"]["url"].split(",", 1)[1]) for r in srv.requests
             for p in r.body["messages"][0]["content"] if p["type"] == "image_url"}
     assert sent <= stored and len(sent) == 28
+
+
+@pytest.mark.parametrize("status", [301, 302, 303, 307, 308])
+def test_a_redirect_is_not_followed_and_the_key_stays_with_the_named_host(status):
+    """A server on 127.0.0.1 redirects to one on 127.0.0.2: nothing reaches the second host, the answer is a failure."""
+    with FakeChatServer(say("from elsewhere"), host="127.0.0.2") as other:
+        target = f"{other.url}/chat/completions"
+        with FakeChatServer(lambda n, body: Reply(status, b"moved", {"Location": target})) as named:
+            ans = client(named.url, api_key="sk-secret", max_retries=2).complete(CONTENT)
+    assert other.requests == []
+    assert len(named.requests) == 1 and named.requests[0].headers["Authorization"] == "Bearer sk-secret"
+    assert ans.error == Failure.http_error and ans.text is None and ans.attempts == 1
+    assert f"HTTP {status}: redirect to {target} not followed" in ans.detail and "sk-secret" not in ans.detail
+
+
+def test_autolabel_stores_no_answer_from_a_redirect(source, tmp_path, monkeypatch):
+    monkeypatch.setenv("TEST_VLM_KEY", "sk-local")
+    with FakeChatServer(say("a caption from another host"), host="127.0.0.2") as other:
+        moved = Reply(302, b"", {"Location": f"{other.url}/chat/completions"})
+        with FakeChatServer(lambda n, body: moved) as named:
+            cfg = AutolabelConfig(src=source, out=tmp_path / "out", backend="openai", model="served-model",
+                                  url=named.url, mode="replace", concurrency=2, api_key_env="TEST_VLM_KEY")
+            result = autolabel(cfg)
+    assert other.requests == [] and len(named.requests) == 14
+    assert result.captions_written == 0 and result.caption_failures_by_reason == {"http_error": 14}
+    texts = {r.sample_id: r.text for r in read_records(source / "manifest.parquet", TripletRecord)}
+    for rec in read_records(tmp_path / "out" / "manifest.parquet", TripletRecord):
+        assert rec.text == texts[rec.sample_id]
