@@ -191,3 +191,25 @@ def test_box_safe_random_crop_on_uncropped_frames_keeps_the_box(tmp_path):
             cx, cy, w, h = (box * 32).tolist()
             assert xs.min() == pytest.approx(cx - w / 2, abs=1) and xs.max() + 1 == pytest.approx(cx + w / 2, abs=1)
             assert ys.min() == pytest.approx(cy - h / 2, abs=1) and w == pytest.approx(16, abs=0.01)
+
+
+def test_drop_last_leaves_out_other_samples_each_epoch(tmp_path):
+    """2 ranks x batches of 16 over 116 samples: 96 seen per epoch; the 20 left out change, so two epochs see all."""
+    out, n = build(tmp_path, [40, 40, 36])
+    cfg = LoaderConfig(batch_size=16, shuffle_buffer=32, image_size=32, drop_last=True)
+    seen = []
+    for epoch in range(3):
+        numbers = []
+        for rank in range(2):
+            loader = TripletLoader(TripletStream(out, "train", cfg, rank=rank, world_size=2))
+            loader.set_epoch(epoch)
+            batches = list(loader)
+            assert len(batches) == len(loader) == 3 and all(len(b["sample_id"]) == 16 for b in batches)
+            # the sample's number is in the top-left pixel of every decoded image
+            numbers += [int(t[0, 0, 0]) + 256 * int(t[1, 0, 0]) for b in batches for t in b["target"]]
+        assert len(numbers) == len(set(numbers)) == 96
+        seen.append(set(numbers))
+    left_out = [set(range(n)) - s for s in seen]
+    assert all(len(x) == 20 for x in left_out)
+    assert not left_out[0] & left_out[1] and not left_out[1] & left_out[2]
+    assert seen[0] | seen[1] == set(range(n))
