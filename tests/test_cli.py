@@ -77,3 +77,38 @@ def test_autolabel_a_real_build_then_validate(builds, tmp_path, tiny_vlm_folder)
     index = json.loads((out / "index.json").read_text())
     assert index["lineage"]["parent"].endswith(builds("clips").name)
     assert runner.invoke(app, ["validate", str(out)]).exit_code == 0
+
+
+def _error_line(output: str) -> str:
+    """The single `error:` line of a failed command (rich may wrap it: joined back here)."""
+    assert "Traceback" not in output
+    text = " ".join(output.split())
+    assert text.count("error:") == 1
+    return text
+
+
+def test_damaged_builds_and_files_are_one_line_errors(tmp_path):
+    from tests.train.helpers import make_build
+
+    out = make_build(tmp_path / "b", n_train=16, n_val=0, size=32)
+    res = runner.invoke(app, ["validate", str(tmp_path)])
+    text = " ".join(res.output.split())
+    assert res.exit_code == 1 and "Traceback" not in res.output and " ok " not in text
+    assert text.count("not run: no usable index.json") == 7 and "is not a finished mpi-data build" in text
+
+    index = json.loads((out / "index.json").read_text())
+    shard = out / index["shards"][0]["file"]
+    shard.write_bytes(shard.read_bytes()[:-5])
+    res = runner.invoke(app, ["train", "--shards", str(out), "--config", "pipelines/mpi-tiny.toml",
+                              "--run", str(tmp_path / "run"), "--max-steps", "1"])
+    assert res.exit_code == 1 and f"{index['shards'][0]['file']}: " in _error_line(res.output)
+
+    (tmp_path / "last.pt").write_text("not a checkpoint")
+    res = runner.invoke(app, ["probe", "--checkpoint", str(tmp_path / "last.pt"), "--shards", str(out)])
+    assert res.exit_code == 1 and "is not a checkpoint torch can load safely" in _error_line(res.output)
+
+    index["shards"][0]["file"] = "/etc/passwd"
+    (out / "index.json").write_text(json.dumps(index))
+    for cmd in (["inspect", str(out)], ["probe", "--checkpoint", str(tmp_path / "last.pt"), "--shards", str(out)]):
+        res = runner.invoke(app, cmd)
+        assert res.exit_code == 1 and "not a plain name" in _error_line(res.output)

@@ -210,3 +210,41 @@ def test_det_target_picks_the_box_of_the_seen_or_unseen_frame(tiny_train, toy_bu
     seen = _batches(apply_ablation(cfg, det_target="seen"), toy_build, tmp_path / "b")
     assert [b["sample_id"] for b in unseen] == [b["sample_id"] for b in seen]
     assert not torch.equal(torch.cat([b["box"] for b in unseen]), torch.cat([b["box"] for b in seen]))
+
+
+# ---- damaged shards --------------------------------------------------------------------------------------------------
+
+def _damaged_copy(toy_build, tmp_path) -> tuple[Path, str]:
+    import shutil
+
+    out = tmp_path / "damaged"
+    shutil.copytree(toy_build, out)
+    name = json.loads((out / "index.json").read_text())["shards"][1]["file"]
+    data = bytearray((out / name).read_bytes())
+    data[len(data) // 2] ^= 0x01
+    (out / name).write_bytes(bytes(data))
+    return out, name
+
+
+def test_train_stops_on_a_damaged_shard_with_one_line(tiny_train, toy_build, tmp_path):
+    out, name = _damaged_copy(toy_build, tmp_path)
+    with pytest.raises(ValueError) as e:
+        train(tiny_train(), out, tmp_path / "run")
+    assert str(e.value) == f"{name}: sha256 differs from index.json (the file changed after the build)"
+
+
+def test_train_with_skip_counts_the_skipped_samples_in_metrics_and_result(tiny_train, toy_build, tmp_path):
+    out, name = _damaged_copy(toy_build, tmp_path)
+    seen = []
+    result = train(tiny_train(loader={"on_corrupt": "skip"}), out, tmp_path / "run", on_batch=seen.append)
+    assert result.step == 4 and len(result.corrupt) == 16
+    assert all(m.startswith(f"{name}: sha256 differs") for m in result.corrupt)
+    assert read_metrics(tmp_path / "run" / "metrics.jsonl")[-1]["corrupt_skipped"] == 16
+    damaged = {r.sample_id for r in _records_of(toy_build, name)}
+    assert not damaged & {sid for b in seen for sid in b["sample_id"]}
+
+
+def _records_of(build, name):
+    from mpi_data.shards.writer import read_parquet_shard
+
+    return [r for r, _ in read_parquet_shard(build / name)]
