@@ -1,6 +1,7 @@
-"""Loader throughput per core against plain webdataset and the JPEG-decode floor, and peak RSS while reading.
+"""Loader throughput per core against plain webdataset and the JPEG-decode floor, the cost of verifying shards, and
+peak RSS while reading.
 
-    python benchmarks/loader.py [--samples 2000] [--batch 32]
+    python benchmarks/loader.py [--samples 2000] [--batch 32] [--repeats 3]
 
 Writes WebDataset and Parquet shards of `--samples` synthetic samples (three 224x224 JPEGs at q95 with a textured,
 camera-like content, about the size of real frames) under --work, then, each in a fresh process pinned to one core
@@ -8,15 +9,20 @@ camera-like content, about the size of real frames) under --work, then, each in 
   ours-wds / ours-parquet   TripletStream + TripletLoader, num_workers=0: read, shuffle, decode 3 JPEGs (cv2),
                             choose the target, build uint8 tensors, the box, and batch
   webdataset                webdataset.WebDataset(tars).map(decode the 3 JPEGs with cv2 + to tensors), batched
+  ours-*-unverified         the same loader with the shard's sha256 not computed (a plain read instead of the
+                            hashing one): what verifying every shard as it is read costs
   floor                     cv2.imdecode of the same JPEG bytes, already in memory, nothing else
-Prints samples/s, ours / webdataset, ours / floor, and the peak RSS of each reader at --samples and 4x --samples
-(the RSS should not grow with the dataset).
+Runs are paired: each repeat runs every reader back to back, so the verified / unverified ratio is taken per repeat
+(the machine's load changes between repeats, less within one); its min and median over the repeats are printed.
+Prints samples/s (best repeat), ours / webdataset, ours / floor, the verification ratios, and the peak RSS of each
+reader at --samples and 4x --samples (the RSS should not grow with the dataset, only with the shard size).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -94,6 +100,10 @@ def _child(kind: str, out: str, batch: int) -> dict:
     n = 0
     if kind.startswith("ours"):
         fmt = kind.split("-")[1]
+        if kind.endswith("-unverified"):
+            import mpi_data.loader.dataset as loader_dataset
+
+            loader_dataset.read_shard = lambda out, entry: (Path(out) / entry.file).read_bytes()
         cfg = LoaderConfig(batch_size=batch, format=fmt, shuffle_buffer=256)
         for b in TripletLoader(TripletStream(Path(out), "train", cfg), num_workers=0):
             n += len(b["sample_id"])
@@ -132,18 +142,22 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="interleaved runs per reader; the best is kept")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "mpi-data-bench-loader")
     args = ap.parse_args()
-    kinds = ("floor", "webdataset", "ours-wds", "ours-parquet")
+    kinds = ("floor", "webdataset", "ours-wds", "ours-wds-unverified", "ours-parquet", "ours-parquet-unverified")
     results = {}
+    paired: dict[str, list[float]] = {"wds": [], "parquet": []}  # verified / unverified seconds, per repeat
     for n in (args.samples, 4 * args.samples):
         out = args.work / f"ds-{n}"
-        if not (out / "index.json").exists():
+        if not (out / "index.json").exists() or "totals" not in json.loads((out / "index.json").read_text()):
             make_dataset(out, n)
         best: dict[str, dict] = {}
-        for _ in range(args.repeats):  # interleaved, best of N: the machine's load changes between runs
-            for k in kinds:
-                r = run(k, out, args.batch)
+        for _ in range(args.repeats):  # paired: every reader back to back in each repeat
+            now = {k: run(k, out, args.batch) for k in kinds}
+            for k, r in now.items():
                 if k not in best or r["seconds"] < best[k]["seconds"]:
                     best[k] = r
+            if n == args.samples:
+                for fmt in paired:
+                    paired[fmt].append(now[f"ours-{fmt}"]["seconds"] / now[f"ours-{fmt}-unverified"]["seconds"])
         results[n] = best
     small = results[args.samples]
     rate = {k: r["samples"] / r["seconds"] for k, r in small.items()}
@@ -153,6 +167,9 @@ def main() -> None:
         print(f"{k:<14} {rate[k]:>10.0f} {small[k]['rss_mb']:>8.0f} {results[4 * args.samples][k]['rss_mb']:>13.0f}")
     for k in ("ours-wds", "ours-parquet"):
         print(f"{k}: {rate[k] / rate['webdataset']:.2f}x webdataset, {rate[k] / rate['floor']:.0%} of the decode floor")
+    for fmt, ratios in paired.items():
+        print(f"verifying {fmt} shards (size + sha256 while reading): time x{min(ratios):.3f} min, "
+              f"x{statistics.median(ratios):.3f} median over {len(ratios)} paired repeats")
 
 
 if __name__ == "__main__":

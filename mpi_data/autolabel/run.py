@@ -54,7 +54,7 @@ from mpi_data.io import (
     write_json_atomic,
 )
 from mpi_data.records import TripletRecord, in_fraction
-from mpi_data.shards.index import CorruptShard, ShardEntry, read_index_bytes, read_samples
+from mpi_data.shards.index import BadIndex, CorruptShard, ShardEntry, read_index_bytes, read_samples
 from mpi_data.shards.tables import read_records, write_records
 from mpi_data.shards.writer import Sample, ShardInfo, write_parquet_shard, write_wds_shard
 
@@ -194,7 +194,14 @@ def _check_out(out: Path, key: dict, overwrite: bool) -> AutolabelResult | None:
     """None to go on (fresh or resumed); a result when OUT already holds this run, finished."""
     index_path = out / INDEX
     if index_path.exists():
-        index = json.loads(index_path.read_text())
+        try:
+            index = json.loads(read_index_bytes(out)[1])
+        except BadIndex as e:
+            if not overwrite:
+                raise OutputExists(f"{out} holds an index.json that is not a finished build ({e}); pass overwrite "
+                                   "(--overwrite) to replace it, or choose a new folder") from None
+            _clear(out)
+            return None
         lineage = index.get("lineage") or {}
         same = {"parent_index_sha256": lineage.get("parent_index_sha256"), "autolabel": lineage.get("autolabel")}
         if same == key and not overwrite:

@@ -37,9 +37,9 @@ class CorruptShard(ValueError):
 
 
 class ShardEntry(BaseModel):
-    """One shard file as the index lists it."""
+    """One shard file as the index lists it (entries this model does not know are ignored, never trusted)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="ignore", frozen=True)
 
     file: str = Field(description="path relative to OUT: parquet/NAME.parquet or wds/NAME.tar")
     format: Literal["parquet", "wds"]
