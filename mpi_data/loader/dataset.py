@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mpi_data.loader.plan import ShardRef, consumer_sizes, epoch_pieces, list_shards, sample_ids, select_rows
 from mpi_data.records import FRAME_SLOTS
-from mpi_data.shards.index import CorruptShard, iter_tar_samples, read_shard
+from mpi_data.shards.index import CorruptShard, checked_image, iter_tar_samples, read_shard
 from mpi_data.shards.writer import image_column
 
 log = logging.getLogger(__name__)
@@ -144,15 +144,11 @@ def decode_rgb(data: bytes) -> np.ndarray:
 
 def _decode_checked(raw: dict, slot: str) -> np.ndarray:
     """An image of a sample, decoded; `CorruptShard` when it does not decode or is not the size its record gives."""
-    where = f"{raw.get('shard', 'shard')}: sample {raw['sample_id']} {slot}"
     try:
         img = decode_rgb(raw["images"][slot])
     except ValueError:
-        raise CorruptShard(f"{where}: image does not decode") from None
-    w, h = raw["geometry"]["size"]
-    if img.shape[:2] != (h, w):
-        raise CorruptShard(f"{where}: image is {img.shape[1]}x{img.shape[0]}, the record says {w}x{h}")
-    return img
+        img = None
+    return checked_image(img, tuple(raw["geometry"]["size"]), f"{raw['shard']}: sample {raw['sample_id']} {slot}")
 
 
 def _target_box(frame: dict) -> tuple[float, float, float, float] | None:
@@ -181,7 +177,8 @@ def _box_safe_square(w: int, h: int, boxes: list[tuple], rng: random.Random) -> 
 
 
 def make_sample(raw: dict, cfg: LoaderConfig, epoch: int) -> dict:
-    """One raw shard row -> model inputs (uint8 images, target, slots, box, caption)."""
+    """One raw shard row (as `_read_piece` yields it, naming its shard) -> model inputs (uint8 images, target,
+    slots, box, caption); `CorruptShard` for an image that does not decode or is not the size its record gives."""
     rng = _rng(cfg.seed, epoch, raw["sample_id"])
     alpha = rng.random() < cfg.p
     seen, target = ("final", "trans") if alpha else ("trans", "final")

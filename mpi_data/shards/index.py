@@ -107,7 +107,7 @@ def _one_line(e: ValidationError) -> str:
     first = e.errors()[0]
     where = ".".join(str(p) for p in first["loc"]) or "top level"
     more = f" (and {e.error_count() - 1} more)" if e.error_count() > 1 else ""
-    return f"{where}: {first['msg']}{more}"
+    return f"{where}: {first['msg'].removeprefix('Value error, ')}{more}"
 
 
 def read_index(out: Path) -> BuildIndex:
@@ -174,8 +174,23 @@ def iter_tar_samples(data: bytes) -> Iterator[dict]:
         yield sample
 
 
+def checked_image(img, size: tuple[int, int], where: str):
+    """A decoded image (None: it did not decode) that must be `size` (w, h); `CorruptShard` naming `where` if not."""
+    if img is None:
+        raise CorruptShard(f"{where}: image does not decode")
+    w, h = size
+    if img.shape[:2] != (h, w):
+        raise CorruptShard(f"{where}: image is {img.shape[1]}x{img.shape[0]}, the record says {w}x{h}")
+    return img
+
+
 def read_samples(out: Path, entry: ShardEntry) -> list:
-    """(record, images) of every sample of a verified shard; `CorruptShard` when it cannot be trusted or parsed."""
+    """(record, images) of every sample of a verified shard, every image decoded once at the size its record gives;
+    `CorruptShard` when the shard cannot be trusted or parsed, or an image is bad."""
+    import cv2
+    import numpy as np
+
+    from mpi_data.records import FRAME_SLOTS
     from mpi_data.shards.writer import read_parquet_shard, read_wds_shard
 
     data = read_shard(out, entry)
@@ -185,6 +200,10 @@ def read_samples(out: Path, entry: ShardEntry) -> list:
         raise CorruptShard(f"{entry.file}: does not parse: {_first_line(e)}") from None
     if len(samples) != entry.samples:
         raise CorruptShard(f"{entry.file}: {len(samples)} samples, index.json says {entry.samples}")
+    for record, images in samples:
+        for slot in FRAME_SLOTS:
+            img = cv2.imdecode(np.frombuffer(images[slot] or b"\0", np.uint8), cv2.IMREAD_UNCHANGED)
+            checked_image(img, record.geometry.size, f"{entry.file}: sample {record.sample_id} {slot}")
     return samples
 
 

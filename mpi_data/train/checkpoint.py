@@ -8,6 +8,7 @@ needs (a training checkpoint's optimizer and loader state, a model's weights) it
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,10 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
                               "(RUN/last.pt)")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:  # torch's message is a page about weights_only; what it means for this file:
+        raise CheckpointError(
+            f"{path} is not a checkpoint torch can load safely (not a torch file of tensors and plain containers)"
+        ) from None
     except Exception as e:  # noqa: BLE001 - whatever torch says, the file is not a checkpoint we can read
         lines = str(e).strip().splitlines()
         reason = f"{type(e).__name__}: {lines[0][:160]}" if lines else type(e).__name__

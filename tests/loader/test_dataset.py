@@ -157,7 +157,7 @@ def test_target_choice_follows_p_and_the_box_follows_det_target(tmp_path):
 def test_seen_box_ablation_uses_the_seen_frame(tmp_path):
     a = _sample(0)
     raw = a.record.model_dump(mode="json")
-    raw["images"] = a.images
+    raw["images"], raw["shard"] = a.images, "parquet/train-00000-of-00001.parquet"
     raw["final"]["boxes"][0].update(x0=10, x1=30)  # make the final box differ from the trans box
     unseen = make_sample(raw, LoaderConfig(p=0.0), epoch=0)  # target final
     seen = make_sample(raw, LoaderConfig(p=0.0, det_target="seen"), epoch=0)  # box of trans

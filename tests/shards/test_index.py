@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import shutil
 
+import cv2
+import numpy as np
 import pytest
 
 from mpi_data.shards.index import BadIndex, CorruptShard, read_index, read_samples
@@ -118,3 +120,27 @@ def test_read_samples_verifies_size_sha256_and_count(build):
     path.write_bytes(bytes(data[:-10]))
     with pytest.raises(CorruptShard, match=f"^{entry.file}: {len(data) - 10} bytes, index.json says {len(data)}$"):
         read_samples(build, entry)
+
+
+@pytest.mark.parametrize("fmt", ["parquet", "wds"])
+@pytest.mark.parametrize("bad, reason", [
+    (b"\xff\xd8\xff\xe0 garbled", "image does not decode"),
+    (cv2.imencode(".png", np.zeros((100, 100, 3), np.uint8))[1].tobytes(), "image is 100x100, the record says 64x64"),
+])
+def test_read_samples_decodes_every_image_at_its_recorded_size(tmp_path, fmt, bad, reason):
+    from dataclasses import replace
+
+    from mpi_data.shards.writer import parquet_name, wds_name, write_parquet_shard, write_wds_shard
+    from tests.autolabel.dataset import make_sample
+    from tests.shards.helpers import index_of
+
+    samples = [make_sample(i, "train") for i in range(3)]
+    samples[1] = replace(samples[1], images={**samples[1].images, "final": bad})
+    if fmt == "parquet":
+        info = write_parquet_shard(tmp_path, parquet_name("train", 0, 1), "train", samples)
+    else:
+        info = write_wds_shard(tmp_path, wds_name("train", 0), "train", samples)
+    (tmp_path / "index.json").write_text(json.dumps(index_of([info])))
+    with pytest.raises(CorruptShard) as e:
+        read_samples(tmp_path, read_index(tmp_path).shards[0])
+    assert str(e.value) == f"{info.file}: sample v2_s001 final: {reason}"
