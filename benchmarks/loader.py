@@ -84,8 +84,6 @@ def _pin() -> None:
 
 
 def _child(kind: str, out: str, batch: int) -> dict:
-    import resource
-
     _pin()
     import cv2
     import numpy as np
@@ -123,7 +121,15 @@ def _child(kind: str, out: str, batch: int) -> dict:
             cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         n = len(blobs) // 3
     dt = time.perf_counter() - t
-    return {"samples": n, "seconds": dt, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {"samples": n, "seconds": dt, "rss_mb": _peak_rss_mb()}
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak RSS (VmHWM: unlike ru_maxrss it is not inherited from the parent across exec)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmHWM in /proc/self/status")
 
 
 def run(kind: str, out: Path, batch: int) -> dict:
@@ -162,9 +168,9 @@ def main() -> None:
     small = results[args.samples]
     rate = {k: r["samples"] / r["seconds"] for k, r in small.items()}
     print(f"\none core, {args.samples} samples (3 x 224 JPEG q95 each), batch {args.batch}")
-    print(f"{'reader':<14} {'samples/s':>10} {'RSS MB':>8} {'RSS MB at 4x':>13}")
+    print(f"{'reader':<24} {'samples/s':>10} {'RSS MB':>8} {'RSS MB at 4x':>13}")
     for k in kinds:
-        print(f"{k:<14} {rate[k]:>10.0f} {small[k]['rss_mb']:>8.0f} {results[4 * args.samples][k]['rss_mb']:>13.0f}")
+        print(f"{k:<24} {rate[k]:>10.0f} {small[k]['rss_mb']:>8.0f} {results[4 * args.samples][k]['rss_mb']:>13.0f}")
     for k in ("ours-wds", "ours-parquet"):
         print(f"{k}: {rate[k] / rate['webdataset']:.2f}x webdataset, {rate[k] / rate['floor']:.0%} of the decode floor")
     for fmt, ratios in paired.items():

@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mpi_data.loader.plan import ShardRef, consumer_sizes, epoch_pieces, list_shards, sample_ids, select_rows
 from mpi_data.records import FRAME_SLOTS
-from mpi_data.shards.index import CorruptShard, checked_image, iter_tar_samples, read_shard
+from mpi_data.shards.index import CorruptShard, checked_image, error_line, iter_tar_samples, read_shard
 from mpi_data.shards.writer import image_column
 
 log = logging.getLogger(__name__)
@@ -111,9 +111,7 @@ def _read_piece(shard: ShardRef, rows: tuple[int, ...]) -> Iterator[dict]:
     except CorruptShard:
         raise
     except Exception as e:  # noqa: BLE001 - a parser's failure on verified bytes: the index itself was edited
-        text = str(e).strip().splitlines()
-        raise CorruptShard(f"{entry.file}: does not parse ({type(e).__name__}: {text[0][:200] if text else ''})"
-                           ) from None
+        raise CorruptShard(f"{entry.file}: does not parse ({error_line(e)})") from None
 
 
 def _shuffled(items: Iterator[dict], buffer: int, rng: random.Random) -> Iterator[dict]:

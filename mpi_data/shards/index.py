@@ -197,7 +197,7 @@ def read_samples(out: Path, entry: ShardEntry) -> list:
     try:
         samples = (read_parquet_shard if entry.format == "parquet" else read_wds_shard)(data)
     except Exception as e:  # noqa: BLE001 - whatever the parser says, it is about this shard
-        raise CorruptShard(f"{entry.file}: does not parse: {_first_line(e)}") from None
+        raise CorruptShard(f"{entry.file}: does not parse ({error_line(e)})") from None
     if len(samples) != entry.samples:
         raise CorruptShard(f"{entry.file}: {len(samples)} samples, index.json says {entry.samples}")
     for record, images in samples:
@@ -207,6 +207,7 @@ def read_samples(out: Path, entry: ShardEntry) -> list:
     return samples
 
 
-def _first_line(e: BaseException) -> str:
+def error_line(e: BaseException) -> str:
+    """`Type: first line of the message` (at most 200 characters of it) of a library's exception."""
     text = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {text[0][:200] if text else ''}"
+    return f"{type(e).__name__}: {text[0][:200]}" if text else type(e).__name__

@@ -32,9 +32,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
             f"{path} is not a checkpoint torch can load safely (not a torch file of tensors and plain containers)"
         ) from None
     except Exception as e:  # noqa: BLE001 - whatever torch says, the file is not a checkpoint we can read
-        lines = str(e).strip().splitlines()
-        reason = f"{type(e).__name__}: {lines[0][:160]}" if lines else type(e).__name__
-        raise CheckpointError(f"{path} is not a checkpoint torch can load safely ({reason})") from None
+        first = (str(e).strip().splitlines() or [""])[0][:160]
+        raise CheckpointError(f"{path} is not a checkpoint torch can load safely ({type(e).__name__}: {first})"
+                              ) from None
     if not isinstance(ckpt, dict):
         raise CheckpointError(f"{path} holds a {type(ckpt).__name__}, not a checkpoint dict")
     return ckpt

@@ -248,3 +248,9 @@ def _records_of(build, name):
     from mpi_data.shards.writer import read_parquet_shard
 
     return [r for r, _ in read_parquet_shard(build / name)]
+
+
+def test_resume_may_change_what_to_do_with_corrupt_samples(tiny_train, toy_build, tmp_path):
+    train(tiny_train(max_steps=1), toy_build, tmp_path / "run")
+    result = train(tiny_train(max_steps=2, loader={"on_corrupt": "skip"}), toy_build, tmp_path / "run", resume=True)
+    assert (result.resumed_from, result.step, result.corrupt) == (1, 2, [])
