@@ -31,7 +31,8 @@ the learning rate is a pure function of the step (`lr_at`) and the loader resume
 Steps per epoch are the same on every rank: ranks' shares of the split differ by at most one sample, so their
 loaders may differ by one batch; each epoch every rank takes `steps_per_epoch x accumulation` batches, with
 `steps_per_epoch` derived from the smallest rank (the loader cuts each worker's share to whole batches by default,
-leaving out other samples each epoch, and the few batches past that count are skipped for that epoch). No rank waits for a collective the others never reach.
+leaving out other samples each epoch, and the few batches past that count are skipped for that epoch). No rank
+waits for a collective the others never reach.
 """
 
 from __future__ import annotations
