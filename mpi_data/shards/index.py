@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -145,26 +146,32 @@ def shard_path(out: Path, entry: ShardEntry) -> Path:
     return _confined(out, entry, f"{Path(out) / INDEX}")
 
 
-def read_shard(out: Path, entry: ShardEntry) -> bytes:
-    """The shard's bytes, read once and hashed while read; `CorruptShard` when size or sha256 differ from the index."""
+def read_shard(out: Path, entry: ShardEntry) -> bytearray:
+    """The shard's bytes, read once into one buffer and hashed while read; `CorruptShard` when its size or sha256
+    differ from the index (the size is checked first, so a forged size never sizes a buffer)."""
     path = shard_path(out, entry)
-    h, chunks, size = hashlib.sha256(), [], 0
+    h = hashlib.sha256()
     try:
         with open(path, "rb") as f:
-            while chunk := f.read(READ_CHUNK):
-                h.update(chunk)
-                chunks.append(chunk)
-                size += len(chunk)
+            size = os.fstat(f.fileno()).st_size
+            if size != entry.bytes:
+                raise CorruptShard(f"{entry.file}: {size} bytes, index.json says {entry.bytes}")
+            buf = bytearray(size)
+            with memoryview(buf) as view:
+                done = 0
+                while done < size and (n := f.readinto(view[done:done + READ_CHUNK])):
+                    h.update(view[done:done + n])
+                    done += n
     except OSError as e:
         raise CorruptShard(f"{entry.file}: cannot be read ({e.strerror or e})") from None
-    if size != entry.bytes:
-        raise CorruptShard(f"{entry.file}: {size} bytes, index.json says {entry.bytes}")
+    if done != size:
+        raise CorruptShard(f"{entry.file}: ended after {done} of {size} bytes (changed while read)")
     if h.hexdigest() != entry.sha256:
         raise CorruptShard(f"{entry.file}: sha256 differs from index.json (the file changed after the build)")
-    return b"".join(chunks)
+    return buf
 
 
-def iter_tar_samples(data: bytes) -> Iterator[dict]:
+def iter_tar_samples(data: bytes | bytearray) -> Iterator[dict]:
     """Raw samples ({__key__, member: bytes}) of a tar held in memory, grouped by webdataset's own rules."""
     from webdataset.tariterators import group_by_keys, tar_file_iterator
 

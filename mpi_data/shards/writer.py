@@ -114,22 +114,24 @@ def _finish(tmp: Path, path: Path, rel: str, fmt: str, split: str, n: int) -> Sh
     return ShardInfo(rel, fmt, split, n, size, h.hexdigest())
 
 
-def read_parquet_shard(source: Path | bytes) -> list[tuple[TripletRecord, dict[str, bytes]]]:
+def read_parquet_shard(source: Path | bytes | bytearray) -> list[tuple[TripletRecord, dict[str, bytes]]]:
     """Records and image bytes of one Parquet shard, from its path or its bytes (see `shards.index.read_shard`)."""
     out = []
-    for row in pq.read_table(pa.BufferReader(source) if isinstance(source, bytes) else source).to_pylist():
+    in_memory = isinstance(source, (bytes, bytearray))
+    for row in pq.read_table(pa.BufferReader(source) if in_memory else source).to_pylist():
         images = {slot: row.pop(image_column(slot))["bytes"] for slot in FRAME_SLOTS}
         out.append((TripletRecord.model_validate(row), images))
     return out
 
 
-def read_wds_shard(source: Path | bytes) -> list[tuple[TripletRecord, dict[str, bytes]]]:
+def read_wds_shard(source: Path | bytes | bytearray) -> list[tuple[TripletRecord, dict[str, bytes]]]:
     """Records and image bytes of one tar, from its path or its bytes, read with webdataset's own tar iterator."""
     from mpi_data.shards.index import iter_tar_samples
 
     out = []
-    path = "tar" if isinstance(source, bytes) else source
-    for sample in iter_tar_samples(source) if isinstance(source, bytes) else iter_wds(source):
+    in_memory = isinstance(source, (bytes, bytearray))
+    path = "tar" if in_memory else source
+    for sample in iter_tar_samples(source) if in_memory else iter_wds(source):
         record = TripletRecord.model_validate_json(sample["json"])
         images = {slot: next(v for k, v in sample.items() if k.startswith(f"{slot}.")) for slot in FRAME_SLOTS}
         if record.sample_id != sample["__key__"]:
