@@ -21,6 +21,7 @@ from mpi_data.loader.dataset import (
 from mpi_data.records import Box, Frame, Geometry, Source, Text, TripletRecord
 from mpi_data.shards.tables import write_records
 from mpi_data.shards.writer import Sample, parquet_name, wds_name, write_parquet_shard, write_wds_shard
+from tests.shards.helpers import index_of
 
 SLOT_VALUE = {"init": 40, "trans": 120, "final": 200}  # grey level of each slot's background
 
@@ -64,7 +65,7 @@ def build(tmp_path, sizes, fmt="parquet", **kw):
         else:
             shards.append(write_wds_shard(out, wds_name("train", k), "train", samples))
     write_records(out / "manifest.parquet", TripletRecord, records)
-    (out / "index.json").write_text(json.dumps({"shards": [s.to_json() for s in shards]}))
+    (out / "index.json").write_text(json.dumps(index_of(shards)))
     return out, i
 
 
@@ -156,7 +157,7 @@ def test_target_choice_follows_p_and_the_box_follows_det_target(tmp_path):
 def test_seen_box_ablation_uses_the_seen_frame(tmp_path):
     a = _sample(0)
     raw = a.record.model_dump(mode="json")
-    raw["images"] = a.images
+    raw["images"], raw["shard"] = a.images, "parquet/train-00000-of-00001.parquet"
     raw["final"]["boxes"][0].update(x0=10, x1=30)  # make the final box differ from the trans box
     unseen = make_sample(raw, LoaderConfig(p=0.0), epoch=0)  # target final
     seen = make_sample(raw, LoaderConfig(p=0.0, det_target="seen"), epoch=0)  # box of trans
@@ -190,3 +191,25 @@ def test_box_safe_random_crop_on_uncropped_frames_keeps_the_box(tmp_path):
             cx, cy, w, h = (box * 32).tolist()
             assert xs.min() == pytest.approx(cx - w / 2, abs=1) and xs.max() + 1 == pytest.approx(cx + w / 2, abs=1)
             assert ys.min() == pytest.approx(cy - h / 2, abs=1) and w == pytest.approx(16, abs=0.01)
+
+
+def test_drop_last_leaves_out_other_samples_each_epoch(tmp_path):
+    """2 ranks x batches of 16 over 116 samples: 96 seen per epoch; the 20 left out change, so two epochs see all."""
+    out, n = build(tmp_path, [40, 40, 36])
+    cfg = LoaderConfig(batch_size=16, shuffle_buffer=32, image_size=32, drop_last=True)
+    seen = []
+    for epoch in range(3):
+        numbers = []
+        for rank in range(2):
+            loader = TripletLoader(TripletStream(out, "train", cfg, rank=rank, world_size=2))
+            loader.set_epoch(epoch)
+            batches = list(loader)
+            assert len(batches) == len(loader) == 3 and all(len(b["sample_id"]) == 16 for b in batches)
+            # the sample's number is in the top-left pixel of every decoded image
+            numbers += [int(t[0, 0, 0]) + 256 * int(t[1, 0, 0]) for b in batches for t in b["target"]]
+        assert len(numbers) == len(set(numbers)) == 96
+        seen.append(set(numbers))
+    left_out = [set(range(n)) - s for s in seen]
+    assert all(len(x) == 20 for x in left_out)
+    assert not left_out[0] & left_out[1] and not left_out[1] & left_out[2]
+    assert seen[0] | seen[1] == set(range(n))
