@@ -100,7 +100,7 @@ def test_damaged_builds_and_files_are_one_line_errors(tmp_path):
     shard = out / index["shards"][0]["file"]
     shard.write_bytes(shard.read_bytes()[:-5])
     res = runner.invoke(app, ["train", "--shards", str(out), "--config", "pipelines/mpi-tiny.toml",
-                              "--run", str(tmp_path / "run"), "--max-steps", "1"])
+                              "--run-dir", str(tmp_path / "run"), "--max-steps", "1"])
     assert res.exit_code == 1 and f"{index['shards'][0]['file']}: " in _error_line(res.output)
 
     (tmp_path / "last.pt").write_text("not a checkpoint")
