@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import torch
 from torch import Tensor
 
 from .config import PAPER_ONLY_WIDTHS, ModelConfig
@@ -82,10 +81,9 @@ def read_any_checkpoint(path: str | Path, text_encoder: str | None = None
     if not path.exists():
         raise ValueError(f"{path}: no such file or folder")
     pt = _first(path, "*.pt", "the state_dict") if path.is_dir() else path
-    try:
-        obj = torch.load(pt, map_location="cpu", weights_only=True)
-    except Exception as err:   # torch raises many types for a file that is not a checkpoint
-        raise ValueError(f"{pt} is not an MPI checkpoint: torch.load failed ({type(err).__name__})") from err
+    from mpi_data.train.checkpoint import load_checkpoint  # lazily: mpi_data.train imports this package
+
+    obj = load_checkpoint(pt)
     if is_official_state(obj):
         cfg = official_config(_first(pt.parent, "*.json", "the run config"), text_encoder)
         state = {k: v for k, v in _strip_wrappers(obj).items() if k != LM_POSITION_IDS}

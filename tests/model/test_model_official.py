@@ -249,7 +249,7 @@ def test_bad_checkpoints_and_configs_are_refused(released, tmp_path):
     with pytest.raises(ValueError, match="name our checkpoint file itself"):
         load_encoder(run)
     (tmp_path / "junk.pt").write_text("not a checkpoint")
-    with pytest.raises(ValueError, match="not an MPI checkpoint"):
+    with pytest.raises(ValueError, match="not a checkpoint torch can load safely"):
         load_encoder(tmp_path / "junk.pt")
     with pytest.raises(ValueError, match="causality set with arch='official'"):
         ModelConfig(arch="official", causality="dual-frame")
