@@ -170,6 +170,7 @@ class RejectReason(StrEnum):
     video_missing = "video_missing"
     video_unreadable = "video_unreadable"
     frame_not_decoded = "frame_not_decoded"  # the video ends before the frame, or the frame cannot be decoded
+    frame_corrupt = "frame_corrupt"  # the decoder reported damage in the group of pictures a keyframe decodes from
     target_box_cropped = "target_box_cropped"  # the crop leaves too little of a target box visible
 
 

@@ -15,8 +15,15 @@ How a video is read (see ``decode_frames``):
    For each group the decoder seeks once, to that keyframe, feeds packets forward in decode order until the packet of
    the group's last requested frame has gone in, then drains the decoder. Nothing after the last needed packet is
    decoded, the rest of the group of pictures is skipped, and frames of one group are decoded once however many of
-   them are requested. Non-reference frames that are not requested are not decoded at all (``skip_nonref``).
+   them are requested. Non-reference frames that are not requested are not decoded at all (``skip_nonref``), on
+   the decoders that honour a skip setting changed from packet to packet (``SKIP_NONREF_DECODERS``; libdav1d, the
+   AV1 decoder, reads it once when it opens and would then drop requested frames, so AV1 is decoded in full).
    Only requested frames are converted to RGB.
+3. A decode error (a packet refused, or an error FFmpeg logs), or a frame the decoder outputs but marks damaged
+   (concealed errors), anywhere in a group's pass fails every requested frame of that group as ``corrupt``: FFmpeg
+   conceals damage and keeps decoding, so a frame after a damaged reference comes out wrong without an error of
+   its own. Damage the decoder does not notice (a bitstream that still parses) cannot be seen without checksums
+   the files do not carry.
 """
 
 from __future__ import annotations
@@ -43,7 +50,11 @@ __all__ = [
     "probe_video",
 ]
 
-FailureCause = Literal["before_start", "past_end", "missing_timestamp", "decode_error"]
+SKIP_NONREF_DECODERS = frozenset({"h264", "hevc", "mpeg4", "vp8", "vp9"})
+"""Decoders that skip exactly the non-reference frames they are told to, packet by packet (checked on pixels for
+each codec in the tests); other decoders decode every frame."""
+
+FailureCause = Literal["before_start", "past_end", "missing_timestamp", "decode_error", "corrupt"]
 
 
 class VideoError(Exception):
@@ -63,11 +74,13 @@ class VideoError(Exception):
 
 @dataclass(frozen=True)
 class FrameFailure:
-    """A requested frame that could not be produced; the caller writes a ``frame_not_decoded`` reject for it.
+    """A requested frame that could not be produced; the caller writes a reject with ``reason`` for it.
 
     ``cause``: ``before_start`` (negative frame number), ``past_end`` (at or after ``VideoInfo.num_frames``),
-    ``missing_timestamp`` (inside the video but no frame has that presentation time, e.g. a dropped frame), or
-    ``decode_error`` (the decoder did not produce it).
+    ``missing_timestamp`` (inside the video but no frame has that presentation time, e.g. a dropped frame),
+    ``decode_error`` (the decoder did not produce it): reason ``frame_not_decoded``; ``corrupt`` (the decoder
+    reported an error or a damaged frame in the group of pictures the frame is decoded from): reason
+    ``frame_corrupt``.
     """
 
     frame: int
@@ -76,7 +89,7 @@ class FrameFailure:
 
     @property
     def reason(self) -> RejectReason:
-        return RejectReason.frame_not_decoded
+        return RejectReason.frame_corrupt if self.cause == "corrupt" else RejectReason.frame_not_decoded
 
 
 @dataclass
@@ -87,7 +100,9 @@ class DecodeStats:
     packets_fed: int = 0
     frames_decoded: int = 0
     frames_converted: int = 0
-    decode_errors: int = 0
+    decode_errors: int = 0  # packets the decoder refused
+    corrupt_frames: int = 0  # frames the decoder output but marked as damaged
+    corrupt_groups: int = 0  # groups of pictures whose requested frames were failed as corrupt
 
 
 @dataclass(frozen=True, eq=False)
@@ -320,6 +335,7 @@ def decode_frames(
     except BaseException:
         container.close()
         raise
+    skip_nonref = skip_nonref and stream.codec_context.name in SKIP_NONREF_DECODERS
     return _decode(container, stream, info, targets, keep, skip_nonref, stats if stats is not None else DecodeStats())
 
 
@@ -360,6 +376,16 @@ def _decode(
         container.close()
 
 
+@dataclass
+class _Run:
+    """What one pass over a group of pictures saw."""
+
+    reached: bool = False  # the packet of the last requested frame went in
+    errors: list[str] = field(default_factory=list)  # the decoder refused a packet or logged an error
+    corrupt: list[str] = field(default_factory=list)  # the decoder output a frame it marks damaged
+    demux_error: str | None = None
+
+
 def _decode_group(
     container: Any,
     stream: Any,
@@ -372,16 +398,56 @@ def _decode_group(
 ) -> list[FrameFailure]:
     """Decode one group of pictures up to its last requested frame, storing images in ``results``.
 
-    Returns failures for requested frames of the group the decoder did not output.
+    Returns failures for requested frames of the group that cannot be used: any decode error or any frame the
+    decoder marks corrupt (concealed errors) in the pass makes every requested frame of the group a ``corrupt``
+    failure, because a damaged reference frame spoils the frames after it even when they decode without complaint
+    (frames skipped as non-reference are never referenced, so they cannot); a requested frame the decoder did not
+    output is a ``decode_error`` failure.
     """
+    run = _run_group(container, stream, idx, group, keep, skip_nonref, stats, results)
+    damage = run.errors + run.corrupt
+    if damage:
+        stats.corrupt_groups += 1
+        for f in group.frames:
+            results.pop(f, None)
+        detail = (f"{len(run.errors)} decode error(s), {len(run.corrupt)} damaged frame(s) in the group of pictures "
+                  f"from keyframe {_frame_at(idx, idx.keyframe_pts[group.keyframe])}: {damage[0]}")
+        return [FrameFailure(f, "corrupt", detail) for f in group.frames]
+    missing = [f for f in group.frames if f not in results]
+    if not missing:
+        return []
+    if run.demux_error:
+        detail = f"decode error: {run.demux_error}"
+    elif not run.reached:
+        detail = "the demuxer did not deliver the frame's packet"
+    else:
+        detail = "the decoder did not output this frame"
+    return [FrameFailure(f, "decode_error", detail) for f in missing]
+
+
+def _frame_at(idx: _Index, pts: int) -> int | str:
+    return idx.frame_of_pts.get(pts, f"pts {pts}")
+
+
+def _run_group(
+    container: Any,
+    stream: Any,
+    idx: _Index,
+    group: _Group,
+    keep: Callable[[np.ndarray], Any] | None,
+    skip_nonref: bool,
+    stats: DecodeStats,
+    results: dict[int, Any],
+) -> _Run:
+    """One pass: seek to the group's keyframe, feed packets up to the last requested one, drain the decoder."""
     wanted = {p: f for f, p in zip(group.frames, group.pts)}
     first_needed = min(idx.position[p] for p in group.pts)
     last_needed = max(idx.position[p] for p in group.pts)
     ctx = stream.codec_context
-    errors: list[str] = []
+    run = _Run()
+    logged_before = av.logging.get_last_error()[0]  # FFmpeg counts every error it logs, from any thread
     skipping = ctx.skip_frame
     k = group.keyframe
-    reached = False
     try:
         while True:
             container.seek(idx.keyframe_pts[k], stream=stream, backward=True, any_frame=False)
@@ -401,27 +467,22 @@ def _decode_group(
                     if skip != skipping:
                         ctx.skip_frame = skipping = skip
                 stats.packets_fed += 1
-                _feed(ctx, packet, wanted, keep, stats, results, errors)
+                _feed(ctx, packet, wanted, keep, stats, results, run)
                 if position >= last_needed:
-                    reached = True
+                    run.reached = True
                     break
             if landed_late and k > 0:
                 k -= 1  # the demuxer started after the keyframe: start from the one before
                 continue
             break
-        _feed(ctx, None, wanted, keep, stats, results, errors)
+        _feed(ctx, None, wanted, keep, stats, results, run)
     except av.FFmpegError as e:
-        errors.append(f"demuxing failed: {e}")
-    missing = [f for f in group.frames if f not in results]
-    if not missing:
-        return []
-    if errors:
-        detail = f"decode error: {errors[-1]}"
-    elif not reached:
-        detail = "the demuxer did not deliver the frame's packet"
-    else:
-        detail = "the decoder did not output this frame"
-    return [FrameFailure(f, "decode_error", detail) for f in missing]
+        run.demux_error = f"demuxing failed: {e}"
+    logged, last = av.logging.get_last_error()
+    if logged > logged_before and not run.demux_error:
+        run.errors.append(f"FFmpeg logged {logged - logged_before} error(s), the last: "
+                          f"[{last[1]}] {last[2].strip()}")
+    return run
 
 
 def _feed(
@@ -431,7 +492,7 @@ def _feed(
     keep: Callable[[np.ndarray], Any] | None,
     stats: DecodeStats,
     results: dict[int, Any],
-    errors: list[str],
+    run: _Run,
 ) -> None:
     try:
         frames = ctx.decode(packet)
@@ -439,10 +500,14 @@ def _feed(
         return
     except av.FFmpegError as e:
         stats.decode_errors += 1
-        errors.append(str(e))
+        where = f"packet at pts {packet.pts}" if packet is not None else "draining the decoder"
+        run.errors.append(f"{where}: {e}")
         return
     for frame in frames:
         stats.frames_decoded += 1
+        if frame.is_corrupt:
+            stats.corrupt_frames += 1
+            run.corrupt.append(f"frame at pts {frame.pts} decoded with errors")
         f = wanted.get(frame.pts)
         if f is None or f in results:
             continue

@@ -82,8 +82,8 @@ def _finish(rec, images, kind, crop, size, decoded_wh, cfg: FramesConfig):
         if not isinstance(item, bytes):
             why = item.detail if isinstance(item, FrameFailure) else "not produced by the decoder"
             cause = f" ({item.cause})" if isinstance(item, FrameFailure) else ""
-            return _reject(rec, RejectReason.frame_not_decoded,
-                           f"{slot} frame {n} of {rec.source.video_file}{cause}: {why}")
+            reason = item.reason if isinstance(item, FrameFailure) else RejectReason.frame_not_decoded
+            return _reject(rec, reason, f"{slot} frame {n} of {rec.source.video_file}{cause}: {why}")
     notes = list(rec.notes)
     sx = decoded_wh[0] / rec.source.width
     sy = decoded_wh[1] / rec.source.height
