@@ -85,20 +85,29 @@ def ingest(
     shard_samples: Annotated[int | None, typer.Option(help="at most this many samples per shard [1000]")] = None,
     shard_bytes: Annotated[int | None, typer.Option(help="at most about this many image bytes per shard")] = None,
     seed: Annotated[int | None, typer.Option(help="seed of the global sample order [0]")] = None,
-    workers: Annotated[int | None, typer.Option(help="video decoding processes [number of cores]")] = None,
+    workers: Annotated[
+        int | None, typer.Option(help="video decoding processes, at least 1 [default: one per core]")
+    ] = None,
     manifest_only: Annotated[bool, typer.Option(help="read annotations only: manifest, rejects and index")] = False,
-    overwrite: Annotated[bool, typer.Option(help="replace a build of another recipe in OUT")] = False,
+    overwrite: Annotated[
+        bool, typer.Option(help="replace a build of another recipe in OUT (never a folder that holds no build)")
+    ] = False,
 ) -> None:
     """Build OUT from an Ego4D root: every action accepted (frames, boxes, text in shards) or rejected with a reason.
 
-    A killed build resumes when rerun; a finished one is left as it is.
+    A killed or interrupted build resumes when rerun; a finished one is left as it is. One run at a time per OUT.
     """
+    import signal
+
     from pydantic import ValidationError
 
     from mpi_data.ego4d.layout import AnnotationError
-    from mpi_data.ingest import BuildExists
+    from mpi_data.ingest import IngestError
     from mpi_data.ingest import ingest as run_ingest
     from mpi_data.recipes import load_recipe
+
+    # past a file-size limit (ulimit -f) a write fails with EFBIG, reported below, instead of killing the process
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 
     overrides = {
         "ingest": {"videos": videos, "val_fraction": val_fraction, "keep_going": keep_going},
@@ -111,12 +120,16 @@ def ingest(
         cfg = load_recipe(recipe, root=root, annotations=annotations or [], overrides=overrides)
     except (ValidationError, ValueError, OSError) as e:
         _fail(f"recipe: {e}")
-    with _Bars() as bars:
-        try:
+    try:
+        with _Bars() as bars:
             result = run_ingest(cfg, out, manifest_only=manifest_only, workers=workers, overwrite=overwrite,
                                 progress=bars.update)
-        except (AnnotationError, FileNotFoundError, BuildExists) as e:
-            _fail(str(e))
+    except (AnnotationError, FileNotFoundError, IngestError) as e:
+        _fail(str(e))
+    except KeyboardInterrupt:
+        console.print(f"[bold red]interrupted:[/] the workers are stopped; {out} keeps what was finished: "
+                      "rerun the same command to resume", soft_wrap=True, highlight=False)
+        raise typer.Exit(130) from None
     for note in result.notes:
         console.print(f"[yellow]note:[/] {note}")
     if result.up_to_date:
@@ -136,13 +149,15 @@ class _Bars:
         self.tasks: dict[str, int] = {}
 
     def __enter__(self):
-        self.progress.__enter__()
-        return self
+        return self  # the display starts with the first bar, so an early error prints alone
 
     def __exit__(self, *exc):
-        return self.progress.__exit__(*exc)
+        if self.tasks:
+            self.progress.stop()
 
     def update(self, phase: str, done: int, total: int) -> None:
+        if not self.tasks:
+            self.progress.start()
         if phase not in self.tasks:
             self.tasks[phase] = self.progress.add_task(self.LABELS.get(phase, phase), total=total)
         self.progress.update(self.tasks[phase], completed=done, total=total)

@@ -15,10 +15,12 @@ up where it stopped and ends byte-identical to an uninterrupted one:
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
 import shutil
+import signal
 from collections import Counter, defaultdict
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -34,7 +36,17 @@ from mpi_data.ego4d.layout import find_annotations
 from mpi_data.ego4d.reader import Ego4DReader, ReadStats
 from mpi_data.frames.extract import VideoResult, extract_video
 from mpi_data.frames.variants import expand, samples_per_action
-from mpi_data.io import commit, remove_outputs, remove_stale_temps, sha256_file, temp_path, write_json_atomic
+from mpi_data.io import (
+    LockHeld,
+    commit,
+    exclusive_lock,
+    naming,
+    remove_outputs,
+    remove_stale_temps,
+    sha256_file,
+    temp_path,
+    write_json_atomic,
+)
 from mpi_data.records import SCHEMA_VERSION, FramesConfig, Recipe, Reject, TripletRecord
 from mpi_data.report.card import write_card
 from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
@@ -44,14 +56,26 @@ MANIFEST = "manifest.parquet"
 REJECTS = "rejects.parquet"
 INDEX = "index.json"
 WORK = ".work"
+LOCK = ".mpi-data.lock"  # held while a run writes OUT; absent from a finished build
 SPLIT_ORDER = ("train", "val", "test")
 OUTPUTS = (INDEX, MANIFEST, REJECTS, "README.md", "contact_sheet.png", "parquet", "wds", WORK)
 
 Progress = Callable[[str, int, int], None]  # (phase, done, total)
 
 
-class BuildExists(RuntimeError):
+class IngestError(RuntimeError):
+    """A user-facing error: the message names the item and the reason, and the CLI prints it as one line."""
+
+
+class BuildExists(IngestError):
     """OUT already holds something this build must not overwrite."""
+
+
+class OutputError(IngestError):
+    """Writing under OUT failed (disk full, file too large, read-only, no permission); a rerun resumes."""
+
+
+WRITE_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT}
 
 
 @dataclass
@@ -98,11 +122,48 @@ def ingest(
     overwrite: bool = False,
     progress: Progress | None = None,
 ) -> IngestResult:
-    """Build OUT from the recipe; see the module docstring for the phases and what a rerun does."""
+    """Build OUT from the recipe; see the module docstring for the phases and what a rerun does.
+
+    ``workers``: frame-extraction processes, at least 1; None = one per core. Raises ``IngestError`` (bad arguments,
+    OUT in use or holding something else, a failed write under OUT) with a one-line message.
+    """
     out = Path(out)
-    progress = progress or (lambda phase, done, total: None)
+    _check_arguments(recipe, out, workers)
     files, notes = annotation_files(recipe)
     key = build_key(recipe, files, manifest_only)
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with exclusive_lock(out / LOCK):
+            return _build(recipe, out, files, notes, key, manifest_only, workers, overwrite,
+                          progress or (lambda phase, done, total: None))
+    except LockHeld as e:
+        raise IngestError(str(e)) from None
+    except OSError as e:
+        if e.errno not in WRITE_ERRNOS:
+            raise
+        where = e.filename or out
+        raise OutputError(f"cannot write {where}: {e.strerror or e}; free the space or fix the permissions, "
+                          "then rerun to resume") from None
+    finally:
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # a run that wrote nothing leaves nothing
+
+
+def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
+    root = Path(recipe.ingest.root)
+    if not root.exists():
+        raise IngestError(f"ROOT {root} does not exist")
+    if not root.is_dir():
+        raise IngestError(f"ROOT {root} is not a folder")
+    if out.exists() and not out.is_dir():
+        raise IngestError(f"OUT {out} is a file, not a folder")
+    if workers is not None and workers < 1:
+        raise IngestError(f"--workers {workers}: must be at least 1 (leave it out for one process per core)")
+
+
+def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: dict, manifest_only: bool,
+           workers: int | None, overwrite: bool, progress: Progress) -> IngestResult:
     done = _check_out(out, key, overwrite)
     if done is not None:
         return done
@@ -128,9 +189,11 @@ def ingest(
     # finish: manifest in shard order, every reject, card, index last
     records = [TripletRecord.model_validate_json(row["record"]) for split in plan for shard in plan[split]
                for row in shard]
-    write_records(out / MANIFEST, TripletRecord, records)
+    with naming(out / MANIFEST):
+        write_records(out / MANIFEST, TripletRecord, records)
     annotation_rejects = list(read_records(work / "annotation_rejects.parquet", Reject))
-    write_records(out / REJECTS, Reject, annotation_rejects + frame_rejects)
+    with naming(out / REJECTS):
+        write_records(out / REJECTS, Reject, annotation_rejects + frame_rejects)
     by_reason = Counter(stats.rejected)
     by_reason.update(r.reason.value for r in frame_rejects)
     by_reason = dict(sorted(by_reason.items()))
@@ -139,7 +202,8 @@ def ingest(
         raise RuntimeError(f"accounting broken: {candidates} candidates from the annotations, {len(records)} "
                            f"accepted + {len(frame_rejects)} rejected by the frame stage")
     index = _index(key, sources, stats, len(records), by_reason, shards, candidates)
-    write_card(out, index, _sheet_samples(out, shards))
+    with naming(out / "README.md"):
+        write_card(out, index, _sheet_samples(out, shards))
     write_json_atomic(out / INDEX, index)
     shutil.rmtree(work)
     return IngestResult(out, False, stats, len(records), by_reason, shards, notes, peak_rss, candidates)
@@ -154,11 +218,19 @@ def _copy_atomic(src: Path, dst: Path) -> None:
 # ---- OUT state -----------------------------------------------------------------------------------------------------
 
 def _check_out(out: Path, key: dict, overwrite: bool) -> IngestResult | None:
+    """What OUT holds decides: a finished build of this key is returned as is (a leftover `.work/` of a run killed
+    after it wrote the index is removed); an unfinished one resumes; a build of another key is replaced only with
+    `overwrite`; a folder that holds no build of ours is never written into unless empty."""
     index_path = out / INDEX
     if index_path.exists():
-        index = json.loads(index_path.read_text())
+        index = _read_index(index_path)
         if index.get("build_key") == key and not overwrite:
-            return _result_from_index(out, index)
+            result = _result_from_index(out, index)
+            if (out / WORK).exists():
+                shutil.rmtree(out / WORK)
+                result.notes.append(f"removed {out / WORK}, left by a run stopped after it finished the build")
+            remove_stale_temps(out)
+            return result
         if not overwrite:
             raise BuildExists(f"{out} holds a build of another recipe or other annotations; "
                               "pass --overwrite to replace it, or choose another OUT")
@@ -173,13 +245,34 @@ def _check_out(out: Path, key: dict, overwrite: bool) -> IngestResult | None:
                               "pass --overwrite to discard it, or choose another OUT")
         _clear(out)
         return None
-    if out.exists() and any(out.iterdir()):
-        ours = [p.name for p in out.iterdir() if p.name in OUTPUTS]
-        if not overwrite:
-            raise BuildExists(f"{out} is not empty and holds no mpi-data build; choose an empty or new folder")
-        if ours:
-            _clear(out)
-    return None
+    if _only_leftovers(out):
+        remove_stale_temps(out)
+        shutil.rmtree(out / WORK, ignore_errors=True)
+        return None
+    raise BuildExists(f"{out} is not empty and holds no mpi-data build (no {INDEX}, no {WORK}/key.json); "
+                      "--overwrite only replaces a build of ours: choose an empty or new folder")
+
+
+def _read_index(path: Path) -> dict:
+    try:
+        index = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError):
+        index = None
+    if not isinstance(index, dict) or not isinstance(index.get("build_key"), dict):
+        raise BuildExists(f"{path} is not the index of an mpi-data build; choose an empty or new folder")
+    return index
+
+
+def _only_leftovers(out: Path) -> bool:
+    """OUT holds nothing but the lock and what a run killed before its first file was whole left (temporaries)."""
+    for p in out.rglob("*"):
+        rel = p.relative_to(out)
+        if rel.as_posix() in (LOCK, WORK) or (p.is_file() and p.name.startswith(".") and ".tmp-" in p.name):
+            continue
+        if p.is_dir() and rel.parts[0] == WORK:
+            continue
+        return False
+    return True
 
 
 def _clear(out: Path) -> None:
@@ -240,15 +333,17 @@ def _phase_annotations(recipe: Recipe, files: list[Path], work: Path, progress: 
         stats = ReadStats(d["items_read"], d["accepted"], Counter(d["rejected"]), Counter(d["warnings"]))
         return stats, d["sources"], d["notes"]
     reader = Ego4DReader(recipe.ingest)
-    candidates = ParquetRecordWriter(work / "candidates.parquet", TripletRecord)
-    rejects = ParquetRecordWriter(work / "annotation_rejects.parquet", Reject)
+    with naming(work):
+        candidates = ParquetRecordWriter(work / "candidates.parquet", TripletRecord)
+        rejects = ParquetRecordWriter(work / "annotation_rejects.parquet", Reject)
     total = sum(p.stat().st_size for p in files if p.exists())
     offset = 0
     try:
         for path in files:
             cb = (lambda n, base=offset: progress("annotations", base + n, total))
             for item in reader.read(path, progress=cb):
-                (candidates if isinstance(item, TripletRecord) else rejects).write(item)
+                with naming(work):
+                    (candidates if isinstance(item, TripletRecord) else rejects).write(item)
             offset += path.stat().st_size
         reader.stats.check()
     except BaseException:
@@ -256,11 +351,10 @@ def _phase_annotations(recipe: Recipe, files: list[Path], work: Path, progress: 
         candidates.abort()
         rejects.abort()
         shutil.rmtree(work, ignore_errors=True)
-        if not any(work.parent.iterdir()):
-            work.parent.rmdir()
         raise
-    candidates.close()
-    rejects.close()
+    with naming(work):
+        candidates.close()
+        rejects.close()
     s = reader.stats
     sources = [asdict(x) for x in reader.sources]
     write_json_atomic(done, {"items_read": s.items_read, "accepted": s.accepted, "rejected": dict(s.rejected),
@@ -302,7 +396,8 @@ def stage_video(root: str, video_file: str, records_json: list[str], frames: dic
     meta = {"video_file": video_file, "rejects": [r.model_dump(mode="json") for r in result.rejects]}
     table = table.replace_schema_metadata({"mpi_data": json.dumps(meta, sort_keys=True)})
     tmp = temp_path(Path(dest))
-    pq.write_table(table, tmp, row_group_size=1, compression="none")
+    with naming(dest):
+        pq.write_table(table, tmp, row_group_size=1, compression="none")
     commit(tmp, Path(dest))
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
@@ -326,17 +421,46 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
     else:
         ctx = get_context("forkserver")  # workers fork from a clean server with the modules already imported
         ctx.set_forkserver_preload(["mpi_data.ingest"])
-        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx) as pool:
-            # parallelism comes from the processes: one decoder thread each, so cores are not oversubscribed
-            futures = {pool.submit(stage_video, *a, 1): a[1] for a in args}
+        pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_worker_init)
+        try:
+            # workers start during the submits: Ctrl-C waits until every one is known, so that all are stopped
+            blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+            try:
+                futures = [pool.submit(_stage_task, a) for a in args]
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
             for i, fut in enumerate(as_completed(futures)):
-                try:
-                    peak = max(peak, fut.result())
-                except Exception as e:
-                    raise RuntimeError(f"frame extraction of {futures[fut]} failed: {e!r}; "
-                                       "rerun to resume the build") from e
+                peak = max(peak, fut.result())
                 progress("frames", total - len(todo) + i + 1, total)
+        except BaseException:
+            _stop(pool)  # an error or Ctrl-C: no worker goes on writing
+            raise
+        pool.shutdown()
     return list(staged.values()), peak
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started and kill the workers now (what they were writing is a temporary file)."""
+    procs = list((pool._processes or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.join(timeout=2)
+
+
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the pool
+
+
+def _stage_task(a: tuple) -> int:
+    """One video in a pool worker, with one decoder thread (the processes use the cores)."""
+    try:
+        return stage_video(*a, 1)
+    except OSError:
+        raise  # a failed write: the parent names the path
+    except Exception as e:
+        raise RuntimeError(f"frame extraction of {a[1]} failed: {e!r}; rerun to resume the build") from e
 
 
 # ---- phase 3: shards -----------------------------------------------------------------------------------------------
@@ -412,7 +536,8 @@ def _phase_shards(out: Path, plan: dict[str, list[list[dict]]], recipe: Recipe, 
                     samples = [Sample(TripletRecord.model_validate_json(r["record"]),
                                       {s: r[s] for s in ("init", "trans", "final")}, ext) for r in shard]
                 write = write_parquet_shard if fmt == "parquet" else write_wds_shard
-                infos.append(write(out, rel, split, samples))
+                with naming(path):
+                    infos.append(write(out, rel, split, samples))
             for row in shard:  # keep the record for the manifest, drop the image bytes
                 for s in ("init", "trans", "final"):
                     row.pop(s, None)
