@@ -15,12 +15,14 @@ up where it stopped and ends byte-identical to an uninterrupted one:
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import json
 import os
 import shutil
 import signal
+import threading
 from collections import Counter, defaultdict
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -152,11 +154,15 @@ def ingest(
 
 def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
     root = Path(recipe.ingest.root)
-    if not root.exists():
-        raise IngestError(f"ROOT {root} does not exist")
-    if not root.is_dir():
-        raise IngestError(f"ROOT {root} is not a folder")
-    if out.exists() and not out.is_dir():
+    try:
+        if not root.exists():
+            raise IngestError(f"ROOT {root} does not exist")
+        if not root.is_dir():
+            raise IngestError(f"ROOT {root} is not a folder")
+        os.listdir(root)
+    except OSError as e:
+        raise IngestError(f"ROOT {root} cannot be read: {e.strerror}") from None
+    if out.is_file() or (out.exists() and not out.is_dir()):
         raise IngestError(f"OUT {out} is a file, not a folder")
     if workers is not None and workers < 1:
         raise IngestError(f"--workers {workers}: must be at least 1 (leave it out for one process per core)")
@@ -423,20 +429,32 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
         ctx.set_forkserver_preload(["mpi_data.ingest"])
         pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_worker_init)
         try:
-            # workers start during the submits: Ctrl-C waits until every one is known, so that all are stopped
-            blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-            try:
+            with _deferred_sigint():  # workers start during the submits: stop only once all are known
                 futures = [pool.submit(_stage_task, a) for a in args]
-            finally:
-                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
             for i, fut in enumerate(as_completed(futures)):
                 peak = max(peak, fut.result())
                 progress("frames", total - len(todo) + i + 1, total)
+            pool.shutdown()
         except BaseException:
             _stop(pool)  # an error or Ctrl-C: no worker goes on writing
             raise
-        pool.shutdown()
     return list(staged.values()), peak
+
+
+@contextlib.contextmanager
+def _deferred_sigint():
+    """Hold a Ctrl-C that comes during the block and raise it after (main thread only: signals are handled there)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
 
 
 def _stop(pool: ProcessPoolExecutor) -> None:

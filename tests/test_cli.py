@@ -57,6 +57,8 @@ def test_bad_input_is_a_clear_error(tmp_path):
     assert res.exit_code == 1 and "fho_main.json" in res.output and "not valid JSON" in " ".join(res.output.split())
     assert not (tmp_path / "out").exists()
     res = runner.invoke(app, ["ingest", str(tmp_path / "nowhere"), str(tmp_path / "out2")])
+    assert res.exit_code == 1 and "does not exist" in " ".join(res.output.split())
+    res = runner.invoke(app, ["ingest", str(tmp_path / "v2"), str(tmp_path / "out2")])
     assert res.exit_code == 1 and "no FHO annotations" in " ".join(res.output.split())
 
 

@@ -302,7 +302,7 @@ def decode_frames(
     *,
     keep: Callable[[np.ndarray], Any] | None = None,
     threads: int = 0,
-    thread_type: Literal["AUTO", "FRAME", "SLICE", "NONE"] = "AUTO",
+    thread_type: Literal["AUTO", "FRAME", "SLICE", "NONE"] = "SLICE",
     skip_nonref: bool = True,
     info: VideoInfo | None = None,
     stats: DecodeStats | None = None,
@@ -315,8 +315,10 @@ def decode_frames(
     is yielded as ``(frame_number, FrameFailure)`` at its place in the order. ``dict(decode_frames(...))`` gives a
     dict.
 
-    ``threads`` is the decoder's thread count (0: FFmpeg's choice), ``thread_type`` its threading mode; frames are
-    the same whatever the threading. ``skip_nonref`` lets the decoder drop non-reference frames (e.g. the
+    ``threads`` is the decoder's thread count (0: FFmpeg's choice), ``thread_type`` its threading mode; frames of an
+    intact file are the same whatever the threading, but with frame threading (``FRAME``, or ``AUTO`` where it picks
+    it) FFmpeg's H.264 decoder does not always flag a damaged frame, so damage can pass unnoticed: the default,
+    ``SLICE``, keeps decoding in order and every damage report reliable. ``skip_nonref`` lets the decoder drop non-reference frames (e.g. the
     non-reference B-frames of H.264) that are not requested: nothing refers to them, so the requested frames are
     bit-identical, and on a stream with B-frames a fifth or more of the decoding work goes. ``info`` reuses a
     ``probe_video`` result (the video is then not indexed again). ``stats``, if given, is filled with counters.

@@ -1,0 +1,281 @@
+"""Hostile input and hostile conditions for a build: a damaged video, a kill after the index, a file-size limit, a
+read-only OUT, two runs at once, --overwrite on a user's folder, bad arguments, Ctrl-C. Each ends in a reject with a
+reason or a one-line error, never a traceback; the accounting holds; a resume ends byte-identical."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import resource
+import shutil
+import signal
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import av
+import numpy as np
+import psutil
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from mpi_data.ingest import LOCK, IngestError, ingest
+from mpi_data.io import exclusive_lock
+from mpi_data.records import IngestConfig, Recipe, Reject, RejectReason
+from mpi_data.shards.tables import read_records
+from mpi_data.shards.validate import validate
+from mpi_data.synth import read_barcode
+from tests.conftest import VAL_FRACTION
+from tests.test_ingest import ROOT, SLOTS, _cli, decode, samples_of, tree_digest
+
+runner = CliRunner()
+
+
+def one_line_error(text: str) -> str:
+    """The error line of a CLI run's output; fails on a traceback or a message spread over several lines."""
+    assert "Traceback" not in text, text
+    lines = [line for line in text.splitlines() if line.strip() and "━" not in line]
+    errors = [line for line in lines if line.startswith("error:")]
+    assert len(errors) == 1, text
+    return errors[0]
+
+
+def link_root(synth, dst: Path) -> Path:
+    """A root with symlinks to the synthetic annotations and clips."""
+    for rel in ("ego4d.json", "v2/annotations/fho_main.json", *(p.relative_to(synth.root).as_posix()
+                                                                 for p in (synth.root / "v2/clips").glob("*.mp4"))):
+        (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+        (dst / rel).symlink_to(synth.root / rel)
+    return dst
+
+
+def packets(path: Path) -> list[tuple[int, int, int, bool]]:
+    """(frame number, byte offset, size, keyframe) of every video packet, in decode order."""
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        start, scale = s.start_time or 0, s.time_base * s.average_rate
+        return [(round((p.pts - start) * scale), p.pos, p.size, p.is_keyframe) for p in c.demux(s) if p.size]
+
+
+# ---- a damaged group of pictures -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("where", ["target", "keyframe"])
+def test_damage_in_the_group_of_a_target_is_a_frame_corrupt_reject(synth, builds, tmp_path, where):
+    ref = builds("clips")
+    accepted = [r for r, _ in samples_of(ref, "parquet")]
+    victim = accepted[0]
+    clip = victim.source.video_file
+    root = link_root(synth, tmp_path / "root")
+    pk = packets(synth.root / clip)
+    at = next(i for i, p in enumerate(pk) if p[0] == victim.init.clip_frame)
+    if where == "keyframe":
+        at = max(i for i in range(at + 1) if pk[i][3])
+    _, pos, size, _ = pk[at]
+    assert size > 200, "the packet is big enough to damage 3,000 bytes of it or most of it"
+    n = min(3000, size - 20)
+    data = bytearray((synth.root / clip).read_bytes())
+    data[pos + 20 : pos + 20 + n] = np.random.default_rng(0).integers(0, 256, n, np.uint8).tobytes()
+    (root / clip).unlink()
+    (root / clip).write_bytes(bytes(data))
+
+    out = tmp_path / "out"
+    result = ingest(Recipe(ingest=IngestConfig(root=root, val_fraction=VAL_FRACTION)), out, workers=1)
+    rejects = {r.sample_id: r for r in read_records(out / "rejects.parquet", Reject)}
+    assert rejects[victim.sample_id].reason == RejectReason.frame_corrupt, rejects.get(victim.sample_id)
+    assert "group of pictures" in rejects[victim.sample_id].detail
+    assert result.annotations.items_read == result.accepted + result.rejected
+    # every stored frame is the frame the record names (read off its pixels) ...
+    stored = samples_of(out, "parquet")
+    for rec, images in stored:
+        for slot in SLOTS:
+            assert read_barcode(decode(images[slot])) == rec.frames()[slot].video_frame, (rec.sample_id, slot)
+    # ... and only samples of the damaged clip are lost
+    kept = {r.sample_id for r, _ in stored}
+    assert {r.sample_id for r in accepted if r.source.video_file != clip} <= kept
+    assert validate(out).ok
+
+
+# ---- a kill after the index ----------------------------------------------------------------------------------------
+
+def test_a_work_folder_left_after_the_index_is_removed_by_a_rerun(synth, builds, tmp_path):
+    ref = builds("clips")
+    out = tmp_path / "out"
+    shutil.copytree(ref, out)
+    (out / ".work" / "frames").mkdir(parents=True)
+    (out / ".work" / "frames" / "0123456789abcdef.parquet").write_bytes(b"\0" * 4096)
+    (out / ".work" / "key.json").write_text("{}")
+    res = runner.invoke(app, ["ingest", str(synth.root), str(out), "--val-fraction", str(VAL_FRACTION)])
+    assert res.exit_code == 0, res.output
+    assert "nothing to do" in res.output and "removed" in res.output
+    assert not (out / ".work").exists()
+    assert tree_digest(out) == tree_digest(ref)
+
+
+# ---- disk full, read-only OUT --------------------------------------------------------------------------------------
+
+def _file_size_limit(limit: int):
+    def apply() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return apply
+
+
+@contextlib.contextmanager
+def read_only(folder: Path):
+    """Make `folder` unwritable for this user: no write permission, or for root (whom permissions do not stop) the
+    immutable attribute. Yields False where neither can be set."""
+    if os.geteuid() != 0:
+        folder.chmod(0o555)
+        try:
+            yield True
+        finally:
+            folder.chmod(0o755)
+        return
+    chattr = shutil.which("chattr")
+    ok = chattr is not None and subprocess.run([chattr, "+i", str(folder)], capture_output=True).returncode == 0
+    try:
+        yield ok
+    finally:
+        if ok:
+            subprocess.run([chattr, "-i", str(folder)], check=True)
+
+
+def test_file_size_limit_then_read_only_out_then_resume_is_byte_identical(synth, builds, tmp_path):
+    ref = builds("clips")
+    out = tmp_path / "out"
+    args = _cli("ingest", str(synth.root), str(out), "--val-fraction", str(VAL_FRACTION), "--workers", "2")
+
+    # past a 150 kB file-size limit (ulimit -f): the first file that grows past it fails, EFBIG
+    res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, preexec_fn=_file_size_limit(150_000))
+    assert res.returncode == 1, res.stderr
+    line = one_line_error(res.stderr)
+    assert "cannot write" in line and str(out) in line and "File too large" in line and "rerun to resume" in line
+    assert (out / ".work").is_dir() and not (out / "index.json").exists()
+
+    with read_only(out) as made_read_only:
+        if made_read_only:
+            res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True)
+            assert res.returncode == 1, res.stderr
+            line = one_line_error(res.stderr)
+            assert "cannot write" in line and str(out / LOCK) in line and "rerun to resume" in line
+            assert "Permission denied" in line or "Operation not permitted" in line
+
+    res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert tree_digest(out) == tree_digest(ref)
+    assert made_read_only or os.geteuid() == 0  # only root on a file system without chattr skips that step
+
+
+# ---- two runs at once ----------------------------------------------------------------------------------------------
+
+def test_a_second_run_on_a_locked_out_names_the_holder_and_exits_1(synth, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    args = ["ingest", str(synth.root), str(out), "--manifest-only"]
+    with exclusive_lock(out / LOCK):
+        res = subprocess.run(_cli(*args), cwd=ROOT, capture_output=True, text=True)
+        assert res.returncode == 1
+        line = one_line_error(res.stderr)
+        assert f"pid {os.getpid()} on {socket.gethostname()}, started 20" in line, line
+        with pytest.raises(IngestError, match="in use by another run"):
+            ingest(Recipe(ingest=IngestConfig(root=synth.root)), out, manifest_only=True)
+        assert os.listdir(out) == [LOCK]  # the refused runs wrote nothing
+    assert not (out / LOCK).exists()
+    assert runner.invoke(app, args).exit_code == 0
+    assert not (out / LOCK).exists() and (out / "index.json").exists()
+
+
+def test_two_runs_started_together_end_in_one_build(synth, builds, tmp_path):
+    ref = builds("clips")
+    out = tmp_path / "out"
+    args = _cli("ingest", str(synth.root), str(out), "--val-fraction", str(VAL_FRACTION), "--workers", "1")
+    procs = [subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    results = [(p.wait(timeout=300), p.communicate()) for p in procs]
+    codes = sorted(rc for rc, _ in results)
+    assert codes in ([0, 0], [0, 1]), results
+    for rc, (stdout, stderr) in results:
+        if rc == 1:
+            assert "in use by another run (pid" in one_line_error(stderr)
+    assert tree_digest(out) == tree_digest(ref)
+
+
+# ---- --overwrite on a folder that is not a build --------------------------------------------------------------------
+
+def test_overwrite_never_touches_a_folder_that_holds_no_build(synth, tmp_path):
+    mine = tmp_path / "mine"
+    (mine / "parquet").mkdir(parents=True)
+    (mine / "README.md").write_text("my notes")
+    (mine / "parquet" / "mydata.parquet").write_bytes(b"PAR1 my data PAR1")
+    before = tree_digest(mine)
+    res = runner.invoke(app, ["ingest", str(synth.root), str(mine), "--overwrite", "--manifest-only"])
+    assert res.exit_code == 1
+    assert "holds no mpi-data build" in one_line_error(res.output)
+    assert tree_digest(mine) == before
+    (mine / "index.json").write_text('{"name": "my own index"}')
+    before = tree_digest(mine)
+    res = runner.invoke(app, ["ingest", str(synth.root), str(mine), "--overwrite", "--manifest-only"])
+    assert res.exit_code == 1
+    assert "not the index of an mpi-data build" in one_line_error(res.output)
+    assert tree_digest(mine) == before
+
+
+# ---- bad arguments -------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize(("case", "message"), [
+    ("out_is_a_file", "is a file, not a folder"),
+    ("workers_negative", "--workers -1: must be at least 1"),
+    ("workers_zero", "--workers 0: must be at least 1"),
+    ("root_missing", "does not exist"),
+])
+def test_bad_arguments_are_one_line_errors(synth, tmp_path, case, message):
+    root, out, extra = str(synth.root), tmp_path / "out", []
+    if case == "out_is_a_file":
+        out.write_text("a file")
+    elif case == "workers_negative":
+        extra = ["--workers", "-1"]
+    elif case == "workers_zero":
+        extra = ["--workers", "0"]
+    else:
+        root = str(tmp_path / "no-such-root")
+    res = runner.invoke(app, ["ingest", root, str(out), *extra])
+    assert res.exit_code == 1
+    line = one_line_error(res.output)
+    assert message in line, line
+    assert out.is_file() if case == "out_is_a_file" else not out.exists()
+
+
+# ---- Ctrl-C --------------------------------------------------------------------------------------------------------
+
+def _workers(proc: subprocess.Popen) -> list[psutil.Process]:
+    """The pool's workers: processes forked by the fork server the ingest started."""
+    try:
+        servers = [c for c in psutil.Process(proc.pid).children() if "forkserver" in " ".join(c.cmdline())]
+        return [w for s in servers for w in s.children()]
+    except psutil.Error:
+        return []
+
+
+def test_ctrl_c_stops_the_workers_at_once_and_a_rerun_resumes(synth, builds, tmp_path):
+    ref = builds("clips")
+    out = tmp_path / "out"
+    args = _cli("ingest", str(synth.root), str(out), "--val-fraction", str(VAL_FRACTION), "--workers", "2")
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    t = time.time()
+    workers: list[psutil.Process] = []
+    while len(workers) < 2 and proc.poll() is None and time.time() - t < 120:
+        workers = _workers(proc)
+        time.sleep(0.002)
+    assert len(workers) == 2, "the frame stage ran two workers"
+    proc.send_signal(signal.SIGINT)
+    t = time.time()
+    gone, alive = psutil.wait_procs(workers, timeout=2.5)
+    assert not alive, f"workers still running {time.time() - t:.1f} s after Ctrl-C"
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert "interrupted" in stderr and "rerun the same command to resume" in " ".join(stderr.split())
+    res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert tree_digest(out) == tree_digest(ref)
