@@ -189,7 +189,7 @@ def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: 
         return IngestResult(out, False, stats, stats.accepted, by_reason, [], notes)
 
     staged, peak_rss = _phase_frames(recipe, work, workers, progress)
-    plan, frame_rejects = _plan_shards(staged, recipe)
+    plan, frame_rejects, rotated = _plan_shards(staged, recipe)
     shards = _phase_shards(out, plan, recipe, progress)
 
     # finish: manifest in shard order, every reject, card, index last
@@ -207,7 +207,7 @@ def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: 
     if candidates != len(records) + len(frame_rejects):
         raise RuntimeError(f"accounting broken: {candidates} candidates from the annotations, {len(records)} "
                            f"accepted + {len(frame_rejects)} rejected by the frame stage")
-    index = _index(key, sources, stats, len(records), by_reason, shards, candidates)
+    index = _index(key, sources, stats, len(records), by_reason, shards, candidates, rotated)
     with naming(out / "README.md"):
         write_card(out, index, _sheet_samples(out, shards))
     write_json_atomic(out / INDEX, index)
@@ -295,10 +295,11 @@ def _result_from_index(out: Path, index: dict) -> IngestResult:
 
 
 def _index(key, sources, stats: ReadStats, accepted: int, by_reason: dict, shards: list[ShardInfo],
-           candidates: int) -> dict:
+           candidates: int, rotated: dict[str, int] | None = None) -> dict:
     """The build's index. Invariants: actions_read = annotations_accepted + annotation rejects, and
     candidates (annotations_accepted x samples per action) = accepted + frame-stage rejects; for the keyframes
-    variant both mean actions_read = accepted + rejected."""
+    variant both mean actions_read = accepted + rejected. `rotated_videos`: videos whose display matrix turns them,
+    with the angle (their images and boxes are stored upright)."""
     return {
         "schema_version": SCHEMA_VERSION,
         "created_by": f"mpi-data {__version__}",
@@ -317,6 +318,7 @@ def _index(key, sources, stats: ReadStats, accepted: int, by_reason: dict, shard
             "by_split": _by_split(shards),
         },
         "files": {"manifest": MANIFEST, "rejects": REJECTS},
+        "rotated_videos": rotated or {},
         "shards": [s.to_json() for s in shards],
     }
 
@@ -399,7 +401,8 @@ def stage_video(root: str, video_file: str, records_json: list[str], frames: dic
         rows.append({"sample_id": rec.sample_id, "split": rec.split, "order": order_key(seed, rec.sample_id),
                      "record": rec.model_dump_json(), **images, "nbytes": sum(len(b) for b in images.values())})
     table = pa.Table.from_pylist(rows, schema=STAGE_SCHEMA)
-    meta = {"video_file": video_file, "rejects": [r.model_dump(mode="json") for r in result.rejects]}
+    meta = {"video_file": video_file, "rotation": result.rotation,
+            "rejects": [r.model_dump(mode="json") for r in result.rejects]}
     table = table.replace_schema_metadata({"mpi_data": json.dumps(meta, sort_keys=True)})
     tmp = temp_path(Path(dest))
     with naming(dest):
@@ -492,14 +495,18 @@ class _Ref:
     row_group: int
 
 
-def _plan_shards(staged: list[Path], recipe: Recipe) -> tuple[dict[str, list[list[dict]]], list[Reject]]:
-    """Global order and the cut into shards: {split: [[row ref, ...] per shard]}, plus every frame-stage reject."""
+def _plan_shards(staged: list[Path], recipe: Recipe) -> tuple[dict[str, list[list[dict]]], list[Reject], dict]:
+    """Global order and the cut into shards: {split: [[row ref, ...] per shard]}, every frame-stage reject, and the
+    videos whose display matrix turns them ({video file: degrees counter-clockwise})."""
     refs: dict[str, list[_Ref]] = defaultdict(list)
     rejects: list[Reject] = []
+    rotated: dict[str, int] = {}
     for path in staged:
         pf = pq.ParquetFile(path)
         meta = json.loads(pf.schema_arrow.metadata[b"mpi_data"])
         rejects += [Reject.model_validate(r) for r in meta["rejects"]]
+        if meta["rotation"]:
+            rotated[meta["video_file"]] = meta["rotation"]
         cols = pf.read(columns=["sample_id", "split", "order", "nbytes"]).to_pylist()
         for i, row in enumerate(cols):
             refs[row["split"]].append(_Ref(row["order"], row["sample_id"], row["nbytes"], path, i))
@@ -518,7 +525,7 @@ def _plan_shards(staged: list[Path], recipe: Recipe) -> tuple[dict[str, list[lis
             shards[-1].append(r)
             size += r.nbytes
         plan[split] = [[{"ref": r} for r in s] for s in shards]
-    return plan, rejects
+    return plan, rejects, dict(sorted(rotated.items()))
 
 
 def _load_rows(shard: list[dict]) -> None:

@@ -120,8 +120,12 @@ class Text(_Record):
 class Geometry(_Record):
     """The crop applied to the source frame and the size of the image the boxes refer to."""
 
-    crop: tuple[int, int, int, int] = Field(description="x0, y0, x1, y1 of the crop in source pixels")
+    crop: tuple[int, int, int, int] = Field(
+        description="x0, y0, x1, y1 of the crop in source pixels (of the upright frame when `rotation` is set)")
     size: tuple[int, int] = Field(description="output width, height in pixels")
+    rotation: Literal[0, 90, 180, -90] = Field(
+        0, description="degrees (counter-clockwise) the video's display matrix turns its stored frames; the image and "
+        "its boxes were turned with it, so they stand upright as a player shows the video")
 
 
 class TripletRecord(_Record):
@@ -171,6 +175,7 @@ class RejectReason(StrEnum):
     video_unreadable = "video_unreadable"
     frame_not_decoded = "frame_not_decoded"  # the video ends before the frame, or the frame cannot be decoded
     frame_corrupt = "frame_corrupt"  # the decoder reported damage in the group of pictures a keyframe decodes from
+    unsupported_rotation = "unsupported_rotation"  # the display matrix turns the video by a non-multiple of 90°
     target_box_cropped = "target_box_cropped"  # the crop leaves too little of a target box visible
 
 

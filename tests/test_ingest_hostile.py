@@ -5,6 +5,7 @@ reason or a one-line error, never a traceback; the accounting holds; a resume en
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import resource
 import shutil
@@ -279,3 +280,54 @@ def test_ctrl_c_stops_the_workers_at_once_and_a_rerun_resumes(synth, builds, tmp
     res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert tree_digest(out) == tree_digest(ref)
+
+
+# ---- a rotated video -----------------------------------------------------------------------------------------------
+
+def remux_rotated(src: Path, dst: Path, degrees: int) -> None:
+    """Copy the packets of `src` into `dst` with a display matrix that turns the video `degrees` counter-clockwise."""
+    with av.open(str(src)) as i, av.open(str(dst), "w") as o:
+        stream = o.add_stream_from_template(i.streams.video[0])
+        stream.set_display_rotation(degrees)
+        for packet in i.demux(i.streams.video[0]):
+            if packet.size:
+                packet.stream = stream
+                o.mux(packet)
+
+
+def test_a_rotated_clip_is_stored_upright_and_says_so(synth, builds, tmp_path):
+    from mpi_data.frames.geometry import rotate_box
+
+    ref = builds("clips")
+    reference = {r.sample_id: (r, images) for r, images in samples_of(ref, "parquet")}
+    clip = next(iter(reference.values()))[0].source.video_file
+    root = link_root(synth, tmp_path / "root")
+    (root / clip).unlink()
+    remux_rotated(synth.root / clip, root / clip, 90)
+
+    out = tmp_path / "out"
+    result = ingest(Recipe(ingest=IngestConfig(root=root, val_fraction=VAL_FRACTION)), out, workers=1)
+    assert result.annotations.items_read == result.accepted + result.rejected
+    index = json.loads((out / "index.json").read_text())
+    assert index["rotated_videos"] == {clip: 90}
+    stored = samples_of(out, "parquet")
+    assert {r.sample_id for r, _ in stored} == set(reference)  # the same centre square: the same decisions
+    turned = [(r, images) for r, images in stored if r.source.video_file == clip]
+    assert turned
+    for rec, images in turned:
+        want, _ = reference[rec.sample_id]
+        assert rec.geometry.rotation == 90 and any("display matrix" in n for n in rec.notes)
+        for slot in SLOTS:
+            img = decode(images[slot])
+            with pytest.raises(ValueError):
+                read_barcode(img)  # upright: the barcode, drawn along the stored rows, now runs down a column
+            back = np.rot90(img, k=-1)  # turned back to the stored pixels: the reference image
+            assert read_barcode(back) == rec.frames()[slot].video_frame
+            side = img.shape[1]
+            for b, w in zip(rec.frames()[slot].boxes, want.frames()[slot].boxes, strict=True):
+                assert rotate_box((b.x0, b.y0, b.x1, b.y1), side, side, -90) == pytest.approx(
+                    (w.x0, w.y0, w.x1, w.y1), abs=1e-6)
+                assert b.visible == pytest.approx(w.visible)
+    others = [r for r, _ in stored if r.source.video_file != clip]
+    assert all(r.geometry.rotation == 0 for r in others)
+    assert validate(out).ok

@@ -119,7 +119,9 @@ class VideoInfo:
 
     ``fps`` is the frame rate frame numbers are counted in; ``time_base`` and ``start_pts`` are the stream's;
     ``num_frames`` is one past the highest frame number present (frame numbers ``0 .. num_frames - 1``);
-    ``keyframes`` are the frame numbers of the keyframes.
+    ``keyframes`` are the frame numbers of the keyframes; ``rotation`` is the counter-clockwise angle in degrees
+    (-180, 180] by which the container's display matrix turns the stored frames to show them (0: none). Decoded
+    images are the stored pixels, never turned.
     """
 
     path: str
@@ -133,6 +135,7 @@ class VideoInfo:
     keyframes: tuple[int, ...]
     codec: str
     _index: _Index = field(repr=False)
+    rotation: int = 0
 
     @property
     def duration_s(self) -> float:
@@ -248,7 +251,20 @@ def _build_info(path: str, container: Any, stream: Any, fps: float | Fraction | 
         keyframes=tuple(sorted(frame_of_pts[p] for p in keyframe_pts if p in frame_of_pts)),
         codec=str(ctx.name),
         _index=_Index(pts_of_frame, frame_of_pts, position, keyframe_pts),
+        rotation=_display_rotation(path),
     )
+
+
+def _display_rotation(path: str) -> int:
+    """The display matrix's rotation, read off the first frame decoded (FFmpeg hands the matrix to frames only)."""
+    try:
+        with av.open(path, mode="r") as container:
+            for frame in container.decode(video=0):
+                angle = round(frame.rotation or 0)
+                return 0 if angle == -180 else 180 if angle == 180 else int(angle)
+    except (av.FFmpegError, OSError, ValueError):
+        pass  # a file that does not decode at its start: its frames fail on their own
+    return 0
 
 
 def probe_video(path: str | os.PathLike[str], *, fps: float | Fraction | None = None) -> VideoInfo:

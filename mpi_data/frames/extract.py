@@ -12,7 +12,14 @@ import numpy as np
 
 from mpi_data.frames.decode import FrameFailure, VideoError, decode_frames, probe_video
 from mpi_data.frames.encode import encode_image
-from mpi_data.frames.geometry import crop_resize, output_size, plan_crop, transform_record_box
+from mpi_data.frames.geometry import (
+    crop_resize,
+    output_size,
+    plan_crop,
+    rotate_box,
+    rotate_image,
+    transform_record_box,
+)
 from mpi_data.records import (
     FRAME_SLOTS,
     FramesConfig,
@@ -26,6 +33,7 @@ from mpi_data.records import (
 @dataclass
 class VideoResult:
     video_file: str
+    rotation: int = 0  # counter-clockwise degrees the display matrix turns the video (applied when a multiple of 90)
     samples: list[tuple[TripletRecord, dict[str, bytes]]] = field(default_factory=list)
     rejects: list[Reject] = field(default_factory=list)
 
@@ -51,13 +59,20 @@ def extract_video(root: Path, video_file: str, records: list[TripletRecord], cfg
     except VideoError as e:
         result.rejects = [_reject(r, e.reason, f"{video_file}: {e.detail}") for r in records]
         return result
+    result.rotation = rotation = info.rotation
+    if rotation % 90:
+        result.rejects = [_reject(r, RejectReason.unsupported_rotation,
+                                  f"{video_file}: the display matrix turns the video by {rotation} degrees; "
+                                  "only multiples of 90 are applied") for r in records]
+        return result
     w, h = info.width, info.height
-    crop = plan_crop(w, h, cfg.crop)
+    upright = (h, w) if rotation % 180 else (w, h)
+    crop = plan_crop(*upright, cfg.crop)
     size = output_size(crop, cfg.image_size, cfg.crop)
     wanted = sorted({r.frames()[slot].number(kind) for r in records for slot in FRAME_SLOTS})
 
     def keep(rgb: np.ndarray) -> bytes:
-        return encode_image(crop_resize(rgb, crop, size), cfg.image_format, cfg.quality)
+        return encode_image(crop_resize(rotate_image(rgb, rotation), crop, size), cfg.image_format, cfg.quality)
 
     images: dict[int, bytes | FrameFailure] = {}
     try:
@@ -67,7 +82,7 @@ def extract_video(root: Path, video_file: str, records: list[TripletRecord], cfg
         result.rejects = [_reject(r, e.reason, f"{video_file}: {e.detail}") for r in records]
         return result
     for rec in records:
-        outcome = _finish(rec, images, kind, crop, size, (w, h), cfg)
+        outcome = _finish(rec, images, kind, crop, size, (w, h), rotation, cfg)
         if isinstance(outcome, Reject):
             result.rejects.append(outcome)
         else:
@@ -75,7 +90,7 @@ def extract_video(root: Path, video_file: str, records: list[TripletRecord], cfg
     return result
 
 
-def _finish(rec, images, kind, crop, size, decoded_wh, cfg: FramesConfig):
+def _finish(rec, images, kind, crop, size, decoded_wh, rotation: int, cfg: FramesConfig):
     for slot in FRAME_SLOTS:
         n = rec.frames()[slot].number(kind)
         item = images.get(n)
@@ -90,13 +105,16 @@ def _finish(rec, images, kind, crop, size, decoded_wh, cfg: FramesConfig):
     if (sx, sy) != (1.0, 1.0):
         notes.append(f"video is {decoded_wh[0]}x{decoded_wh[1]}, annotations {rec.source.width}x{rec.source.height}:"
                      " boxes scaled")
+    if rotation:
+        notes.append(f"the video's display matrix turns it {rotation} degrees counter-clockwise: images and boxes "
+                     "turned with it, upright")
     frames = {}
     for slot in FRAME_SLOTS:
         fr = rec.frames()[slot]
         boxes = []
         for b in fr.boxes:
-            scaled = b.model_copy(update={"x0": b.x0 * sx, "x1": b.x1 * sx, "y0": b.y0 * sy, "y1": b.y1 * sy})
-            moved = transform_record_box(scaled, crop, size)
+            x0, y0, x1, y1 = rotate_box((b.x0 * sx, b.y0 * sy, b.x1 * sx, b.y1 * sy), *decoded_wh, rotation)
+            moved = transform_record_box(b.model_copy(update={"x0": x0, "y0": y0, "x1": x1, "y1": y1}), crop, size)
             if moved is None:
                 notes.append(f"{b.object_type} box of {slot} lies outside the crop: dropped")
                 continue
@@ -109,6 +127,7 @@ def _finish(rec, images, kind, crop, size, decoded_wh, cfg: FramesConfig):
                                f"{slot} object_of_change keeps {best:.2f} visible after the {cfg.crop} crop "
                                f"(min_visible {cfg.min_visible}; {len(targets)} target box(es))")
         frames[slot] = fr.model_copy(update={"boxes": boxes})
-    out = rec.model_copy(update={**frames, "geometry": Geometry(crop=crop, size=size), "notes": notes})
+    out = rec.model_copy(update={**frames, "geometry": Geometry(crop=crop, size=size, rotation=rotation),
+                                 "notes": notes})
     return TripletRecord.model_validate(out.model_dump()), {slot: images[rec.frames()[slot].number(kind)]
                                                           for slot in FRAME_SLOTS}

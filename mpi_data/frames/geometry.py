@@ -16,7 +16,16 @@ import numpy as np
 
 from mpi_data.records import Box
 
-__all__ = ["CropMode", "crop_resize", "output_size", "plan_crop", "transform_box", "transform_record_box"]
+__all__ = [
+    "CropMode",
+    "crop_resize",
+    "output_size",
+    "plan_crop",
+    "rotate_box",
+    "rotate_image",
+    "transform_box",
+    "transform_record_box",
+]
 
 CropMode = Literal["center", "full"]
 Crop = tuple[int, int, int, int]
@@ -58,6 +67,27 @@ def output_size(crop: Crop, image_size: int, mode: CropMode) -> tuple[int, int]:
     if w >= h:
         return (max(1, math.floor(w * image_size / h + 0.5)), image_size)
     return (image_size, max(1, math.floor(h * image_size / w + 0.5)))
+
+
+def rotate_image(rgb: np.ndarray, degrees: int) -> np.ndarray:
+    """Turn an image counter-clockwise by ``degrees`` (a multiple of 90)."""
+    return np.ascontiguousarray(np.rot90(rgb, k=(degrees // 90) % 4)) if degrees % 360 else rgb
+
+
+def rotate_box(
+    box: tuple[float, float, float, float], width: int, height: int, degrees: int
+) -> tuple[float, float, float, float]:
+    """A box of a ``width`` x ``height`` image, in the image turned counter-clockwise by ``degrees`` (a multiple of
+    90): the same pixels as ``rotate_image`` moves them."""
+    x0, y0, x1, y1 = box
+    k = (degrees // 90) % 4
+    if k == 1:  # (x, y) -> (y, width - x)
+        return (y0, width - x1, y1, width - x0)
+    if k == 2:
+        return (width - x1, height - y1, width - x0, height - y0)
+    if k == 3:  # (x, y) -> (height - y, x)
+        return (height - y1, x0, height - y0, x1)
+    return box
 
 
 def crop_resize(rgb: np.ndarray, crop: Crop, size: tuple[int, int]) -> np.ndarray:

@@ -110,3 +110,15 @@ def test_crop_resize_identity_and_bad_crop():
     assert np.array_equal(crop_resize(img, (8, 0, 56, 48), (48, 48)), img[:, 8:56])
     with pytest.raises(ValueError):
         crop_resize(img, (0, 0, 65, 48), (32, 32))
+
+
+@pytest.mark.parametrize("degrees", [0, 90, 180, -90, 270])
+def test_rotate_box_follows_the_pixels_of_rotate_image(degrees):
+    from mpi_data.frames.geometry import rotate_box, rotate_image
+
+    w, h = 13, 7
+    img = np.zeros((h, w), np.uint8)
+    img[2:5, 3:11] = 1  # the box (3, 2, 11, 5)
+    turned = rotate_image(img, degrees)
+    ys, xs = np.nonzero(turned)
+    assert rotate_box((3, 2, 11, 5), w, h, degrees) == (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
