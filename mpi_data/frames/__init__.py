@@ -9,7 +9,15 @@ from mpi_data.frames.decode import (
     probe_video,
 )
 from mpi_data.frames.encode import decode_image, encode_image
-from mpi_data.frames.geometry import crop_resize, output_size, plan_crop, transform_box, transform_record_box
+from mpi_data.frames.geometry import (
+    crop_resize,
+    output_size,
+    plan_crop,
+    rotate_box,
+    rotate_image,
+    transform_box,
+    transform_record_box,
+)
 
 __all__ = [
     "DecodeStats",
@@ -23,6 +31,8 @@ __all__ = [
     "output_size",
     "plan_crop",
     "probe_video",
+    "rotate_box",
+    "rotate_image",
     "transform_box",
     "transform_record_box",
 ]
