@@ -119,7 +119,8 @@ def exclusive_lock(path: Path) -> Iterator[None]:
         except BlockingIOError:
             holder = _holder(fd)
             os.close(fd)
-            raise LockHeld(f"{path.parent} is in use by another run ({holder}); wait for it to end, or stop it") from None
+            raise LockHeld(f"{path.parent} is in use by another run ({holder}); wait for it to end, or stop it"
+                           ) from None
         try:
             same = os.fstat(fd).st_ino == os.stat(path).st_ino
         except FileNotFoundError:

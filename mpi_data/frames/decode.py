@@ -334,9 +334,10 @@ def decode_frames(
     ``threads`` is the decoder's thread count (0: FFmpeg's choice), ``thread_type`` its threading mode; frames of an
     intact file are the same whatever the threading, but with frame threading (``FRAME``, or ``AUTO`` where it picks
     it) FFmpeg's H.264 decoder does not always flag a damaged frame, so damage can pass unnoticed: the default,
-    ``SLICE``, keeps decoding in order and every damage report reliable. ``skip_nonref`` lets the decoder drop non-reference frames (e.g. the
-    non-reference B-frames of H.264) that are not requested: nothing refers to them, so the requested frames are
-    bit-identical, and on a stream with B-frames a fifth or more of the decoding work goes. ``info`` reuses a
+    ``SLICE``, keeps decoding in order and every damage report reliable. ``skip_nonref`` lets the decoder drop
+    non-reference frames (e.g. the non-reference B-frames of H.264) that are not requested, on the decoders of
+    ``SKIP_NONREF_DECODERS``: nothing refers to them, so the requested frames are bit-identical, and on a stream with
+    B-frames a fifth or more of the decoding work goes. ``info`` reuses a
     ``probe_video`` result (the video is then not indexed again). ``stats``, if given, is filled with counters.
 
     The video is opened and indexed before this returns, so ``VideoError`` (``video_missing`` /
