@@ -46,7 +46,7 @@ def test_ingest_help_shows_every_recipe_default():
         flag = "--format" if name == "formats" else "--" + name.replace("_", "-")
         after = text.split(f" {flag} ", 1)[1]
         assert after.split(" --", 1)[0].endswith(f"[default: ({value})]"), (flag, after[:200])
-    assert "[default: (number of cores)]" in text
+    assert "[default: (one per core)]" in text
 
 
 def test_log_lines_are_not_cut_at_80_columns(tmp_path):
