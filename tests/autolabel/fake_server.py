@@ -74,7 +74,13 @@ class FakeChatServer:
                     else:
                         reply = server.behave(n, body)
                     time.sleep(reply.delay_s)
-                    data = reply.body if isinstance(reply.body, bytes) else json.dumps(reply.body).encode()
+                finally:
+                    # counted out before the reply is sent: once the client has its answer it may send the next
+                    # request, and that one must not find this one still counted as in flight
+                    with server._lock:
+                        server.in_flight -= 1
+                data = reply.body if isinstance(reply.body, bytes) else json.dumps(reply.body).encode()
+                try:
                     self.send_response(reply.status)
                     self.send_header("Content-Type", "application/json")
                     self.send_header("Content-Length", str(len(data)))
@@ -84,9 +90,6 @@ class FakeChatServer:
                     self.wfile.write(data)
                 except (BrokenPipeError, ConnectionResetError):
                     pass  # the client gave up (a timeout test)
-                finally:
-                    with server._lock:
-                        server.in_flight -= 1
 
             do_GET = do_POST  # a client that follows a redirect may turn the POST into a GET
 
