@@ -395,6 +395,60 @@ def probe(
                   f"AP@0.5 {r.baseline_ap50:.3f}")
 
 
+eval_app = typer.Typer(help="Downstream evaluation of frozen encoders (behaviour cloning in simulation).",
+                       no_args_is_help=True)
+app.add_typer(eval_app, name="eval")
+
+
+def _eval_help(name: str) -> str:
+    from mpi_data.eval import MetaWorldConfig
+
+    return _desc(MetaWorldConfig, name)
+
+
+@eval_app.command("metaworld")
+def eval_metaworld(
+    encoder: Annotated[list[str], typer.Option(
+        help="what the policy sees (repeatable, one table row each): a checkpoint, 'state' (privileged "
+             "simulator state), 'pixels' (32x32 frames) or random:RECIPE.toml (a random-init encoder)")],
+    tasks: Annotated[list[str] | None, typer.Option(help=_eval_help("tasks") + "; comma separated or repeated")
+                     ] = None,
+    demos: Annotated[int | None, typer.Option(help=_eval_help("demos") + " [25]")] = None,
+    episodes: Annotated[int | None, typer.Option(help=_eval_help("episodes") + " [25]")] = None,
+    seeds: Annotated[int | None, typer.Option(help=_eval_help("seeds") + " [3]")] = None,
+    camera: Annotated[str | None, typer.Option(help=_eval_help("camera") + " [corner]")] = None,
+    image_size: Annotated[int | None, typer.Option(help=_eval_help("image_size") + " [224]")] = None,
+    quality: Annotated[Literal["fast", "full"] | None, typer.Option(help=_eval_help("quality") + " [fast]")] = None,
+    horizon: Annotated[int | None, typer.Option(help=_eval_help("horizon") + " [500]")] = None,
+    bc_steps: Annotated[int | None, typer.Option(help="Adam steps of behaviour cloning [2000]")] = None,
+    device: Annotated[str | None, typer.Option(help=_eval_help("device") + " [cpu]")] = None,
+    out: Annotated[Path, typer.Option(help="folder for metaworld.json, metaworld.md and metaworld.png")] = Path(
+        "runs/eval/metaworld"),
+    cache: Annotated[Path, typer.Option(help="demonstration cache, shared by every encoder")] = Path(
+        "runs/eval/demos"),
+) -> None:
+    """Meta-World success of frozen encoders: behaviour cloning on scripted demonstrations, held-out starts."""
+    from pydantic import ValidationError
+
+    from mpi_data.eval import MetaWorldConfig, RenderingUnavailable, evaluate_metaworld
+
+    given = {"tasks": [t for item in tasks for t in item.split(",") if t] if tasks else None, "demos": demos,
+             "episodes": episodes, "seeds": seeds, "camera": camera, "image_size": image_size, "quality": quality,
+             "horizon": horizon, "bc": {"steps": bc_steps} if bc_steps is not None else None, "device": device}
+    try:
+        cfg = MetaWorldConfig(**{k: v for k, v in given.items() if v is not None})
+    except ValidationError as e:
+        _fail(f"eval settings: {e}")
+    with _Bars() as bars:
+        try:
+            result = evaluate_metaworld(cfg, encoder, out, cache, progress=bars.update)
+        except (RenderingUnavailable, ValueError, FileNotFoundError) as e:
+            _fail(str(e))
+    console.print((out / "metaworld.md").read_text(), markup=False, highlight=False)
+    console.print(f"wrote {out}/metaworld.json, metaworld.md, metaworld.png "
+                  f"({len(result['encoders'])} encoder(s) x {len(cfg.tasks)} task(s))")
+
+
 @app.command()
 def schema(
     out: Annotated[Path, typer.Argument(help="folder to write the JSON Schema files into")] = Path("schemas"),

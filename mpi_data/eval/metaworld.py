@@ -1,0 +1,235 @@
+"""Meta-World v3 for the downstream protocol: headless rendering, start positions, scripted demonstrations.
+
+`MT1(task, seed)` makes 50 start positions (object and goal placements) per task. Demonstrations come from the
+task's scripted policy (`metaworld.policies.ENV_POLICY_MAP`) on the first positions; policies are evaluated on the
+last ones, so no evaluation episode starts where a demonstration did.
+
+Rendering is offscreen: `headless()` sets `MUJOCO_GL=osmesa` and `PYOPENGL_PLATFORM=osmesa` (unless already set,
+e.g. to `egl` on a GPU machine) before mujoco is imported; OSMesa needs Debian's `libosmesa6`. Whatever keeps a
+frame from being rendered is raised as `RenderingUnavailable`, whose message names what to install.
+
+Rendering quality `fast` (the default) turns off shadows and multisampling: software rendering then takes about
+15 ms of CPU per 224x224 frame instead of about 110 ms; `full` keeps Meta-World's scene as it is.
+
+Frames are uint8 RGB [H, W, 3], upright: MuJoCo renders the `corner*` cameras of Meta-World's scene rolled by
+180 degrees (their up axis points down), so those frames are rotated back (a rotation, not a flip: a camera
+image is never mirrored).
+
+A demonstration is cached as one `.npz` per start position under
+`CACHE/v{CACHE_VERSION}-metaworld{version}/{task}/seed{S}-{camera}-{size}-{quality}/pos{NN}.npz`, written
+atomically, so every encoder evaluated with the same task, seed, camera, image size and rendering quality reuses
+the same demonstrations.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import importlib.metadata
+import io
+import logging
+import os
+import warnings
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from mpi_data.io import write_bytes_atomic
+
+logger = logging.getLogger(__name__)
+
+PAPER_TASKS = ("assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "drawer-open-v3", "hammer-v3")
+"""The five Meta-World tasks of the paper's evaluation (the R3M suite), in their v3 versions."""
+POSITIONS = 50
+"""Start positions MT1 makes per task."""
+MAX_STEPS = 500
+"""Meta-World's episode length (`max_path_length`): the most steps a scripted demonstration may take."""
+UPSIDE_DOWN = frozenset({"corner", "corner2", "corner3", "corner4"})
+"""Cameras whose up axis points down in Meta-World's scene: their frames are rotated by 180 degrees."""
+PROPRIO = 4
+"""Proprioception: the first entries of the state, hand position (x, y, z) and gripper opening."""
+CACHE_VERSION = 1
+Quality = Literal["fast", "full"]
+
+Action = np.ndarray
+Act = Callable[[np.ndarray | None, np.ndarray], Action]
+"""act(frame or None, state) -> action [4]: a policy as the rollout calls it."""
+
+
+class RenderingUnavailable(RuntimeError):
+    """Meta-World cannot run or cannot render a frame here; the message says what is missing."""
+
+
+def headless() -> None:
+    """Choose OSMesa offscreen rendering unless the environment chose a backend; call before mujoco is imported."""
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    if os.environ["MUJOCO_GL"] == "osmesa":
+        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+
+def import_metaworld() -> Any:
+    """The `metaworld` module, imported after `headless()`; a clear `RenderingUnavailable` when it cannot be."""
+    headless()
+    if os.environ["MUJOCO_GL"] == "osmesa" and ctypes.util.find_library("OSMesa") is None:
+        raise RenderingUnavailable("headless rendering cannot start: the OSMesa library (libOSMesa.so) is not "
+                                   "installed; install Debian's libosmesa6 (apt-get install libosmesa6), or set "
+                                   "MUJOCO_GL=egl on a machine with a GPU")
+    try:
+        import metaworld
+        import metaworld.policies  # noqa: F401
+        import OpenGL  # noqa: F401  (mujoco's osmesa and egl backends need PyOpenGL)
+    except ImportError as err:
+        raise RenderingUnavailable(f"Meta-World cannot be imported ({err}); install the eval extra: "
+                                   "pip install 'mpi-data[eval]'") from err
+    return metaworld
+
+
+def metaworld_version() -> str:
+    return importlib.metadata.version("metaworld")
+
+
+def check_tasks(tasks: Iterable[str]) -> None:
+    """Raise ValueError naming every task that is not a Meta-World v3 environment."""
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+    from metaworld.policies import ENV_POLICY_MAP
+
+    unknown = [t for t in tasks if t not in ALL_V3_ENVIRONMENTS]
+    if unknown:
+        raise ValueError(f"unknown Meta-World task(s) {unknown}: use v3 names such as {', '.join(PAPER_TASKS)} "
+                         f"(all {len(ALL_V3_ENVIRONMENTS)}: metaworld.env_dict.ALL_V3_ENVIRONMENTS)")
+    unscripted = [t for t in tasks if t not in ENV_POLICY_MAP]
+    if unscripted:
+        raise ValueError(f"Meta-World task(s) {unscripted} have no scripted policy to demonstrate them")
+
+
+def upright(frame: np.ndarray, camera: str) -> np.ndarray:
+    """The rendered frame as a person holding the camera would see it (see the module docstring)."""
+    return np.ascontiguousarray(frame[::-1, ::-1] if camera in UPSIDE_DOWN else frame)
+
+
+class TaskWorld:
+    """One Meta-World task at its MT1 start positions, rendering from `camera` at `size` x `size`."""
+
+    def __init__(self, task: str, seed: int, camera: str, size: int, quality: Quality = "fast") -> None:
+        metaworld = import_metaworld()
+        self.task, self.camera = task, camera
+        bench = metaworld.MT1(task, seed=seed)
+        self.positions = bench.train_tasks
+        self.env = bench.train_classes[task](render_mode="rgb_array", camera_name=camera, width=size, height=size)
+        if quality == "fast":  # before the first render creates the GL context
+            self.env.model.vis.quality.offsamples = 0
+            self.env.model.light_castshadow[:] = 0
+        cameras = [self.env.model.camera(i).name for i in range(self.env.model.ncam)]
+        if camera not in cameras:
+            self.env.close()
+            raise ValueError(f"camera {camera!r} is not in Meta-World's scene; its cameras are {cameras}")
+        self.env.set_task(self.positions[0])
+        self.env.reset()
+        self.frame()  # fail here, with the reason, if rendering cannot start
+
+    def reset(self, position: int) -> np.ndarray:
+        self.env.set_task(self.positions[position])
+        state, _ = self.env.reset()
+        return state.astype(np.float32)
+
+    def step(self, action: Action) -> tuple[np.ndarray, bool]:
+        state, _, _, _, info = self.env.step(action)
+        return state.astype(np.float32), bool(info["success"])
+
+    def frame(self) -> np.ndarray:
+        try:
+            image = self.env.render()
+        except Exception as err:  # the GL backends raise many types; all mean the same to the user
+            raise RenderingUnavailable(f"rendering a frame failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+                                       f"({type(err).__name__}: {err}); headless rendering needs Debian's "
+                                       "libosmesa6 and PyOpenGL (pip install 'mpi-data[eval]')") from err
+        return upright(image, self.camera)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def rollout(world: TaskWorld, position: int, act: Act, horizon: int, frames: bool) -> tuple[bool, int]:
+    """Run `act` from a start position until success or `horizon` steps: (success, steps taken)."""
+    state = world.reset(position)
+    for step in range(1, horizon + 1):
+        action = np.clip(act(world.frame() if frames else None, state), -1.0, 1.0)
+        state, success = world.step(action)
+        if success:
+            return True, step
+    return False, horizon
+
+
+@dataclass(frozen=True)
+class Demo:
+    """One scripted demonstration: step t shows `frames[t]` in `states[t]` and the policy took `actions[t]`."""
+
+    position: int
+    frames: np.ndarray    # uint8 [T, H, W, 3], upright
+    states: np.ndarray    # float32 [T, 39]
+    actions: np.ndarray   # float32 [T, 4], clipped to [-1, 1] as the environment applies them
+    success: bool         # the scripted policy succeeded within MAX_STEPS (on the last step)
+
+
+def scripted_demo(world: TaskWorld, position: int) -> Demo:
+    """The task's scripted policy from `position` until success or MAX_STEPS, every step rendered."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    policy = ENV_POLICY_MAP[world.task]()
+    frames, states, actions = [], [], []
+    state, success = world.reset(position), False
+    while not success and len(actions) < MAX_STEPS:
+        with warnings.catch_warnings():  # "Constant(s) may be too high": the action is clipped just below
+            warnings.filterwarnings("ignore", message="Constant", category=UserWarning)
+            action = policy.get_action(state)
+        action = np.clip(action, -1.0, 1.0).astype(np.float32)
+        frames.append(world.frame())
+        states.append(state)
+        actions.append(action)
+        state, success = world.step(action)
+    return Demo(position, np.stack(frames), np.stack(states), np.stack(actions), success)
+
+
+def cache_folder(cache: Path, task: str, seed: int, camera: str, size: int, quality: Quality) -> Path:
+    return (Path(cache) / f"v{CACHE_VERSION}-metaworld{metaworld_version()}" / task
+            / f"seed{seed}-{camera}-{size}-{quality}")
+
+
+def load_demos(world: TaskWorld, folder: Path, positions: Iterable[int],
+               progress: Callable[[int, int], None] | None = None) -> tuple[list[Demo], int]:
+    """The demonstrations of `positions`, from the cache `folder` or recorded (and cached there):
+    (demos, how many were recorded)."""
+    positions = list(positions)
+    demos, recorded = [], 0
+    for i, position in enumerate(positions):
+        path = folder / f"pos{position:02d}.npz"
+        demo = _read_demo(path, position)
+        if demo is None:
+            demo = scripted_demo(world, position)
+            _write_demo(path, demo)
+            recorded += 1
+        demos.append(demo)
+        if progress is not None:
+            progress(i + 1, len(positions))
+    return demos, recorded
+
+
+def _write_demo(path: Path, demo: Demo) -> None:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, frames=demo.frames, states=demo.states, actions=demo.actions,
+                        success=np.array(demo.success))
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def _read_demo(path: Path, position: int) -> Demo | None:
+    """A cached demonstration, or None when absent or unreadable (it is then recorded again)."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path) as data:
+            return Demo(position, data["frames"], data["states"], data["actions"], bool(data["success"]))
+    except (OSError, ValueError, KeyError, EOFError) as err:
+        logger.warning("cached demonstration %s is unreadable (%s): recording it again", path, err)
+        return None

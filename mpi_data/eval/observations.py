@@ -1,0 +1,108 @@
+"""What a policy sees: the observation of each row of the downstream table, named by an encoder spec.
+
+    state            privileged simulator state (39 numbers: hand, gripper, object poses, previous step, goal)
+    pixels           the frame downsampled to 32x32, as numbers in [0, 1], + proprioception
+    random:RECIPE    a random-init encoder of a training recipe's model (seeded by the recipe), + proprioception
+    PATH             the frozen encoder of a checkpoint (`mpi_data.load_encoder`), + proprioception
+
+Proprioception is hand position and gripper opening (`metaworld.PROPRIO`), as R3M's Meta-World protocol adds it.
+Encoder features are ṽ, the aggregated token of one frame (duplicated into both frame slots by the feature API).
+
+`frozen_encoder` is the one place that calls the feature API: it loads the encoder and turns uint8 frames
+[N, H, W, 3] into features [N, d] with the API's preprocessing, resizing frames to the encoder's image size first
+(as the loader does for training).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from mpi_data.eval.metaworld import PROPRIO
+
+REFERENCE = ("state", "pixels")
+PIXELS_SIZE = 32
+ENCODE_BATCH = 64
+Encode = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Observer:
+    """Observations -> features for one encoder spec; `frames` False: the frames are not needed (not rendered)."""
+
+    name: str
+    frames: bool
+    encode: Callable[[np.ndarray | None, np.ndarray], np.ndarray]
+    """encode(frames uint8 [N, H, W, 3] or None, states float32 [N, 39]) -> features float32 [N, D]."""
+
+
+def frozen_encoder(checkpoint: str | Path, device: str = "cpu") -> Encode:
+    """The feature API's frozen encoder as frames uint8 [N, H, W, 3] -> ṽ float32 [N, d]."""
+    from mpi_data import load_encoder
+
+    encoder = load_encoder(checkpoint, device=device)
+    size = encoder.cfg.image_size
+
+    def encode(frames: np.ndarray) -> np.ndarray:
+        if frames.shape[1:3] != (size, size):
+            frames = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames])
+        out = [encoder.encode(torch.from_numpy(frames[i:i + ENCODE_BATCH]).to(device))[0]
+               for i in range(0, len(frames), ENCODE_BATCH)]
+        return torch.cat(out).float().cpu().numpy()
+
+    return encode
+
+
+def random_checkpoint(recipe: Path, folder: Path) -> Path:
+    """A checkpoint of the recipe's model at its random initialisation (torch seeded with the recipe's seed)."""
+    from mpi_data.model import MPI, save_checkpoint
+    from mpi_data.train.config import load_train_config
+
+    cfg = load_train_config(recipe)
+    path = Path(folder) / f"random-{Path(recipe).stem}-seed{cfg.seed}.pt"
+    if not path.exists():
+        with torch.random.fork_rng():
+            torch.manual_seed(cfg.seed)
+            model = MPI(cfg.model)
+        save_checkpoint(path, model, step=0)
+    return path
+
+
+def make_observer(spec: str, work: Path, device: str = "cpu") -> Observer:
+    """The observer of an encoder spec (see the module docstring); `work` holds random-init checkpoints.
+
+    Raises ValueError or FileNotFoundError naming the spec when it cannot be loaded.
+    """
+    if spec == "state":
+        return Observer(spec, False, lambda frames, states: states.astype(np.float32))
+    if spec == "pixels":
+        return Observer(spec, True, _pixels)
+    if spec.startswith("random:"):
+        recipe = Path(spec[len("random:"):])
+        if not recipe.is_file():
+            raise FileNotFoundError(f"encoder {spec!r}: no training recipe at {recipe}")
+        checkpoint = random_checkpoint(recipe, work)
+    else:
+        checkpoint = Path(spec)
+        if not checkpoint.exists():
+            raise FileNotFoundError(f"encoder {spec!r}: no such checkpoint; give a checkpoint file, "
+                                    f"{' or '.join(REFERENCE)}, or random:RECIPE.toml")
+    try:
+        encode = frozen_encoder(checkpoint, device)
+    except (ValueError, OSError, RuntimeError) as err:
+        raise ValueError(f"encoder {spec!r} cannot be loaded: {err}") from err
+    return Observer(spec, True, lambda frames, states: np.concatenate([encode(frames), _proprio(states)], axis=1))
+
+
+def _proprio(states: np.ndarray) -> np.ndarray:
+    return states[:, :PROPRIO].astype(np.float32)
+
+
+def _pixels(frames: np.ndarray, states: np.ndarray) -> np.ndarray:
+    small = np.stack([cv2.resize(f, (PIXELS_SIZE, PIXELS_SIZE), interpolation=cv2.INTER_AREA) for f in frames])
+    return np.concatenate([small.reshape(len(small), -1).astype(np.float32) / 255.0, _proprio(states)], axis=1)
