@@ -1,0 +1,52 @@
+"""`mpi-data eval metaworld` end to end on one task (the CI smoke run): it runs, and the state policy succeeds."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+from typer.testing import CliRunner
+
+from cli import app
+
+TASK = "button-press-topdown-v3"
+SMALL = ["--tasks", TASK, "--demos", "5", "--episodes", "5", "--seeds", "1", "--image-size", "64", "--horizon",
+         "100", "--bc-steps", "500"]
+
+
+def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, tiny_text_encoder):
+    recipe = tmp_path / "tiny.toml"
+    recipe.write_text(f'preset = "tiny"\n[model]\nimage_size = 32\npatch_size = 8\n'
+                      f'text_encoder = "{tiny_text_encoder}"\n')
+    out, cache = tmp_path / "out", tmp_path / "demos"
+    result = CliRunner().invoke(app, ["eval", "metaworld", "--encoder", "state", "--encoder", f"random:{recipe}",
+                                      *SMALL, "--out", str(out), "--cache", str(cache)])
+    assert result.exit_code == 0, result.output
+    data = json.loads((out / "metaworld.json").read_text())
+    assert data["demos"][TASK]["recorded"] == 5 and data["demos"][TASK]["succeeded"] == 5
+    state = data["encoders"]["state"]["tasks"][TASK]
+    assert state["trials"] == 5 and state["successes"] >= 3, state
+    visual = data["encoders"][f"random:{recipe}"]["tasks"][TASK]
+    assert visual["trials"] == 5 and visual["feature_dim"] == 64 + 4 and visual["cpu_s"] > 0
+    table = (out / "metaworld.md").read_text()
+    assert "| `state` | " in table and f"| `random:{recipe}` | " in table
+    assert cv2.imread(str(out / "metaworld.png")) is not None
+
+    again = CliRunner().invoke(app, ["eval", "metaworld", "--encoder", "state", *SMALL, "--out", str(out / "2"),
+                                     "--cache", str(cache)])
+    assert again.exit_code == 0, again.output
+    rerun = json.loads((out / "2" / "metaworld.json").read_text())
+    assert rerun["demos"][TASK]["recorded"] == 0 and rerun["demos"][TASK]["cached"] == 5
+    assert rerun["encoders"]["state"]["tasks"][TASK]["per_seed"] == state["per_seed"]  # same demos, same policy
+
+
+def test_bad_input_is_one_line_naming_it(metaworld, tmp_path):
+    runner = CliRunner()
+    result = runner.invoke(app, ["eval", "metaworld", "--encoder", "state", "--tasks", "no-such-task-v3",
+                                 "--out", str(tmp_path)])
+    assert result.exit_code == 1 and "no-such-task-v3" in result.output and "Traceback" not in result.output
+    result = runner.invoke(app, ["eval", "metaworld", "--encoder", str(tmp_path / "missing.pt"), "--out",
+                                 str(tmp_path)])
+    assert result.exit_code == 1 and "missing.pt" in result.output and "no such checkpoint" in result.output
+    result = runner.invoke(app, ["eval", "metaworld", "--encoder", "state", "--demos", "40", "--episodes", "20"])
+    assert result.exit_code == 1 and "held out" in result.output

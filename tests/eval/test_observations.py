@@ -1,0 +1,72 @@
+"""Encoder specs -> features: the feature-API adapter, random-init encoders, the reference rows, clear errors."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from mpi_data.eval.observations import PIXELS_SIZE, make_observer
+from mpi_data.model import MPI, load_encoder, mpi_tiny, save_checkpoint
+
+
+@pytest.fixture
+def frames() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    return rng.integers(0, 256, (3, 96, 96, 3), dtype=np.uint8)
+
+
+@pytest.fixture
+def states() -> np.ndarray:
+    return np.arange(3 * 39, dtype=np.float32).reshape(3, 39)
+
+
+@pytest.fixture
+def checkpoint(tmp_path, tiny_text_encoder):
+    torch.manual_seed(0)
+    model = MPI(mpi_tiny(image_size=32, patch_size=8, text_encoder=tiny_text_encoder))
+    return save_checkpoint(tmp_path / "ckpt.pt", model)
+
+
+def test_a_checkpoint_gives_the_feature_api_features_of_resized_frames_plus_proprio(checkpoint, frames, states,
+                                                                                    tmp_path):
+    observer = make_observer(str(checkpoint), tmp_path)
+    features = observer.encode(frames, states)
+    encoder = load_encoder(checkpoint)
+    resized = np.stack([cv2.resize(f, (32, 32), interpolation=cv2.INTER_AREA) for f in frames])
+    expected = encoder.encode(torch.from_numpy(resized))[0].numpy()
+    assert observer.frames and features.shape == (3, encoder.cfg.encoder_width + 4)
+    np.testing.assert_allclose(features[:, :-4], expected, rtol=1e-5, atol=1e-5)
+    assert np.array_equal(features[:, -4:], states[:, :4])  # hand xyz + gripper
+    # one frame at a time (as in a rollout) gives the same features as the batch (as for demonstrations)
+    np.testing.assert_allclose(observer.encode(frames[1:2], states[1:2])[0], features[1], rtol=1e-5, atol=1e-5)
+
+
+def test_random_init_encoders_are_written_once_and_reproducible(tmp_path, tiny_text_encoder, frames, states):
+    recipe = tmp_path / "tiny.toml"
+    recipe.write_text(f'preset = "tiny"\nseed = 3\n[model]\nimage_size = 32\npatch_size = 8\n'
+                      f'text_encoder = "{tiny_text_encoder}"\n')
+    a = make_observer(f"random:{recipe}", tmp_path / "enc")
+    assert [p.name for p in (tmp_path / "enc").iterdir()] == ["random-tiny-seed3.pt"]
+    b = make_observer(f"random:{recipe}", tmp_path / "other")
+    assert np.array_equal(a.encode(frames, states), b.encode(frames, states))
+
+
+def test_reference_rows(frames, states, tmp_path):
+    state = make_observer("state", tmp_path)
+    assert not state.frames and np.array_equal(state.encode(None, states), states)
+    pixels = make_observer("pixels", tmp_path).encode(frames, states)
+    assert pixels.shape == (3, PIXELS_SIZE * PIXELS_SIZE * 3 + 4)
+    assert 0 <= pixels[:, :-4].min() and pixels[:, :-4].max() <= 1
+
+
+def test_bad_specs_are_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="encoder 'nope.pt': no such checkpoint"):
+        make_observer("nope.pt", tmp_path)
+    with pytest.raises(FileNotFoundError, match="no training recipe at missing.toml"):
+        make_observer("random:missing.toml", tmp_path)
+    junk = tmp_path / "junk.pt"
+    torch.save({"weights": 1}, junk)
+    with pytest.raises(ValueError, match="encoder '.*junk.pt' cannot be loaded: .*not an MPI checkpoint"):
+        make_observer(str(junk), tmp_path)
