@@ -8,6 +8,9 @@ DEMO ?= demo
 .PHONY: setup demo test clean-demo
 
 $(STAMP): pyproject.toml
+	# headless rendering for the Meta-World evaluation (libOSMesa), where this user may install Debian packages
+	if ! ldconfig -p | grep -q libOSMesa && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6; fi
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	# the CPU build of PyTorch first, so no dependency pulls a CUDA build

@@ -364,16 +364,21 @@ def ablate(
                                                           "pipelines/mpi-small.toml")] = None,
     sequential_shards: Annotated[Path | None, typer.Option(
         help="build of the sequential ingest variant, for frames=sequential runs")] = None,
+    evaluate: Annotated[Literal["metaworld"] | None, typer.Option(
+        "--eval", help="also score every run downstream (settings: the grid's [metaworld] table; needs the eval "
+                       "extra)")] = None,
 ) -> None:
     """Train and probe every run of an ablation grid; write a Markdown table like the paper's."""
+    from mpi_data.eval import RenderingUnavailable
     from mpi_data.train.ablate import ablate as run_ablate
 
     def on_run(name, index, total, status):
         console.print(f"[{index + 1}/{total}] {name}: {status}")
 
     try:
-        table = run_ablate(shards, grid, runs, base_config, sequential_shards=sequential_shards, on_run=on_run)
-    except (ValueError, FileNotFoundError) as e:
+        table = run_ablate(shards, grid, runs, base_config, sequential_shards=sequential_shards, on_run=on_run,
+                           evaluate=evaluate)
+    except (ValueError, FileNotFoundError, RenderingUnavailable) as e:
         _fail(str(e))
     console.print(Path(table).read_text())
 

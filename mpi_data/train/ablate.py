@@ -17,6 +17,11 @@ writes `run_root/NAME/done.json` last, and rewrites `run_root/ablations.md` afte
 with a `done.json` (and refuses one whose recorded config differs from the grid's), and resumes a run that was
 cut short from its `last.pt`. A `frames = "sequential"` run trains on `sequential_shards` (a build of the
 sequential ingest variant) and is listed as skipped when none is given; its probe still uses the keyframe build.
+
+With `evaluate="metaworld"` each run's encoder is also scored downstream (`mpi_data.eval`, settings from the
+grid's `[metaworld]` table, demonstrations cached once under `run_root/metaworld-demos`): its pooled success
+rate joins the table next to the probe, and finished runs without that score (or scored with other settings)
+are evaluated without retraining.
 """
 
 from __future__ import annotations
@@ -28,11 +33,12 @@ import re
 import tomllib
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from mpi_data.eval.runner import MetaWorldConfig
 from mpi_data.train.config import ABLATIONS, TrainConfig, apply_ablation, load_train_config
 from mpi_data.train.loop import LAST, LOSS_TERMS, METRICS, OnStep, read_metrics, train
 from mpi_data.train.probe import ProbeConfig, ProbeResult, probe
@@ -45,7 +51,8 @@ UNRECORDED = ("device", "threads", "log_every", "checkpoint_every")
 TABLE = "ablations.md"
 RUN_NAME_RE = re.compile(r"^[A-Za-z0-9_.=-]+$")
 OnRun = Callable[[str, int, int, str], None]
-"""on_run(name, index, total, status) with status 'skipped', 'done', 'training', 'probing' or 'missing data'."""
+"""on_run(name, index, total, status) with status 'skipped', 'done', 'training', 'probing', 'evaluating' or
+'missing data'."""
 
 
 class AblationRun(BaseModel):
@@ -76,6 +83,8 @@ class AblationGrid(BaseModel):
     base: Path | None = Field(None, description="base training recipe, relative to the grid file")
     overrides: dict[str, Any] = Field(default_factory=dict, description="applied to the base recipe for every run")
     probe: ProbeConfig = Field(default_factory=ProbeConfig, description="how every run is probed")
+    metaworld: MetaWorldConfig = Field(default_factory=MetaWorldConfig, description="downstream evaluation of "
+                                       "every run with evaluate='metaworld'")
     runs: list[AblationRun] = Field(min_length=1, description="the runs, in table order")
 
     @model_validator(mode="before")
@@ -132,21 +141,26 @@ def _cell(value: float | None, digits: int = 3) -> str:
 def render_table(rows: list[dict]) -> str:
     """The Markdown ablation table of finished (or skipped) runs, with the mean-box baseline row."""
     head = ["run", "flags", "steps", "loss", "L_pred", "L_det", "L_con", "probe mIoU", "AP@0.5"]
+    downstream = any("metaworld" in row for row in rows)
+    head += ["Meta-World success"] if downstream else []
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     baseline = None
     for row in rows:
         if row.get("skipped"):
-            cells = [row["name"], _flags_text(row["flags"]), *["–"] * 6, f"skipped: {row['skipped']}"]
+            cells = [row["name"], _flags_text(row["flags"]), *["–"] * (7 if downstream else 6),
+                     f"skipped: {row['skipped']}"]
             lines.append("| " + " | ".join(cells) + " |")
             continue
         final, pr = row["final"], row["probe"]
         baseline = baseline or pr
         lines.append("| " + " | ".join([
             row["name"], _flags_text(row["flags"]), str(row["step"]),
-            *(_cell(final.get(t)) for t in LOSS_TERMS), _cell(pr["mean_iou"]), _cell(pr["ap50"])]) + " |")
+            *(_cell(final.get(t)) for t in LOSS_TERMS), _cell(pr["mean_iou"]), _cell(pr["ap50"]),
+            *([_success(row.get("metaworld"))] if downstream else [])]) + " |")
     if baseline is not None:
         lines.append("| mean box | train-split mean box for every image | – | – | – | – | – | "
-                     f"{_cell(baseline['baseline_mean_iou'])} | {_cell(baseline['baseline_ap50'])} |")
+                     f"{_cell(baseline['baseline_mean_iou'])} | {_cell(baseline['baseline_ap50'])} |"
+                     + (" – |" if downstream else ""))
     scored = f"{baseline['val_source']}, n = {baseline['n_val']}" if baseline else "–"
     notes = [
         "",
@@ -155,12 +169,25 @@ def render_table(rows: list[dict]) -> str:
         f"box, fitted on train, scored on {scored}. With one box per image and one prediction, AP@0.5 is the share "
         "of scored images whose predicted box has IoU >= 0.5.",
     ]
+    if downstream:
+        cfg = next(row["metaworld"]["config"] for row in rows if "metaworld" in row)
+        notes.append(f"Meta-World success: behaviour cloning on the frozen encoder (`mpi-data eval metaworld`), "
+                     f"{cfg['demos']} demonstrations, {cfg['episodes']} held-out episodes x {cfg['seeds']} seed(s) "
+                     f"on {', '.join(cfg['tasks'])}, pooled; [95% Wilson interval]. Per task: each run's "
+                     "metaworld/metaworld.md.")
     return "\n".join(["# Ablations", "", *lines, *notes]) + "\n"
 
 
+def _success(score: dict | None) -> str:
+    if score is None:
+        return "–"
+    mean = score["mean"]
+    return f"{mean['rate']:.2f} [{mean['ci_low']:.2f}, {mean['ci_high']:.2f}]"
+
+
 def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = None, *,
-           sequential_shards: Path | None = None, on_run: OnRun | None = None, on_step: OnStep | None = None
-           ) -> Path:
+           sequential_shards: Path | None = None, on_run: OnRun | None = None, on_step: OnStep | None = None,
+           evaluate: Literal["metaworld"] | None = None) -> Path:
     """Train and probe every run of `grid` on `shards` under `run_root`; returns the table's path (see above)."""
     shards, grid, run_root = Path(shards), Path(grid), Path(run_root)
     spec = load_grid(grid)
@@ -173,6 +200,7 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
         run_root.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
     table = run_root / TABLE
+    eval_settings = spec.metaworld.model_dump(mode="json")
     for index, (run, cfg) in enumerate(configs):
         run_dir = run_root / run.name
         done = run_dir / DONE
@@ -183,6 +211,10 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
             if recorded.get("config") != row["config"]:
                 raise ValueError(f"{done} was written for another config than the grid's run {run.name!r}; "
                                  "delete that run folder to retrain it, or give the run a new name")
+            if evaluate and master and recorded.get("metaworld", {}).get("config") != eval_settings:
+                _notify(on_run, run.name, index, len(configs), "evaluating")
+                recorded["metaworld"] = _metaworld(run_dir, spec.metaworld, run_root)
+                _atomic_text(done, json.dumps(recorded, indent=2) + "\n")
             rows.append(recorded)
             _notify(on_run, run.name, index, len(configs), "skipped")
             continue
@@ -204,6 +236,9 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
         _notify(on_run, run.name, index, len(configs), "probing")
         scores = _probe(run_dir / LAST, shards, spec.probe, cfg.threads)
         row.update(step=result.step, final=final_losses(read_metrics(run_dir / METRICS)), probe=scores.to_json())
+        if evaluate:
+            _notify(on_run, run.name, index, len(configs), "evaluating")
+            row["metaworld"] = _metaworld(run_dir, spec.metaworld, run_root)
         _atomic_text(done, json.dumps(row, indent=2) + "\n")
         rows.append(row)
         _atomic_text(table, render_table(rows))
@@ -230,6 +265,16 @@ def _probe(checkpoint: Path, shards: Path, cfg: ProbeConfig, threads: int | None
         return probe(checkpoint, shards, cfg)
     finally:
         torch.set_num_threads(before)
+
+
+def _metaworld(run_dir: Path, cfg: MetaWorldConfig, run_root: Path) -> dict:
+    """Downstream success of the run's encoder: its settings, pooled score, per-task rates and CPU time."""
+    from mpi_data.eval import evaluate_metaworld
+
+    spec = str(run_dir / LAST)
+    row = evaluate_metaworld(cfg, [spec], run_dir / "metaworld", run_root / "metaworld-demos")["encoders"][spec]
+    return {"config": cfg.model_dump(mode="json"), "mean": row["mean"], "cpu_s": row["cpu_s"],
+            "tasks": {task: s["rate"] for task, s in row["tasks"].items()}}
 
 
 def _notify(on_run: OnRun | None, name: str, index: int, total: int, status: str) -> None:
