@@ -421,12 +421,14 @@ def eval_metaworld(
     demos: Annotated[int | None, typer.Option(help=_eval_help("demos") + " [25]")] = None,
     episodes: Annotated[int | None, typer.Option(help=_eval_help("episodes") + " [25]")] = None,
     seeds: Annotated[int | None, typer.Option(help=_eval_help("seeds") + " [3]")] = None,
-    camera: Annotated[str | None, typer.Option(help=_eval_help("camera") + " [corner]")] = None,
+    camera: Annotated[str | None, typer.Option(help=_eval_help("camera") + " \\[corner]")] = None,
     image_size: Annotated[int | None, typer.Option(help=_eval_help("image_size") + " [224]")] = None,
-    quality: Annotated[Literal["fast", "full"] | None, typer.Option(help=_eval_help("quality") + " [fast]")] = None,
+    quality: Annotated[Literal["fast", "full"] | None,
+                       typer.Option(help=_eval_help("quality") + " \\[fast]")] = None,
     horizon: Annotated[int | None, typer.Option(help=_eval_help("horizon") + " [500]")] = None,
+    benchmark_seed: Annotated[int | None, typer.Option(help=_eval_help("benchmark_seed") + " [0]")] = None,
     bc_steps: Annotated[int | None, typer.Option(help="Adam steps of behaviour cloning [2000]")] = None,
-    device: Annotated[str | None, typer.Option(help=_eval_help("device") + " [cpu]")] = None,
+    device: Annotated[str | None, typer.Option(help=_eval_help("device") + " \\[cpu]")] = None,
     out: Annotated[Path, typer.Option(help="folder for metaworld.json, metaworld.md and metaworld.png")] = Path(
         "runs/eval/metaworld"),
     cache: Annotated[Path, typer.Option(help="demonstration cache, shared by every encoder")] = Path(
@@ -439,7 +441,8 @@ def eval_metaworld(
 
     given = {"tasks": [t for item in tasks for t in item.split(",") if t] if tasks else None, "demos": demos,
              "episodes": episodes, "seeds": seeds, "camera": camera, "image_size": image_size, "quality": quality,
-             "horizon": horizon, "bc": {"steps": bc_steps} if bc_steps is not None else None, "device": device}
+             "horizon": horizon, "benchmark_seed": benchmark_seed,
+             "bc": {"steps": bc_steps} if bc_steps is not None else None, "device": device}
     try:
         cfg = MetaWorldConfig(**{k: v for k, v in given.items() if v is not None})
     except ValidationError as e:

@@ -20,9 +20,9 @@ PROTOCOL = (
     "gripper) -> BatchNorm -> MLP with 2 hidden layers of 256 + ReLU -> action, MSE behaviour cloning with Adam "
     "(lr 1e-3, batch 32) on scripted demonstrations; success = Meta-World's `success` at any step of an episode. "
     "Different from the paper: demonstrations from Meta-World v3's scripted policies instead of R3M's recorded "
-    "ones, the {camera} camera at {size}x{size} ({quality} rendering) instead of R3M's three custom views, the last policy scored "
-    "instead of the best of periodic evaluations, {steps} Adam steps instead of 20000, the frame's features "
-    "without frame stacking."
+    "ones, the {camera} camera at {size}x{size} ({quality} rendering) instead of R3M's three custom views, the "
+    "last policy scored instead of the best of periodic evaluations, {steps} Adam steps instead of 20000, the "
+    "frame's features without frame stacking."
 )
 COLOURS = [(60, 60, 60), (150, 150, 150), (200, 120, 30), (40, 150, 40), (40, 40, 210), (170, 60, 170),
            (30, 170, 200), (120, 80, 40)]
@@ -51,9 +51,9 @@ def render_table(result: dict) -> str:
     notes = [
         "",
         f"Budget: {cfg['demos']} demonstrations (start positions 0-{cfg['demos'] - 1}) per task; "
-        f"{cfg['episodes']} episodes (held-out positions {POSITIONS - cfg['episodes']}-{POSITIONS - 1}) x {cfg['seeds']} seed(s) per "
-        f"task and encoder, at most {cfg['horizon']} steps each; Meta-World {result['metaworld']}, MT1 seed "
-        f"{cfg['benchmark_seed']}.",
+        f"{cfg['episodes']} episodes (held-out positions {POSITIONS - cfg['episodes']}-{POSITIONS - 1}) x "
+        f"{cfg['seeds']} seed(s) per task and encoder, at most {cfg['horizon']} steps each; "
+        f"Meta-World {result['metaworld']}, MT1 seed {cfg['benchmark_seed']}.",
         f"Cells: success rate [{result['confidence']:.0%} Wilson interval] (successes/episodes, seeds pooled); mean: "
         "all tasks pooled. CPU s: process CPU seconds of the row (features, training, rollouts with rendering); "
         "demonstrations are recorded once and shared by all rows.",
@@ -67,15 +67,16 @@ def draw_success_chart(result: dict, path: Path) -> Path:
     """Grouped bars of success rate with Wilson whiskers, one group per task plus the mean; a PNG at `path`."""
     names = list(result["encoders"])
     groups = list(result["demos"]) + ["mean"]
-    left, right, top, bottom = 60, 20, 40, 120
+    left, right, y0, y1 = 60, 20, 40, 300
     group_w = max(60, 18 * len(names) + 20)
-    width, height = left + right + group_w * len(groups), 420 + 22 * len(names)
+    legend_w = max(cv2.getTextSize(name, FONT, 0.45, 1)[0][0] for name in names) + 22
+    width = left + right + max(group_w * len(groups), legend_w)
+    height = y1 + 40 + 22 * len(names)
     img = np.full((height, width, 3), 255, np.uint8)
-    y0, y1 = top, height - bottom - 22 * len(names)
     cv2.putText(img, "Meta-World success rate", (left, 25), FONT, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
     for tick in np.linspace(0, 1, 6):
         y = int(round(y1 - tick * (y1 - y0)))
-        cv2.line(img, (left, y), (width - right, y), (225, 225, 225), 1)
+        cv2.line(img, (left, y), (left + group_w * len(groups), y), (225, 225, 225), 1)
         cv2.putText(img, f"{tick:.1f}", (20, y + 5), FONT, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
     bar_w = (group_w - 20) // max(1, len(names))
     for g, group in enumerate(groups):
@@ -98,7 +99,8 @@ def draw_success_chart(result: dict, path: Path) -> Path:
         (tw, _), _ = cv2.getTextSize(label, FONT, 0.4, 1)
         cv2.putText(img, label, (left + g * group_w + (group_w - tw) // 2, y1 + 18), FONT, 0.4, (0, 0, 0), 1,
                     cv2.LINE_AA)
-    cv2.rectangle(img, (left, y0), (width - right, y1), (0, 0, 0), 1)
+    x1 = left + group_w * len(groups)
+    cv2.rectangle(img, (left, y0), (x1, y1), (0, 0, 0), 1)
     for i, name in enumerate(names):
         y = y1 + 45 + 22 * i
         cv2.rectangle(img, (left, y - 10), (left + 14, y + 2), COLOURS[i % len(COLOURS)], -1)

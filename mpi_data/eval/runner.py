@@ -14,6 +14,7 @@ rollouts; recording demonstrations is counted apart, per task.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -25,7 +26,7 @@ from mpi_data.eval.bc import BCConfig, train_bc
 from mpi_data.eval.metaworld import (PAPER_TASKS, POSITIONS, Demo, Quality, TaskWorld, cache_folder, check_tasks,
                                      load_demos, metaworld_version, rollout)
 from mpi_data.eval.observations import Observer, make_observer
-from mpi_data.io import write_bytes_atomic, write_json_atomic
+from mpi_data.io import write_bytes_atomic
 
 Progress = Callable[[str, int, int], None]
 """progress(phase, done, total), e.g. ('demos button-press-topdown-v3', 3, 25)."""
@@ -180,6 +181,6 @@ def write_outputs(result: dict, out: Path) -> None:
     from mpi_data.eval.report import draw_success_chart, render_table
 
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / JSON, result)
+    write_bytes_atomic(out / JSON, (json.dumps(result, indent=1) + "\n").encode())  # encoders in the order given
     write_bytes_atomic(out / TABLE, render_table(result).encode())
     draw_success_chart(result, out / CHART)
