@@ -46,7 +46,7 @@ def render_table(result: dict) -> str:
         cells = [_cell(row["tasks"].get(t)) for t in tasks]
         lines.append("| " + " | ".join([f"`{name}`", *cells, _cell(row.get("mean")), f"{row['cpu_s']:.0f}"]) + " |")
     demos = ", ".join(f"{t} {d['succeeded']}/{d['succeeded'] + len(d['failed_positions'])} "
-                      f"(mean {d['mean_steps']:.0f} steps)" if d["mean_steps"] is not None else f"{t} 0"
+                      + (f"(mean {d['mean_steps']:.0f} steps)" if d["succeeded"] else "(not evaluated)")
                       for t, d in result["demos"].items())
     notes = [
         "",

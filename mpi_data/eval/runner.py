@@ -4,7 +4,9 @@ For every task: the scripted demonstrations of start positions 0 .. demos-1 (cac
 then for every encoder spec (`mpi_data.eval.observations`) the features of every demonstration frame, and for each
 of `seeds` seeds a `BCPolicy` trained on them and rolled out once from each held-out start position
 50-episodes .. 49, until success or `horizon` steps. A task's score pools its seeds: successes / (episodes x
-seeds), with a 95% Wilson interval; an encoder's mean pools all its tasks the same way.
+seeds), with a 95% Wilson interval; an encoder's mean pools all its tasks the same way. Scripted demonstrations
+that fail are listed (`failed_positions`) and not cloned; a task none of whose demonstrations succeeded is listed
+as not evaluated.
 
 Writes OUT/metaworld.json (config, every count, CPU and wall time), OUT/metaworld.md (the table) and
 OUT/metaworld.png (bars with their intervals), rewritten after every task so a long run shows its progress.
@@ -111,7 +113,7 @@ def evaluate_metaworld(cfg: MetaWorldConfig, encoders: Sequence[str], out: Path,
         world = TaskWorld(task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality)
         try:
             demos = _demos(world, cfg, cache, result, progress)
-            for observer in observers:
+            for observer in observers if demos else []:  # no demonstration succeeded: nothing to clone
                 _evaluate_task(world, demos, observer, cfg, result["encoders"][observer.name], progress)
         finally:
             world.close()
@@ -133,8 +135,6 @@ def _demos(world: TaskWorld, cfg: MetaWorldConfig, cache: Path, result: dict, pr
         "cached": len(demos) - recorded, "failed_positions": [d.position for d in demos if not d.success],
         "mean_steps": float(np.mean([len(d.actions) for d in good])) if good else None,
         "cpu_s": time.process_time() - cpu, "wall_s": time.perf_counter() - wall}
-    if not good:
-        raise ValueError(f"{world.task}: the scripted policy succeeded in none of its {len(demos)} demonstrations")
     return good
 
 

@@ -50,3 +50,12 @@ def test_bad_input_is_one_line_naming_it(metaworld, tmp_path):
     assert result.exit_code == 1 and "missing.pt" in result.output and "no such checkpoint" in result.output
     result = runner.invoke(app, ["eval", "metaworld", "--encoder", "state", "--demos", "40", "--episodes", "20"])
     assert result.exit_code == 1 and "held out" in result.output
+
+
+def test_missing_rendering_library_is_named(tmp_path, monkeypatch):
+    import ctypes.util
+
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    monkeypatch.setattr(ctypes.util, "find_library", lambda name: None)
+    result = CliRunner().invoke(app, ["eval", "metaworld", "--encoder", "state", "--out", str(tmp_path)])
+    assert result.exit_code == 1 and "libosmesa6" in result.output and "Traceback" not in result.output

@@ -35,6 +35,7 @@ def _result() -> dict:
         encoders[name] = {"tasks": {t: score(*c) for t, c in tasks.items()}, "cpu_s": 12.3, "wall_s": 20.0,
                           "mean": score(sum(c[0] for c in tasks.values()), 20)}
     demos = {t: {"succeeded": 5, "failed_positions": [], "mean_steps": 80.0} for t in cfg.tasks}
+    demos["assembly-v3"] = {"succeeded": 0, "failed_positions": [0, 1, 2, 3, 4], "mean_steps": None}
     return {"config": cfg.model_dump(mode="json"), "metaworld": "3.1.1", "confidence": 0.95, "demos": demos,
             "encoders": encoders}
 
@@ -44,8 +45,9 @@ def test_the_table_has_a_row_per_encoder_with_rates_intervals_and_counts():
     rows = [line.split(" | ") for line in text.splitlines() if line.startswith("| `")]
     assert [r[0] for r in rows] == ["| `state`", "| `pixels`"]
     assert rows[0][1] == "1.00 [0.72, 1.00] (10/10)" and rows[1][1] == "0.00 [0.00, 0.28] (0/10)"
-    assert rows[0][3] == "0.80 [0.58, 0.92] (16/20)" and rows[0][4] == "12 |"
-    assert "held-out positions 40-49" in text and "Wilson" in text
+    assert rows[0][3] == "–"  # no demonstration of assembly succeeded: not evaluated, and said so
+    assert rows[0][4] == "0.80 [0.58, 0.92] (16/20)" and rows[0][5] == "12 |"
+    assert "held-out positions 40-49" in text and "Wilson" in text and "assembly-v3 0/5 (not evaluated)" in text
 
 
 def test_the_chart_draws_each_bar_to_its_rate(tmp_path):
