@@ -365,7 +365,7 @@ def ablate(
     sequential_shards: Annotated[Path | None, typer.Option(
         help="build of the sequential ingest variant, for frames=sequential runs")] = None,
     evaluate: Annotated[Literal["metaworld"] | None, typer.Option(
-        "--eval", help="also score every run downstream (settings: the grid's [metaworld] table; needs the eval "
+        "--eval", help="also score every run downstream (settings: the grid's \\[metaworld] table; needs the eval "
                        "extra)")] = None,
 ) -> None:
     """Train and probe every run of an ablation grid; write a Markdown table like the paper's."""
