@@ -110,21 +110,35 @@ def upright(frame: np.ndarray, camera: str) -> np.ndarray:
 
 
 class TaskWorld:
-    """One Meta-World task at its MT1 start positions, rendering from `camera` at `size` x `size`."""
+    """One Meta-World task at its MT1 start positions, rendering from `camera` at `size` x `size`.
+
+    Frames come from a `mujoco.Renderer` of the task's own, which makes its GL context current at every render:
+    several worlds may live in one process, one after the other or side by side.
+    """
 
     def __init__(self, task: str, seed: int, camera: str, size: int, quality: Quality = "fast") -> None:
         metaworld = import_metaworld()
+        import mujoco
+
         self.task, self.camera = task, camera
         bench = metaworld.MT1(task, seed=seed)
         self.positions = bench.train_tasks
-        self.env = bench.train_classes[task](render_mode="rgb_array", camera_name=camera, width=size, height=size)
-        if quality == "fast":  # before the first render creates the GL context
-            self.env.model.vis.quality.offsamples = 0
-            self.env.model.light_castshadow[:] = 0
-        cameras = [self.env.model.camera(i).name for i in range(self.env.model.ncam)]
+        self.env = bench.train_classes[task]()
+        model = self.env.model
+        cameras = [model.camera(i).name for i in range(model.ncam)]
         if camera not in cameras:
             self.env.close()
             raise ValueError(f"camera {camera!r} is not in Meta-World's scene; its cameras are {cameras}")
+        if quality == "fast":
+            model.vis.quality.offsamples = 0
+            model.light_castshadow[:] = 0
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, size)
+        try:
+            self.renderer = mujoco.Renderer(model, size, size)
+        except Exception as err:  # the GL backends raise many types; all mean the same to the user
+            self.env.close()
+            raise _unavailable(err) from err
         self.env.set_task(self.positions[0])
         self.env.reset()
         self.frame()  # fail here, with the reason, if rendering cannot start
@@ -140,15 +154,21 @@ class TaskWorld:
 
     def frame(self) -> np.ndarray:
         try:
-            image = self.env.render()
-        except Exception as err:  # the GL backends raise many types; all mean the same to the user
-            raise RenderingUnavailable(f"rendering a frame failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
-                                       f"({type(err).__name__}: {err}); headless rendering needs Debian's "
-                                       "libosmesa6 and PyOpenGL (pip install 'mpi-data[eval]')") from err
+            self.renderer.update_scene(self.env.data, camera=self.camera)
+            image = self.renderer.render()
+        except Exception as err:
+            raise _unavailable(err) from err
         return upright(image, self.camera)
 
     def close(self) -> None:
+        self.renderer.close()
         self.env.close()
+
+
+def _unavailable(err: Exception) -> RenderingUnavailable:
+    return RenderingUnavailable(f"rendering a frame failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+                                f"({type(err).__name__}: {err}); headless rendering needs Debian's libosmesa6 "
+                                "and PyOpenGL (pip install 'mpi-data[eval]')")
 
 
 def rollout(world: TaskWorld, position: int, act: Act, horizon: int, frames: bool) -> tuple[bool, int]:

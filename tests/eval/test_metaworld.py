@@ -93,3 +93,22 @@ def test_unknown_tasks_and_cameras_are_named(metaworld):
         check_tasks([TASK, "press-the-button"])
     with pytest.raises(ValueError, match="camera 'fisheye' is not in Meta-World's scene"):
         TaskWorld(TASK, 0, "fisheye", 32)
+
+
+def test_worlds_render_one_after_the_other_and_side_by_side(metaworld):
+    """Each world renders its own scene whatever other worlds were opened or closed before it."""
+    first = TaskWorld(TASK, 0, "corner", 48)
+    first.reset(0)
+    reference = first.frame()
+    first.close()
+    other = TaskWorld("drawer-open-v3", 0, "corner", 48)
+    again = TaskWorld(TASK, 0, "corner", 48)
+    try:
+        again.reset(0)
+        other.reset(0)
+        assert reference.std() > 10 and np.array_equal(again.frame(), reference)
+        assert other.frame().std() > 10 and not np.array_equal(other.frame(), reference)
+        assert np.array_equal(again.frame(), reference)
+    finally:
+        other.close()
+        again.close()
