@@ -68,7 +68,8 @@ def draw_success_chart(result: dict, path: Path) -> Path:
     names = list(result["encoders"])
     groups = list(result["demos"]) + ["mean"]
     left, right, y0, y1 = 60, 20, 40, 300
-    group_w = max(60, 18 * len(names) + 20)
+    labels = [group.removesuffix("-v3") for group in groups]
+    group_w = max(60, 18 * len(names) + 20, *(cv2.getTextSize(label, FONT, 0.4, 1)[0][0] + 12 for label in labels))
     legend_w = max(cv2.getTextSize(name, FONT, 0.45, 1)[0][0] for name in names) + 22
     width = left + right + max(group_w * len(groups), legend_w)
     height = y1 + 40 + 22 * len(names)
@@ -95,7 +96,7 @@ def draw_success_chart(result: dict, path: Path) -> Path:
             cv2.line(img, (mid, lo), (mid, hi), (0, 0, 0), 1, cv2.LINE_AA)
             for y in (lo, hi):
                 cv2.line(img, (mid - 3, y), (mid + 3, y), (0, 0, 0), 1, cv2.LINE_AA)
-        label = group.removesuffix("-v3")
+        label = labels[g]
         (tw, _), _ = cv2.getTextSize(label, FONT, 0.4, 1)
         cv2.putText(img, label, (left + g * group_w + (group_w - tw) // 2, y1 + 18), FONT, 0.4, (0, 0, 0), 1,
                     cv2.LINE_AA)
