@@ -410,16 +410,21 @@ def ablate(
                                                           "pipelines/mpi-small.toml")] = None,
     sequential_shards: Annotated[Path | None, typer.Option(
         help="build of the sequential ingest variant, for frames=sequential runs")] = None,
+    evaluate: Annotated[Literal["metaworld"] | None, typer.Option(
+        "--eval", help="also score every run downstream (settings: the grid's \\[metaworld] table; needs the eval "
+                       "extra)")] = None,
 ) -> None:
     """Train and probe every run of an ablation grid; write a Markdown table like the paper's."""
+    from mpi_data.eval import RenderingUnavailable
     from mpi_data.train.ablate import ablate as run_ablate
 
     def on_run(name, index, total, status):
         console.print(f"[{index + 1}/{total}] {name}: {status}")
 
     try:
-        table = run_ablate(shards, grid, runs, base_config, sequential_shards=sequential_shards, on_run=on_run)
-    except (ValueError, FileNotFoundError) as e:
+        table = run_ablate(shards, grid, runs, base_config, sequential_shards=sequential_shards, on_run=on_run,
+                           evaluate=evaluate)
+    except (ValueError, FileNotFoundError, RenderingUnavailable) as e:
         _fail(str(e))
     console.print(Path(table).read_text())
 
@@ -443,6 +448,63 @@ def probe(
         console.print(f"[yellow]warning:[/] this build has no val split: the probe scored {r.n_val} train samples "
                       f"({r.val_source}), which the encoder saw in pre-training, so the score flatters it. Rebuild "
                       "with a larger --val-fraction for a held-out score.")
+
+
+eval_app = typer.Typer(help="Downstream evaluation of frozen encoders (behaviour cloning in simulation).",
+                       no_args_is_help=True)
+app.add_typer(eval_app, name="eval")
+
+
+def _eval_help(name: str) -> str:
+    from mpi_data.eval import MetaWorldConfig
+
+    return _desc(MetaWorldConfig, name)
+
+
+@eval_app.command("metaworld")
+def eval_metaworld(
+    encoder: Annotated[list[str], typer.Option(
+        help="what the policy sees (repeatable, one table row each): a checkpoint, 'state' (privileged "
+             "simulator state), 'pixels' (32x32 frames) or random:RECIPE.toml (a random-init encoder)")],
+    tasks: Annotated[list[str] | None, typer.Option(help=_eval_help("tasks") + "; comma separated or repeated")
+                     ] = None,
+    demos: Annotated[int | None, typer.Option(help=_eval_help("demos") + " [25]")] = None,
+    episodes: Annotated[int | None, typer.Option(help=_eval_help("episodes") + " [25]")] = None,
+    seeds: Annotated[int | None, typer.Option(help=_eval_help("seeds") + " [3]")] = None,
+    camera: Annotated[str | None, typer.Option(help=_eval_help("camera") + " \\[corner]")] = None,
+    image_size: Annotated[int | None, typer.Option(help=_eval_help("image_size") + " [224]")] = None,
+    quality: Annotated[Literal["fast", "full"] | None,
+                       typer.Option(help=_eval_help("quality") + " \\[fast]")] = None,
+    horizon: Annotated[int | None, typer.Option(help=_eval_help("horizon") + " [500]")] = None,
+    benchmark_seed: Annotated[int | None, typer.Option(help=_eval_help("benchmark_seed") + " [0]")] = None,
+    bc_steps: Annotated[int | None, typer.Option(help="Adam steps of behaviour cloning [2000]")] = None,
+    device: Annotated[str | None, typer.Option(help=_eval_help("device") + " \\[cpu]")] = None,
+    out: Annotated[Path, typer.Option(help="folder for metaworld.json, metaworld.md and metaworld.png")] = Path(
+        "runs/eval/metaworld"),
+    cache: Annotated[Path, typer.Option(help="demonstration cache, shared by every encoder")] = Path(
+        "runs/eval/demos"),
+) -> None:
+    """Meta-World success of frozen encoders: behaviour cloning on scripted demonstrations, held-out starts."""
+    from pydantic import ValidationError
+
+    from mpi_data.eval import MetaWorldConfig, RenderingUnavailable, evaluate_metaworld
+
+    given = {"tasks": [t for item in tasks for t in item.split(",") if t] if tasks else None, "demos": demos,
+             "episodes": episodes, "seeds": seeds, "camera": camera, "image_size": image_size, "quality": quality,
+             "horizon": horizon, "benchmark_seed": benchmark_seed,
+             "bc": {"steps": bc_steps} if bc_steps is not None else None, "device": device}
+    try:
+        cfg = MetaWorldConfig(**{k: v for k, v in given.items() if v is not None})
+    except ValidationError as e:
+        _fail(f"eval settings: {e}")
+    with _Bars() as bars:
+        try:
+            result = evaluate_metaworld(cfg, encoder, out, cache, progress=bars.update)
+        except (RenderingUnavailable, ValueError, FileNotFoundError) as e:
+            _fail(str(e))
+    console.print((out / "metaworld.md").read_text(), markup=False, highlight=False)
+    console.print(f"wrote {out}/metaworld.json, metaworld.md, metaworld.png "
+                  f"({len(result['encoders'])} encoder(s) x {len(cfg.tasks)} task(s))")
 
 
 @app.command()
