@@ -56,6 +56,9 @@ RULES = [
     Rule(r"make demo", skip="runs for minutes; its stages are each run here and by tests/test_cli.py"),
     Rule(r"vllm serve .*", skip="an external GPU server; the client side runs against a loopback server below"),
     Rule(r"python benchmarks/\S+\.py.*", skip="benchmarks run for minutes; each times our code against its baseline"),
+    Rule(r"pip install .*|apt-get install .*", skip="installs packages; `make setup` installs the same"),
+    Rule(r"mpi-data eval metaworld .*", skip="an hour of CPU at these sizes; tests/eval/test_cli_metaworld.py runs "
+                                            "the command at 1 task x 5 demos x 5 episodes"),
     Rule(r"mpi-data (synth|ingest|validate|inspect|probe|schema) .*"),
     Rule(r"mpi-data autolabel .*"),
     Rule(r"mpi-data train --shards .*"),

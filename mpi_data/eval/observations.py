@@ -8,9 +8,9 @@
 Proprioception is hand position and gripper opening (`metaworld.PROPRIO`), as R3M's Meta-World protocol adds it.
 Encoder features are ṽ, the aggregated token of one frame (duplicated into both frame slots by the feature API).
 
-`frozen_encoder` is the one place that calls the feature API: it loads the encoder and turns uint8 frames
-[N, H, W, 3] into features [N, d] with the API's preprocessing, resizing frames to the encoder's image size first
-(as the loader does for training).
+`frozen_encoder` is the one place that calls the feature API: it loads the encoder (ours or a released MPI folder)
+and turns uint8 frames [N, H, W, 3] into features [N, d] with the API's official evaluation preprocessing (shorter
+side to S * 256 / 224, centre crop S x S, ImageNet normalisation), as the paper's downstream evaluation does.
 """
 
 from __future__ import annotations
@@ -46,13 +46,9 @@ def frozen_encoder(checkpoint: str | Path, device: str = "cpu") -> Encode:
     from mpi_data import load_encoder
 
     encoder = load_encoder(checkpoint, device=device)
-    size = encoder.cfg.image_size
 
     def encode(frames: np.ndarray) -> np.ndarray:
-        if frames.shape[1:3] != (size, size):
-            frames = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames])
-        out = [encoder.encode(torch.from_numpy(frames[i:i + ENCODE_BATCH]).to(device))[0]
-               for i in range(0, len(frames), ENCODE_BATCH)]
+        out = [encoder.encode(frames[i:i + ENCODE_BATCH])[0] for i in range(0, len(frames), ENCODE_BATCH)]
         return torch.cat(out).float().cpu().numpy()
 
     return encode

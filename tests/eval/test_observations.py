@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -29,13 +28,11 @@ def checkpoint(tmp_path, tiny_text_encoder):
     return save_checkpoint(tmp_path / "ckpt.pt", model)
 
 
-def test_a_checkpoint_gives_the_feature_api_features_of_resized_frames_plus_proprio(checkpoint, frames, states,
-                                                                                    tmp_path):
+def test_a_checkpoint_gives_the_feature_api_features_plus_proprio(checkpoint, frames, states, tmp_path):
     observer = make_observer(str(checkpoint), tmp_path)
     features = observer.encode(frames, states)
     encoder = load_encoder(checkpoint)
-    resized = np.stack([cv2.resize(f, (32, 32), interpolation=cv2.INTER_AREA) for f in frames])
-    expected = encoder.encode(torch.from_numpy(resized))[0].numpy()
+    expected = encoder.encode(frames)[0].numpy()  # the official evaluation resize and centre crop
     assert observer.frames and features.shape == (3, encoder.cfg.encoder_width + 4)
     np.testing.assert_allclose(features[:, :-4], expected, rtol=1e-5, atol=1e-5)
     assert np.array_equal(features[:, -4:], states[:, :4])  # hand xyz + gripper
