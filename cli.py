@@ -50,7 +50,7 @@ def _recipe_option(model, name: str, *flags: str, note: str = ""):
     """An option that overrides recipe field `name` of `model`: its help and shown default come from the field."""
     field = model.model_fields[name]
     default = field.default
-    shown = ",".join(default) if isinstance(default, list) else ("none" if default is None else str(default))
+    shown = ",".join(default) if isinstance(default, (list, tuple)) else "none" if default is None else str(default)
     return typer.Option(*flags, help=(field.description or "") + note, show_default=shown)
 
 
@@ -411,7 +411,7 @@ def ablate(
     sequential_shards: Annotated[Path | None, typer.Option(
         help="build of the sequential ingest variant, for frames=sequential runs")] = None,
     evaluate: Annotated[Literal["metaworld"] | None, typer.Option(
-        "--eval", help="also score every run downstream (settings: the grid's \\[metaworld] table; needs the eval "
+        "--eval", help="also score every run downstream (settings: the grid's [metaworld] table; needs the eval "
                        "extra)")] = None,
 ) -> None:
     """Train and probe every run of an ablation grid; write a Markdown table like the paper's."""
@@ -455,30 +455,29 @@ eval_app = typer.Typer(help="Downstream evaluation of frozen encoders (behaviour
 app.add_typer(eval_app, name="eval")
 
 
-def _eval_help(name: str) -> str:
-    from mpi_data.eval import MetaWorldConfig
+def _eval_option(name: str, note: str = ""):
+    from mpi_data.eval import BCConfig, MetaWorldConfig
 
-    return _desc(MetaWorldConfig, name)
+    return _recipe_option(BCConfig, "steps", note=note) if name == "bc_steps" else _recipe_option(
+        MetaWorldConfig, name, note=note)
 
 
 @eval_app.command("metaworld")
 def eval_metaworld(
     encoder: Annotated[list[str], typer.Option(
-        help="what the policy sees (repeatable, one table row each): a checkpoint, 'state' (privileged "
-             "simulator state), 'pixels' (32x32 frames) or random:RECIPE.toml (a random-init encoder)")],
-    tasks: Annotated[list[str] | None, typer.Option(help=_eval_help("tasks") + "; comma separated or repeated")
-                     ] = None,
-    demos: Annotated[int | None, typer.Option(help=_eval_help("demos") + " [25]")] = None,
-    episodes: Annotated[int | None, typer.Option(help=_eval_help("episodes") + " [25]")] = None,
-    seeds: Annotated[int | None, typer.Option(help=_eval_help("seeds") + " [3]")] = None,
-    camera: Annotated[str | None, typer.Option(help=_eval_help("camera") + " \\[corner]")] = None,
-    image_size: Annotated[int | None, typer.Option(help=_eval_help("image_size") + " [224]")] = None,
-    quality: Annotated[Literal["fast", "full"] | None,
-                       typer.Option(help=_eval_help("quality") + " \\[fast]")] = None,
-    horizon: Annotated[int | None, typer.Option(help=_eval_help("horizon") + " [500]")] = None,
-    benchmark_seed: Annotated[int | None, typer.Option(help=_eval_help("benchmark_seed") + " [0]")] = None,
-    bc_steps: Annotated[int | None, typer.Option(help="Adam steps of behaviour cloning [2000]")] = None,
-    device: Annotated[str | None, typer.Option(help=_eval_help("device") + " \\[cpu]")] = None,
+        help="what the policy sees (repeatable, one table row each): a checkpoint or released MPI folder, 'state' "
+             "(privileged simulator state), 'pixels' (32x32 frames) or random:RECIPE.toml (a random-init encoder)")],
+    tasks: Annotated[list[str] | None, _eval_option("tasks", "; comma separated or repeated")] = None,
+    demos: Annotated[int | None, _eval_option("demos")] = None,
+    episodes: Annotated[int | None, _eval_option("episodes")] = None,
+    seeds: Annotated[int | None, _eval_option("seeds")] = None,
+    camera: Annotated[str | None, _eval_option("camera")] = None,
+    image_size: Annotated[int | None, _eval_option("image_size")] = None,
+    quality: Annotated[Literal["fast", "full"] | None, _eval_option("quality")] = None,
+    horizon: Annotated[int | None, _eval_option("horizon")] = None,
+    benchmark_seed: Annotated[int | None, _eval_option("benchmark_seed")] = None,
+    bc_steps: Annotated[int | None, _eval_option("bc_steps")] = None,
+    device: Annotated[str | None, _eval_option("device")] = None,
     out: Annotated[Path, typer.Option(help="folder for metaworld.json, metaworld.md and metaworld.png")] = Path(
         "runs/eval/metaworld"),
     cache: Annotated[Path, typer.Option(help="demonstration cache, shared by every encoder")] = Path(

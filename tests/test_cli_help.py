@@ -15,7 +15,8 @@ from tests.train.conftest import tiny_train  # noqa: F401  (a fixture)
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
-COMMANDS = ["synth", "ingest", "validate", "inspect", "autolabel", "train", "ablate", "probe", "schema"]
+COMMANDS = ["synth", "ingest", "validate", "inspect", "autolabel", "train", "ablate", "probe", "schema", "eval",
+            "eval metaworld"]
 
 
 def test_version():
@@ -25,10 +26,11 @@ def test_version():
 
 @pytest.mark.parametrize("command", [None, *COMMANDS])
 def test_dash_h_is_help(command):
-    args = [command] if command else []
+    args = command.split() if command else []
     short, long = runner.invoke(app, [*args, "-h"]), runner.invoke(app, [*args, "--help"])
     assert short.exit_code == 0 and long.exit_code == 0
     assert short.output == long.output and "Usage:" in short.output
+    assert "\\[" not in short.output  # help is plain text: no markup escapes show
 
 
 def test_ingest_help_shows_every_recipe_default():

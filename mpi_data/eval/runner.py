@@ -49,8 +49,8 @@ class MetaWorldConfig(BaseModel):
                           "held-out start positions 50-episodes .. 49")
     seeds: int = Field(3, ge=1, le=100, description="policies trained per task and encoder (seeds 0 .. seeds-1)")
     camera: str = Field("corner", min_length=1, description="Meta-World camera the frames are rendered from")
-    image_size: int = Field(224, ge=16, le=1024, description="rendered frame side in pixels (frames are resized "
-                            "to the encoder's image size)")
+    image_size: int = Field(224, ge=16, le=1024, description="rendered frame side in pixels (the feature API's "
+                            "evaluation preprocessing then resizes and centre-crops them for the encoder)")
     quality: Quality = Field("fast", description="rendering: fast (no shadows, no multisampling; about 7x less CPU "
                              "in software) or full (Meta-World's scene as it is)")
     horizon: int = Field(500, ge=1, le=500, description="evaluation episode length in steps (Meta-World: 500)")
