@@ -72,8 +72,8 @@ def synth(
                           height=height, gop=gop)
     except ValueError as e:
         _fail(str(e))
-    with console.status(f"writing synthetic Ego4D root to {root}"):
-        truth = generate(cfg)
+    with _Bars() as bars:
+        truth = generate(cfg, progress=bars.update)
     console.print(f"wrote {root} (ground truth: {truth})")
 
 
@@ -153,8 +153,8 @@ def ingest(
 class _Bars:
     """One rich progress bar per phase."""
 
-    LABELS = {"annotations": "reading annotations", "frames": "decoding videos", "shards": "writing shards",
-              "autolabel": "labelling samples", "train": "training"}
+    LABELS = {"videos": "encoding videos", "annotations": "reading annotations", "frames": "decoding videos",
+              "shards": "writing shards", "autolabel": "labelling samples", "train": "training"}
 
     def __init__(self):
         self.progress = Progress(TextColumn("{task.description:<20}"), BarColumn(), MofNCompleteColumn(),

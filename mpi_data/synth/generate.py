@@ -6,6 +6,8 @@ import csv
 import io
 import json
 import os
+import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -35,15 +37,37 @@ def _csv(rows: list[list[Any]]) -> str:
     return buf.getvalue()
 
 
-def _encode_job(job: tuple[Any, ...]) -> str:
+Progress = Callable[[str, int, int], None]  # (phase, done, total): frames encoded of all videos and clips
+
+
+class _FrameCount:
+    """Frames encoded so far over every encode thread, reported as the `videos` phase."""
+
+    def __init__(self, total: int, progress: Progress | None):
+        self.total, self.done, self.progress = total, 0, progress
+        self._lock = threading.Lock()
+        if progress is not None:
+            progress("videos", 0, total)
+
+    def frame(self) -> None:
+        if self.progress is None:
+            return
+        with self._lock:
+            self.done += 1
+            self.progress("videos", self.done, self.total)
+
+
+def _encode_job(job: tuple[Any, ...], count: _FrameCount) -> str:
     path, width, height, seed, video_index, texture, draws, start, end, enc = job
     renderer = Renderer(width, height, seed, video_index, texture, draws)
-    encode(Path(path), renderer, start, end, **enc)
+    encode(Path(path), renderer, start, end, **enc, on_frame=count.frame)
     return str(path)
 
 
-def generate(cfg: SynthConfig) -> Path:
+def generate(cfg: SynthConfig, progress: Progress | None = None) -> Path:
     """Write the synthetic root `cfg.root` and return the path of its truth file (`synth_truth.json`).
+
+    `progress("videos", frames_done, frames_total)` follows the encoding of the videos and clips.
 
     Same config, same bytes: the annotation files, `ego4d.json`, the manifests and the truth file are
     byte-identical across runs. The mp4 files are byte-identical across runs with the same PyAV/FFmpeg/libx264
@@ -68,14 +92,14 @@ def generate(cfg: SynthConfig) -> Path:
     )
 
     if cfg.videos:
-        _write_videos(cfg, plan, root)
+        _write_videos(cfg, plan, root, progress)
 
     truth = root / A.TRUTH_FILE
     _write_text(truth, json.dumps(A.truth_json(cfg, plan), sort_keys=True, indent=1, ensure_ascii=False) + "\n")
     return truth
 
 
-def _write_videos(cfg: SynthConfig, plan: Any, root: Path) -> None:
+def _write_videos(cfg: SynthConfig, plan: Any, root: Path, progress: Progress | None) -> None:
     enc = {"fps": cfg.fps, "gop": cfg.gop, "bframes": cfg.bframes, "preset": cfg.preset, "crf": cfg.crf}
     jobs = []
     full_rows: list[list[Any]] = [["video_uid", "file", "num_frames", "fps", "width", "height"]]
@@ -97,13 +121,14 @@ def _write_videos(cfg: SynthConfig, plan: Any, root: Path) -> None:
     jobs.sort(key=lambda j: j[8] - j[7], reverse=True)
     workers = cfg.workers or (os.cpu_count() or 1)
     workers = max(1, min(workers, len(jobs)))
+    count = _FrameCount(sum(j[8] - j[7] for j in jobs), progress)
     if workers == 1:
         for job in jobs:
-            _encode_job(job)
+            _encode_job(job, count)
     else:
         # x264 runs inside avcodec_send_frame, which PyAV calls without the GIL: threads encode in parallel
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            for _ in pool.map(_encode_job, jobs):
+            for _ in pool.map(_encode_job, jobs, [count] * len(jobs)):
                 pass
     _write_text(root / "v2/full_scale/manifest.csv", _csv(full_rows))
     _write_text(root / "v2/clips/manifest.csv", _csv(clip_rows))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from fractions import Fraction
 from pathlib import Path
 
@@ -86,9 +87,12 @@ class Renderer:
 
 
 def encode(
-    path: Path, renderer: Renderer, start: int, end: int, *, fps: int, gop: int, bframes: int, preset: str, crf: int
+    path: Path, renderer: Renderer, start: int, end: int, *, fps: int, gop: int, bframes: int, preset: str, crf: int,
+    on_frame: Callable[[], None] | None = None,
 ) -> None:
     """Encode frames [start, end) of the renderer's video into an H.264 mp4 whose frame k shows frame start + k.
+
+    `on_frame` is called after each frame is encoded (progress).
 
     pts are frame indices in a 1/fps time base (the mp4 track timescale is fps), so frame k is at k / fps seconds.
     One x264 thread, fixed GOP (keyframes every `gop` frames, no scene-cut keyframes), `bframes` B-frames always
@@ -128,6 +132,8 @@ def encode(
             frame.time_base = tb
             for packet in stream.encode(frame):
                 container.mux(packet)
+            if on_frame is not None:
+                on_frame()
         for packet in stream.encode():
             container.mux(packet)
     tmp.replace(path)

@@ -182,3 +182,20 @@ def test_encoding_is_byte_deterministic(synth: Any, tmp_path: Path, texture: boo
                     img = frame.to_ndarray(format="rgb24")
                     assert read_barcode(img) == 50 + k
                     assert read_barcode(jpeg_round_trip(center_224(img))) == 50 + k
+
+
+def test_progress_counts_every_encoded_frame(tmp_path: Path) -> None:
+    import csv
+
+    from mpi_data.synth import SynthConfig, generate
+
+    seen: list[tuple[str, int, int]] = []
+    cfg = SynthConfig(root=tmp_path / "r", num_videos=2, video_seconds=40, width=256, height=128, workers=2)
+    generate(cfg, progress=lambda phase, done, total: seen.append((phase, done, total)))
+    frames = 0
+    for manifest, start, end in (("v2/full_scale/manifest.csv", None, "num_frames"),
+                                 ("v2/clips/manifest.csv", "start_frame", "end_frame")):
+        with open(cfg.root / manifest, newline="") as f:
+            frames += sum(int(r[end]) - (int(r[start]) if start else 0) for r in csv.DictReader(f))
+    assert {p for p, _, _ in seen} == {"videos"} and {t for _, _, t in seen} == {frames}
+    assert [d for _, d, _ in seen] == list(range(frames + 1))  # from 0, one frame at a time, to all of them
