@@ -6,7 +6,8 @@ offsets per head (bilinear, Deformable DETR with one feature level) and mixes th
 `DualFrame` is the ablation: no fusion, both frames' tokens side by side (2 x 196 tokens).
 
 The sampling core `deformable_attention` is a single-level pure-PyTorch version of Deformable DETR's
-`ms_deform_attn_core_pytorch`; the tests check it against transformers' `MultiScaleDeformableAttention`.
+`ms_deform_attn_core_pytorch`; the tests check it, and the whole `DeformableAttention` module, against
+transformers' Deformable DETR attention given the same weights.
 """
 
 from __future__ import annotations
@@ -63,7 +64,8 @@ class DeformableAttention(nn.Module):
         H, P = self.num_heads, self.num_points
         value = self.value_proj(source).view(B, source.shape[1], H, C // H)
         offsets = self.sampling_offsets(query).view(B, Q, H, P, 2)
-        weights = self.attention_weights(query).view(B, Q, H * P).softmax(-1).view(B, Q, H, P)
+        # each head's points share one softmax (Deformable DETR, levels x points per head; one level here)
+        weights = self.attention_weights(query).view(B, Q, H, P).softmax(-1)
         # offsets are in units of patches: divide by the grid's (width, height)
         locations = self.reference_points[None, :, None, None, :] + offsets / self.grid_size
         out = deformable_attention(value, (self.grid_size, self.grid_size), locations, weights)

@@ -82,6 +82,35 @@ def test_deformable_core_matches_transformers_kernel():
     torch.testing.assert_close(ours, theirs, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("randomise", [False, True])
+def test_deformable_module_matches_transformers_module(randomise):
+    """The whole module (projections, per-head softmax, offsets, sampling) equals Deformable DETR's, same weights."""
+    from transformers import DeformableDetrConfig
+    from transformers.models.deformable_detr.modeling_deformable_detr import (
+        DeformableDetrMultiscaleDeformableAttention,
+    )
+
+    torch.manual_seed(0)
+    dim, H, P, g, B = 32, 4, 3, 5, 2
+    ours = DeformableAttention(dim, H, P, g)
+    if randomise:                                                   # the init is uniform; trained weights are not
+        with torch.no_grad():
+            for param in ours.parameters():
+                param.normal_(0.0, 0.5)
+    theirs = DeformableDetrMultiscaleDeformableAttention(
+        DeformableDetrConfig(d_model=dim, num_feature_levels=1), num_heads=H, n_points=P
+    )
+    theirs.load_state_dict(ours.state_dict())
+    query, source = torch.randn(B, g * g, dim), torch.randn(B, g * g, dim)
+    reference = patch_centres(g)[None, :, None, :].expand(B, -1, 1, -1)   # [B, Q, levels, 2]
+    expected, weights = theirs(
+        query, encoder_hidden_states=source, reference_points=reference, spatial_shapes=torch.tensor([[g, g]]),
+        spatial_shapes_list=[(g, g)], level_start_index=torch.tensor([0]),
+    )
+    torch.testing.assert_close(weights.sum(-1).sum(-1), torch.ones(B, g * g, H))   # each head sums to 1
+    torch.testing.assert_close(ours(query, source), expected, atol=1e-5, rtol=1e-5)
+
+
 def test_deformable_sampling_at_patch_centre_reads_that_patch():
     value = torch.randn(1, 9, 1, 2)
     centres = patch_centres(3)                                      # (x, y) in raster order
