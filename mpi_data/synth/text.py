@@ -1,4 +1,5 @@
-"""Narrations with their expected cleaned captions, verbs and nouns (written by hand, not computed)."""
+"""Narrations with their expected cleaned captions, verbs and nouns (written by hand, not computed), and what the
+caption's words look like in the pixels: the noun fixes the object's colour and shape, the verb the kind of motion."""
 
 from __future__ import annotations
 
@@ -93,3 +94,53 @@ REJECTED = Narration(
     "look_(look,_watch,_observe)", "look", "kitchen_(kitchen)", "kitchen",
 )
 REJECT_REASONS = ("Action is not visible in the video", "No state change happens", "video too blurry to annotate")
+
+
+@dataclass(frozen=True)
+class Look:
+    """How an object of change with this structured noun is drawn."""
+
+    slot: int  # BASE_PALETTE index of its colour (0..4; hands and tools own the others)
+    aspect: tuple[float, float]  # (width, height) relative to the object's base size
+
+
+@dataclass(frozen=True)
+class Motion:
+    """What a verb does to the object between its contact and post frames (the whole path)."""
+
+    direction: tuple[float, float]  # (dx, dy) of the box's travel, unit-ish; y grows downwards
+    scale: tuple[float, float]  # final (width, height) over the initial ones
+
+
+TALL, WIDE, SQUARE = (0.6, 1.0), (1.0, 0.6), (0.85, 0.85)
+LOOKS: dict[str, Look] = {
+    "knife_(knife,_machete)": Look(0, TALL),
+    "drawer_(drawer)": Look(1, WIDE),
+    "cup_(cup,_mug,_tumbler)": Look(2, TALL),
+    "lid_(cap,_cover,_lid)": Look(3, SQUARE),
+    "onion_(onion,_scallion)": Look(4, SQUARE),
+    "table_(table,_desk)": Look(0, WIDE),
+    "bowl_(bowl,_basin)": Look(2, WIDE),
+    "screw_(screw,_bolt)": Look(1, TALL),
+    "spoon_(spoon,_ladle)": Look(4, TALL),
+    "board_(board,_cutting_board)": Look(3, WIDE),
+    "dough_(dough,_batter)": Look(0, SQUARE),
+    "cloth_(cloth,_rag,_towel)": Look(4, WIDE),
+    "container_(container,_box,_case)": Look(1, SQUARE),
+    "fridge_(fridge,_freezer)": Look(3, TALL),
+    "kitchen_(kitchen)": Look(2, SQUARE),
+}
+MOTIONS: dict[str, Motion] = {
+    "take_(pick,_grab,_get)": Motion((0.0, -1.0), (1.0, 1.0)),      # lifted: up
+    "put_(place,_leave,_drop)": Motion((0.0, 1.0), (1.0, 1.0)),     # set down: down
+    "open_(open,_unbutton,_unzip)": Motion((1.0, 0.0), (1.4, 1.0)),  # slides right and widens
+    "close_(close,_shut)": Motion((-1.0, 0.0), (0.7, 1.0)),        # slides left and narrows
+    "cut_(cut,_chop,_slice)": Motion((0.7, 0.7), (1.0, 0.7)),       # down-right, flattened
+    "wipe_(wipe,_clean,_scrub)": Motion((-1.0, 0.0), (1.0, 1.0)),   # pushed left
+    "pour_(pour,_drip)": Motion((0.7, -0.7), (1.0, 1.0)),           # tipped up-right
+    "screw_(screw,_tighten)": Motion((-0.7, -0.7), (0.8, 0.8)),     # up-left, shrinking
+    "knead_(knead,_squeeze)": Motion((0.0, 1.0), (1.3, 0.7)),       # squashed: down, wider and flatter
+    "give_(give,_hand,_pass)": Motion((1.0, 0.0), (1.0, 1.0)),      # handed over: right
+    "lift_(lift,_raise)": Motion((0.0, -1.0), (1.0, 1.0)),          # up
+    "look_(look,_watch,_observe)": Motion((1.0, 0.0), (1.0, 1.0)),
+}
