@@ -34,13 +34,15 @@ def synth(
     width: Annotated[int, typer.Option(help="frame width in pixels")] = 640,
     height: Annotated[int, typer.Option(help="frame height in pixels")] = 480,
     gop: Annotated[int, typer.Option(help="keyframe interval of the H.264 encode, in frames")] = 120,
+    texture: Annotated[bool, typer.Option(help="a panning, noisy grey texture behind the boxes instead of a "
+                                          "gradient (about 3x the encode time)")] = False,
 ) -> None:
     """Write a synthetic Ego4D-format root (annotations, ego4d.json, clips, full-scale videos) with ground truth."""
     from mpi_data.synth import SynthConfig, generate
 
     try:
         cfg = SynthConfig(root=root, seed=seed, num_videos=num_videos, video_seconds=seconds, width=width,
-                          height=height, gop=gop)
+                          height=height, gop=gop, texture=texture)
     except ValueError as e:
         _fail(str(e))
     with console.status(f"writing synthetic Ego4D root to {root}"):
@@ -393,6 +395,7 @@ def probe(
     console.print(f"probe ({r.val_source}, {r.n_train} train / {r.n_val} scored): mean IoU {r.mean_iou:.3f}, "
                   f"AP@0.5 {r.ap50:.3f}; mean-box baseline: mean IoU {r.baseline_mean_iou:.3f}, "
                   f"AP@0.5 {r.baseline_ap50:.3f}")
+    console.print(r.reading())
 
 
 @app.command()

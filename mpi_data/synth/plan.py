@@ -535,7 +535,7 @@ class _Builder:
         look, motion = T.LOOKS[a.narration.noun], T.MOTIONS[a.narration.verb]
         x_lo, x_hi = self.sx + self.margin, self.sx + H - self.margin
         y_lo, y_hi = self.band_limit, H - self.margin
-        base = rng.uniform(0.16, 0.24) * H * shrink
+        base = rng.uniform(0.22, 0.32) * H * shrink
         size0 = (base * look.aspect[0], base * look.aspect[1])
         size1 = (size0[0] * motion.scale[0], size0[1] * motion.scale[1])
         travel = rng.uniform(0.35, 0.6) * base
@@ -543,7 +543,7 @@ class _Builder:
         axis = 0 if abs(motion.direction[0]) >= abs(motion.direction[1]) else 1
         sign = 1.0 if motion.direction[axis] > 0 else -1.0
         hand_w, hand_h = (max(8, int(v * shrink)) for v in sizes[active])
-        approach = rng.uniform(0.1, 0.3) * H * shrink
+        approach = rng.uniform(0.05, 0.2) * H * shrink
         jitter = rng.uniform(-0.3, 0.3)
         first = crit["pre_45"]
         contact = crit.get("contact_frame", (crit["pre_frame"] + crit["pnr_frame"]) // 2)

@@ -1,7 +1,7 @@
 """The ablation grid: train one run per row of `pipelines/ablations.toml`, probe each, and tabulate them.
 
 A grid file names a base recipe, overrides applied to it for every run, and a list of named runs, each a dict of
-ablation flags (the names of `mpi_data.train.config.ABLATIONS`):
+ablation flags (the names of `mpi_data.train.config.ABLATIONS`) and optionally its own `seed`:
 
     base = "mpi-tiny.toml"          # relative to the grid file; `base_config` replaces it
     [overrides]
@@ -53,6 +53,8 @@ class AblationRun(BaseModel):
 
     name: str = Field(description="run name: its folder under run_root and its row in the table")
     flags: dict[str, Any] = Field(default_factory=dict, description="ablation flags of this run")
+    seed: int | None = Field(None, ge=0, le=2**31 - 1, description="replaces the recipe's seed (model init, "
+                             "data order, alpha draws): repeat a run under other seeds to see run-to-run noise")
 
     @field_validator("name")
     @classmethod
@@ -85,7 +87,8 @@ class AblationGrid(BaseModel):
             runs = []
             for run in data["runs"]:
                 if isinstance(run, dict) and "flags" not in run:
-                    run = {"name": run.get("name"), "flags": {k: v for k, v in run.items() if k != "name"}}
+                    run = {"name": run.get("name"), "seed": run.get("seed"),
+                           "flags": {k: v for k, v in run.items() if k not in ("name", "seed")}}
                 runs.append(run)
             data = {**data, "runs": runs}
         return data
@@ -166,8 +169,9 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
     spec = load_grid(grid)
     base = base_config if base_config is not None else (grid.parent / spec.base if spec.base else None)
     base_cfg = load_train_config(base, spec.overrides)
-    configs: list[tuple[AblationRun, TrainConfig]] = [(run, apply_ablation(base_cfg, **run.flags))
-                                                      for run in spec.runs]  # every flag checked before any work
+    configs: list[tuple[AblationRun, TrainConfig]] = [
+        (run, _with_seed(apply_ablation(base_cfg, **run.flags), run.seed)) for run in spec.runs
+    ]  # every flag checked before any work
     master = int(os.environ.get("RANK", "0")) == 0
     if master:
         run_root.mkdir(parents=True, exist_ok=True)
@@ -176,7 +180,7 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
     for index, (run, cfg) in enumerate(configs):
         run_dir = run_root / run.name
         done = run_dir / DONE
-        row = {"name": run.name, "flags": run.flags,
+        row = {"name": run.name, "flags": run.flags | ({"seed": run.seed} if run.seed is not None else {}),
                "config": cfg.model_dump(mode="json", exclude=set(UNRECORDED))}
         if done.exists():
             recorded = json.loads(done.read_text())
@@ -211,6 +215,14 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
     if master:
         _atomic_text(table, render_table(rows))
     return table
+
+
+def _with_seed(cfg: TrainConfig, seed: int | None) -> TrainConfig:
+    """The run's config under another seed (the loader's seed follows it), or unchanged."""
+    if seed is None:
+        return cfg
+    data = cfg.model_dump()
+    return TrainConfig.model_validate({**data, "seed": seed, "loader": {**data["loader"], "seed": seed}})
 
 
 def _has_auto_captions(shards: Path) -> bool:

@@ -76,6 +76,19 @@ class ProbeResult:
     def to_json(self) -> dict:
         return asdict(self)
 
+    def reading(self) -> str:
+        """One line that says what the scores mean: does the frozen feature know where the interaction happens?"""
+        gain = self.mean_iou - self.baseline_mean_iou
+        ratio = self.mean_iou / self.baseline_mean_iou if self.baseline_mean_iou > 0 else float("inf")
+        if gain >= 0.10 and ratio >= 2.0:
+            verdict = "the frozen feature locates the object about to be manipulated"
+        elif gain > 0.02:
+            verdict = "a weak signal: the feature knows a little about where the interaction happens"
+        else:
+            verdict = "no better than the mean box: the feature holds nothing about where the interaction happens"
+        return (f"reading: mean IoU {gain:+.3f} over the mean box ({ratio:.1f}x); {verdict} "
+                "(the mean box is what a probe scores that learnt nothing)")
+
 
 def box_iou(a: Tensor, b: Tensor) -> Tensor:
     """Element-wise IoU of paired (cx, cy, w, h) boxes [..., 4] -> [...]."""

@@ -109,3 +109,17 @@ def test_final_losses_average_the_last_quarter():
     records = [{"step": i, "loss": float(i), "loss_pred": 1.0} for i in range(1, 9)]
     assert final_losses(records) == {"loss": 7.5, "loss_pred": 1.0}
     assert final_losses([]) == {}
+
+
+def test_a_run_can_repeat_under_another_seed(grid, toy_build, tmp_path):
+    grid.write_text(grid.read_text().split("[[runs]]")[0] + '[[runs]]\nname = "mpi"\n[[runs]]\nname = "mpi-s7"\n'
+                    'seed = 7\n')
+    spec = load_grid(grid)
+    assert [(r.name, r.seed, r.flags) for r in spec.runs] == [("mpi", None, {}), ("mpi-s7", 7, {})]
+    root = tmp_path / "runs"
+    text = ablate(toy_build, grid, root).read_text()
+    done = {n: json.loads((root / n / "done.json").read_text()) for n in ("mpi", "mpi-s7")}
+    assert done["mpi"]["config"]["seed"] == 21 and done["mpi-s7"]["config"]["seed"] == 7
+    assert done["mpi-s7"]["config"]["loader"]["seed"] == 7                       # data order follows the seed
+    assert done["mpi"]["final"] != done["mpi-s7"]["final"]
+    assert "| mpi-s7 | seed=7 |" in text
