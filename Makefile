@@ -4,6 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO ?= demo
+DEMO_STEPS ?= 1000
 
 .PHONY: setup demo test clean-demo
 
@@ -19,11 +20,13 @@ setup: $(STAMP)
 
 demo: setup
 	rm -rf $(DEMO)
-	$(BIN)/mpi-data synth $(DEMO)/ego4d
-	$(BIN)/mpi-data ingest $(DEMO)/ego4d $(DEMO)/out --val-fraction 0.3
+	# the synthetic world at 320x240: hands push objects along paths the caption names, among distractors
+	$(BIN)/mpi-data synth $(DEMO)/ego4d --num-videos 12 --width 320 --height 240 --texture
+	$(BIN)/mpi-data ingest $(DEMO)/ego4d $(DEMO)/out --val-fraction 0.25
 	$(BIN)/mpi-data validate $(DEMO)/out
 	$(BIN)/mpi-data inspect $(DEMO)/out --n 8 --out $(DEMO)/sheet.png
-	$(BIN)/mpi-data train --shards $(DEMO)/out --config pipelines/mpi-tiny.toml --run $(DEMO)/run
+	$(BIN)/mpi-data train --shards $(DEMO)/out --config pipelines/mpi-tiny.toml --run $(DEMO)/run --max-steps $(DEMO_STEPS)
+	# the probe on val beside the mean-box baseline, and a line that says how to read them
 	$(BIN)/mpi-data probe --checkpoint $(DEMO)/run/last.pt --shards $(DEMO)/out
 
 test: setup

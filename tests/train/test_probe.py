@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from mpi_data.train.loop import train
-from mpi_data.train.probe import ProbeConfig, box_iou, choose_ridge, fit_ridge, predict, probe, scores
+from mpi_data.train.probe import ProbeConfig, ProbeResult, box_iou, choose_ridge, fit_ridge, predict, probe, scores
 from tests.train.helpers import make_build
 
 
@@ -58,3 +58,13 @@ def test_without_a_val_split_the_probe_holds_out_part_of_train_and_says_so(tiny_
         probe(tmp_path / "run" / "last.pt", shards, ProbeConfig(device="cpu", val_split="val"))
     result = probe(tmp_path / "run" / "last.pt", shards, ProbeConfig(device="cpu"))
     assert "held out" in result.val_source and result.n_train + result.n_val == 40 and 0 < result.n_val < 20
+
+
+def test_reading_says_whether_the_probe_beats_the_mean_box():
+    def result(mean_iou, baseline):
+        return ProbeResult(mean_iou, 0.0, baseline, 0.0, 10, 5, 0.1, 64)
+
+    assert "locates the object" in result(0.30, 0.05).reading() and "+0.250" in result(0.30, 0.05).reading()
+    assert "weak signal" in result(0.10, 0.05).reading()
+    assert "no better than the mean box" in result(0.05, 0.05).reading()
+    assert "no better than the mean box" in result(0.02, 0.05).reading()
