@@ -1,5 +1,6 @@
 """Narrations with their expected cleaned captions, verbs and nouns (written by hand, not computed), and what the
-caption's words look like in the pixels: the noun fixes the object's colour and shape, the verb the kind of motion."""
+caption's words look like in the pixels: the noun fixes the object's colour and shape, the verb the kind of motion
+(every narration of an action with boxes has an entry in LOOKS and MOTIONS)."""
 
 from __future__ import annotations
 
@@ -128,7 +129,6 @@ LOOKS: dict[str, Look] = {
     "cloth_(cloth,_rag,_towel)": Look(4, WIDE),
     "container_(container,_box,_case)": Look(1, SQUARE),
     "fridge_(fridge,_freezer)": Look(3, TALL),
-    "kitchen_(kitchen)": Look(2, SQUARE),
 }
 MOTIONS: dict[str, Motion] = {
     "take_(pick,_grab,_get)": Motion((0.0, -1.0), (1.0, 1.0)),      # lifted: up
@@ -142,5 +142,4 @@ MOTIONS: dict[str, Motion] = {
     "knead_(knead,_squeeze)": Motion((0.0, 1.0), (1.3, 0.7)),       # squashed: down, wider and flatter
     "give_(give,_hand,_pass)": Motion((1.0, 0.0), (1.0, 1.0)),      # handed over: right
     "lift_(lift,_raise)": Motion((0.0, -1.0), (1.0, 1.0)),          # up
-    "look_(look,_watch,_observe)": Motion((1.0, 0.0), (1.0, 1.0)),
 }

@@ -115,3 +115,11 @@ def test_distractors_are_drawn_but_never_match_a_box(synth: Any, decoded_videos:
                 assert all(max(abs(c - d) for c, d in zip(col, rgb, strict=True)) > 40 for col in colours)
                 n += 1
     assert n > 60
+
+
+def test_every_noun_has_its_own_look_and_every_verb_a_motion():
+    narrations = [*T.PLAIN, T.OTHER_PERSON, T.UNSURE, T.WHITESPACE, T.MULTI]
+    assert {n.noun for n in narrations} <= set(T.LOOKS) and {n.verb for n in narrations} <= set(T.MOTIONS)
+    looks = [(look.slot, look.aspect) for look in T.LOOKS.values()]
+    assert len(set(looks)) == len(looks)                     # the drawn object tells the noun
+    assert all(0 <= look.slot < 5 for look in T.LOOKS.values())
