@@ -116,8 +116,8 @@ def train_and_score(shards: Path, run: Path, budget: Budget, overrides: dict | N
     return {"held": held, "probe": pr, "train_s": train_s, "score_s": time.perf_counter() - t, "steps": cfg.max_steps}
 
 
-def verdicts(scores: dict) -> list[tuple[str, float, float, str, bool]]:
-    """(name, model, baseline, target text, met) for each target."""
+def verdicts(scores: dict) -> list[tuple[str, float, float, str, bool | None]]:
+    """(name, model, baseline, target text, met) for each score; met is None where there is no target."""
     held, pr = scores["held"], scores["probe"]
     rows = []
     if held.loss_det is not None:
@@ -127,8 +127,7 @@ def verdicts(scores: dict) -> list[tuple[str, float, float, str, bool]]:
         rows.append(("L_con (val)", held.loss_con, held.chance_con, f"<= 0.7x chance ln {held.batch_size}",
                      held.loss_con <= TARGETS["con"] * held.chance_con))
     if held.loss_pred is not None:
-        rows.append(("L_pred (val)", held.loss_pred, held.seen_frame_pred, "reported: copy the seen frame",
-                     True))
+        rows.append(("L_pred (val)", held.loss_pred, held.seen_frame_pred, "baseline: copy the seen frame", None))
     rows.append(("probe mean IoU (val)", pr.mean_iou, pr.baseline_mean_iou, ">= 2x and +0.10 over the mean box",
                  pr.mean_iou >= TARGETS["probe_ratio"] * pr.baseline_mean_iou
                  and pr.mean_iou >= pr.baseline_mean_iou + TARGETS["probe_margin"]))
@@ -157,8 +156,9 @@ def main() -> None:
     ok = True
     for name, value, base, target, met in verdicts(scores):
         ratio = value / base if base else math.nan
-        print(f"{name:<22}{value:>8.3f}{base:>10.3f}{ratio:>8.2f}  {target}: {'met' if met else 'MISSED'}")
-        ok &= met
+        verdict = "reported" if met is None else "met" if met else "MISSED"
+        print(f"{name:<22}{value:>8.3f}{base:>10.3f}{ratio:>8.2f}  {target}: {verdict}")
+        ok &= met is not False
     print(f"{'probe AP@0.5 (val)':<22}{pr.ap50:>8.3f}{pr.baseline_ap50:>10.3f}")
     print(f"oracle: the true init box as the trans box scores mean IoU {oracle:.3f} on val")
     sys.exit(0 if ok else 1)
