@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO ?= demo
-DEMO_STEPS ?= 1000
+DEMO_STEPS ?= 2000
 
 .PHONY: setup demo test clean-demo
 

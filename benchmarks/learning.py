@@ -1,6 +1,6 @@
 """Does MPI learn on the synthetic world? The tiny recipe against the baselines of a model that learnt nothing.
 
-    python benchmarks/learning.py [--videos 12 --seconds 60 --width 320 --height 240] [--steps 1000] [--seed 21]
+    python benchmarks/learning.py [--videos 12 --seconds 60 --width 320 --height 240] [--steps 2000] [--seed 21]
 
 Builds the synthetic world (`mpi-data synth` at 320x240 with a textured background: hands push objects along paths
 tied to the caption, among distractors; see `mpi_data/synth/plan.py`), ingests it (224 centre crops, a quarter of
@@ -14,9 +14,11 @@ the videos in val: about 360 train and 200 val samples), trains `pipelines/mpi-t
   box, target >= 2x and >= +0.10 mean IoU; next to it the oracle that copies the true init box, which shows how
   much of the answer the init frame holds.
 
-The default budget (about 4.5 CPU-minutes, under 10 minutes on 2 idle cores: ~1.5 min to build, ~5 to train on one
-thread, seconds to score) meets every target; each stage prints its time. The synthetic root and the build are kept
-under --work and reused (the same world as `make demo`). Exit status 1 when a target is missed.
+The default budget (about 10 minutes on 2 idle cores: ~1.5 min to build, ~8 to train on one thread, seconds to
+score) met every target under seeds 21, 22 and 23 (probe mean IoU 0.321, 0.226, 0.260 against 0.070; L_det 0.59x,
+0.71x, 0.67x; L_con 0.41x, 0.29x, 0.36x); at 1000 steps only seed 21 did. Each stage prints its time. The synthetic
+root and the build are kept under --work and reused (the same world as `make demo`). Exit status 1 when a target
+is missed.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ class Budget:
     seconds: float = 60.0
     width: int = 320
     height: int = 240
-    steps: int = 1000
+    steps: int = 2000
     seed: int = 21
     val_fraction: float = 0.25
 
