@@ -17,12 +17,17 @@ OOC = "object_of_change"
 
 def _world_rows(synth: Any) -> list[dict[str, Any]]:
     rows = [r for r in synth.truth["annotation_files"][V2]["accepted"] if r["case"] not in FIXED_LAYOUT]
-    return [r for r in rows if all(any(b["object_type"] == OOC and b["instance_number"] == 1
+    return [r for r in rows if all(any(b["object_type"] == OOC and _first(b)
                                        for b in r["frames"][s]["boxes"]) for s in ("init", "trans", "final"))]
 
 
+def _first(box: dict[str, Any]) -> bool:
+    """The first instance of its object type; real files (and so the generator) write null where it is alone."""
+    return box["instance_number"] in (1, None)
+
+
 def _ooc(frame: dict[str, Any]) -> dict[str, Any]:
-    return next(b for b in frame["boxes"] if b["object_type"] == OOC and b["instance_number"] == 1)
+    return next(b for b in frame["boxes"] if b["object_type"] == OOC and _first(b))
 
 
 def _family(color: list[int]) -> int:
@@ -34,21 +39,24 @@ def test_object_path_in_decoded_pixels(synth: Any, decoded_videos: Any) -> None:
     verb says, coloured and shaped the way the noun says; init predicts trans far better than chance."""
     rows = _world_rows(synth)
     assert len(rows) > 25
+    # the planned narration: the written verb and noun are null now and then, as in real files
+    planned = {a.json_path: a.narration for *_, a in build_plan(synth.cfg).actions()}
     centres = []
     for r in rows:
+        narration = planned[r["json_path"]]
         images, _ = decoded_videos[r["video_uid"]]
         color = _ooc(r["frames"]["init"])["color"]
         got = {s: np.array(find_box(images[r["frames"][s]["video_frame"]], color), float)
                for s in ("init", "trans", "final")}
         assert np.abs(got["trans"] - (got["init"] + got["final"]) / 2).max() <= 2.0, r["case"]
         travel = (got["final"][:2] + got["final"][2:] - got["init"][:2] - got["init"][2:]) / 2
-        motion = T.MOTIONS[r["verb"]]
-        assert travel @ np.array(motion.direction) > 0.2 * np.linalg.norm(travel) > 0, (r["verb"], travel)
-        look = T.LOOKS[r["noun"]]
+        motion = T.MOTIONS[narration.verb]
+        assert travel @ np.array(motion.direction) > 0.2 * np.linalg.norm(travel) > 0, (narration.verb, travel)
+        look = T.LOOKS[narration.noun]
         assert _family(color) == look.slot
         w, h = got["init"][2] - got["init"][0], got["init"][3] - got["init"][1]
         if look.aspect != T.SQUARE:
-            assert (w > h) == (look.aspect == T.WIDE), (r["noun"], w, h)
+            assert (w > h) == (look.aspect == T.WIDE), (narration.noun, w, h)
         centres.append(((got["init"][:2] + got["init"][2:]) / 2, (got["trans"][:2] + got["trans"][2:]) / 2))
     init, trans = (np.array(c) for c in zip(*centres, strict=True))
     for k in (0, 1):
@@ -62,7 +70,7 @@ def test_hands_and_tools_have_their_own_colour_families(synth: Any) -> None:
                 family = _family(b["color"])
                 if b["object_type"].endswith("hand"):
                     assert family == {"left_hand": 6, "right_hand": 7}[b["object_type"]]
-                elif b["object_type"] == "tool" and b["instance_number"] == 1:
+                elif b["object_type"] == "tool" and _first(b):
                     assert family == 5
                 else:
                     assert family < 5
