@@ -6,16 +6,17 @@ peak RSS while reading.
 Writes WebDataset and Parquet shards of `--samples` synthetic samples (three 224x224 JPEGs at q95 with a textured,
 camera-like content, about the size of real frames) under --work, then, each in a fresh process pinned to one core
 (torch, OpenCV and the decoder single-threaded):
-  ours-wds / ours-parquet   TripletStream + TripletLoader, num_workers=0: read, shuffle, decode 3 JPEGs (cv2),
-                            choose the target, build uint8 tensors, the box, and batch
+  ours-wds / ours-parquet   TripletStream + TripletLoader, num_workers=0: read and verify, shuffle, decode 3 JPEGs
+                            (simplejpeg, straight into the batch arrays), choose the target, the box, and batch
   webdataset                webdataset.WebDataset(tars).map(decode the 3 JPEGs with cv2 + to tensors), batched
   ours-*-unverified         the same loader with the shard's sha256 not computed (a plain read instead of the
                             hashing one): what verifying every shard as it is read costs
   floor                     cv2.imdecode of the same JPEG bytes, already in memory, nothing else
-Runs are paired: each repeat runs every reader back to back, so the verified / unverified ratio is taken per repeat
-(the machine's load changes between repeats, less within one); its min and median over the repeats are printed.
-Prints samples/s (best repeat), ours / webdataset, ours / floor, the verification ratios, and the peak RSS of each
-reader at --samples and 4x --samples (the RSS should not grow with the dataset, only with the shard size).
+Runs are paired: each repeat runs every reader back to back, and every ratio (ours / floor, ours / webdataset,
+verified / unverified) is taken within a repeat, where the machine's load is about the same for all readers; the
+min and median of each ratio over the repeats are printed, with samples/s of each reader's median repeat.
+Peak RSS is the VmHWM of each reader's own fresh process, at --samples and (one more paired round) 4x --samples:
+it should not grow with the dataset, only with the shard size.
 """
 
 from __future__ import annotations
@@ -145,37 +146,46 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=int, default=2000)
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved runs per reader; the best is kept")
+    ap.add_argument("--repeats", type=int, default=3, help="paired rounds: every reader once per round")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "mpi-data-bench-loader")
     args = ap.parse_args()
     kinds = ("floor", "webdataset", "ours-wds", "ours-wds-unverified", "ours-parquet", "ours-parquet-unverified")
-    results = {}
-    paired: dict[str, list[float]] = {"wds": [], "parquet": []}  # verified / unverified seconds, per repeat
-    for n in (args.samples, 4 * args.samples):
+    repeats: list[dict[str, dict]] = []  # per repeat, each reader's run
+    rss_4x: dict[str, float] = {}
+    for n, rounds in ((args.samples, args.repeats), (4 * args.samples, 1)):
         out = args.work / f"ds-{n}"
         if not (out / "index.json").exists() or "totals" not in json.loads((out / "index.json").read_text()):
             make_dataset(out, n)
-        best: dict[str, dict] = {}
-        for _ in range(args.repeats):  # paired: every reader back to back in each repeat
+        for _ in range(rounds):  # paired: every reader back to back in each repeat
             now = {k: run(k, out, args.batch) for k in kinds}
-            for k, r in now.items():
-                if k not in best or r["seconds"] < best[k]["seconds"]:
-                    best[k] = r
             if n == args.samples:
-                for fmt in paired:
-                    paired[fmt].append(now[f"ours-{fmt}"]["seconds"] / now[f"ours-{fmt}-unverified"]["seconds"])
-        results[n] = best
-    small = results[args.samples]
-    rate = {k: r["samples"] / r["seconds"] for k, r in small.items()}
-    print(f"\none core, {args.samples} samples (3 x 224 JPEG q95 each), batch {args.batch}")
+                repeats.append(now)
+            else:
+                rss_4x = {k: r["rss_mb"] for k, r in now.items()}
+
+    def rate(r: dict) -> float:
+        return r["samples"] / r["seconds"]
+
+    def ratios(a: str, b: str) -> list[float]:
+        """a's samples/s over b's, per repeat."""
+        return [rate(now[a]) / rate(now[b]) for now in repeats]
+
+    def spread(values: list[float]) -> str:
+        return f"min {min(values):.3f}, median {statistics.median(values):.3f}"
+
+    print(f"\none core, {args.samples} samples (3 x 224 JPEG q95 each), batch {args.batch}, "
+          f"{len(repeats)} paired repeats")
     print(f"{'reader':<24} {'samples/s':>10} {'RSS MB':>8} {'RSS MB at 4x':>13}")
     for k in kinds:
-        print(f"{k:<24} {rate[k]:>10.0f} {small[k]['rss_mb']:>8.0f} {results[4 * args.samples][k]['rss_mb']:>13.0f}")
+        median = statistics.median(rate(now[k]) for now in repeats)
+        rss = max(now[k]["rss_mb"] for now in repeats)
+        print(f"{k:<24} {median:>10.0f} {rss:>8.0f} {rss_4x[k]:>13.0f}")
     for k in ("ours-wds", "ours-parquet"):
-        print(f"{k}: {rate[k] / rate['webdataset']:.2f}x webdataset, {rate[k] / rate['floor']:.0%} of the decode floor")
-    for fmt, ratios in paired.items():
-        print(f"verifying {fmt} shards (size + sha256 while reading): time x{min(ratios):.3f} min, "
-              f"x{statistics.median(ratios):.3f} median over {len(ratios)} paired repeats")
+        print(f"{k}: / floor {spread(ratios(k, 'floor'))}; / webdataset {spread(ratios(k, 'webdataset'))}")
+    for fmt in ("wds", "parquet"):
+        # verified / unverified time = unverified / verified rate
+        print(f"verifying {fmt} shards (size + sha256 while reading): time x "
+              f"{spread(ratios(f'ours-{fmt}-unverified', f'ours-{fmt}'))}")
 
 
 if __name__ == "__main__":

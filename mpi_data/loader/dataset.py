@@ -4,6 +4,8 @@ Per sample (see `make_sample`): alpha ~ Bernoulli(p) picks the target. alpha = 0
 alpha = 1: inputs [init, final], target trans. The box is the target frame's object_of_change box (or the seen
 frame's, for the `seen` ablation) as normalised (cx, cy, w, h). Images stay uint8 [3, H, W]: normalisation happens on
 the device, inside the model. Shards holding uncropped frames get a random square crop that keeps the target boxes.
+Each batch's arrays are allocated once and every image is written into its row: JPEGs (simplejpeg; OpenCV for
+what it cannot decode) are decoded straight into it when no crop or resize is needed.
 
 Every random choice is a function of (seed, epoch, sample_id) or (seed, epoch, consumer), never of a global RNG, so a
 run repeats exactly and a resumed run yields exactly the remaining samples.
@@ -27,6 +29,7 @@ from typing import Literal
 
 import cv2
 import numpy as np
+import simplejpeg
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
@@ -132,21 +135,36 @@ def _shuffled(items: Iterator[dict], buffer: int, rng: random.Random) -> Iterato
 _RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.10 decodes straight to RGB
 
 
-def decode_rgb(data: bytes) -> np.ndarray:
-    img = None if not data else cv2.imdecode(np.frombuffer(data, np.uint8),
-                                             _RGB if _RGB is not None else cv2.IMREAD_COLOR)
-    if img is None:
-        raise ValueError("image does not decode")
-    return img if _RGB is not None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+def _cv2_rgb(data: bytes) -> np.ndarray | None:
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), _RGB if _RGB is not None else cv2.IMREAD_COLOR)
+    return img if img is None or _RGB is not None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def _decode_checked(raw: dict, slot: str) -> np.ndarray:
-    """An image of a sample, decoded; `CorruptShard` when it does not decode or is not the size its record gives."""
-    try:
-        img = decode_rgb(raw["images"][slot])
-    except ValueError:
-        img = None
-    return checked_image(img, tuple(raw["geometry"]["size"]), f"{raw['shard']}: sample {raw['sample_id']} {slot}")
+def decode_rgb(data: bytes, size: tuple[int, int] | None = None, out: np.ndarray | None = None) -> np.ndarray | None:
+    """An encoded image as RGB uint8 [H, W, 3], or None when it does not decode.
+
+    JPEGs go through simplejpeg (libjpeg-turbo, the same pixels as OpenCV's decoder, faster); when its header says
+    the image is `size` (w, h) and `out` has that shape, the pixels are written straight into `out`. Anything
+    simplejpeg cannot decode (PNG, an unsupported or broken JPEG) goes to OpenCV.
+    """
+    if not data:
+        return None
+    if data[:2] == b"\xff\xd8":
+        try:
+            h, w = simplejpeg.decode_jpeg_header(data)[:2]
+            direct = out is not None and size == (w, h) and out.shape == (h, w, 3)
+            return simplejpeg.decode_jpeg(data, colorspace="RGB", buffer=out if direct else None)
+        except ValueError:
+            pass
+    return _cv2_rgb(data)
+
+
+def _decode_checked(raw: dict, slot: str, out: np.ndarray | None = None) -> np.ndarray:
+    """An image of a sample, decoded (into `out` when it fits); `CorruptShard` when it does not decode or is not the
+    size its record gives."""
+    size = tuple(raw["geometry"]["size"])
+    img = decode_rgb(raw["images"][slot], size, out)
+    return checked_image(img, size, f"{raw['shard']}: sample {raw['sample_id']} {slot}")
 
 
 def _target_box(frame: dict) -> tuple[float, float, float, float] | None:
@@ -174,26 +192,36 @@ def _box_safe_square(w: int, h: int, boxes: list[tuple], rng: random.Random) -> 
     return pick(ux0, ux1, w), pick(uy0, uy1, h), side
 
 
-def make_sample(raw: dict, cfg: LoaderConfig, epoch: int) -> dict:
+def make_sample(raw: dict, cfg: LoaderConfig, epoch: int, out: tuple[np.ndarray, ...] | None = None) -> dict:
     """One raw shard row (as `_read_piece` yields it, naming its shard) -> model inputs (uint8 images, target,
-    slots, box, caption); `CorruptShard` for an image that does not decode or is not the size its record gives."""
+    slots, box, caption); `CorruptShard` for an image that does not decode or is not the size its record gives.
+
+    `out` is (input 0, input 1, target), each [S, S, 3] uint8 with S = image_size, usually rows of the batch arrays:
+    the images are written there (decoded straight into them when no crop or resize is needed).
+    """
     rng = _rng(cfg.seed, epoch, raw["sample_id"])
     alpha = rng.random() < cfg.p
     seen, target = ("final", "trans") if alpha else ("trans", "final")
-    images = {s: _decode_checked(raw, s) for s in ("init", seen, target)}
-    h, w = images["init"].shape[:2]
+    w, h = raw["geometry"]["size"]  # every image is checked to be this size
     x0 = y0 = 0
     side = w
     if w != h:
         boxes = [b for b in (_target_box(raw[seen]), _target_box(raw[target])) if b]
         x0, y0, side = _box_safe_square(w, h, boxes, rng)
     size = cfg.image_size
+    if out is None:
+        out = tuple(np.empty((size, size, 3), np.uint8) for _ in range(3))
+    direct = w == h == size
 
-    def prep(img: np.ndarray) -> np.ndarray:
+    for slot, dst in zip(("init", seen, target), out, strict=True):
+        img = _decode_checked(raw, slot, dst if direct else None)
+        if img is dst:
+            continue
         img = img[y0:y0 + side, x0:x0 + side]
         if side != size:
-            img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
-        return img
+            cv2.resize(img, (size, size), dst=dst, interpolation=cv2.INTER_AREA)
+        else:
+            dst[...] = img
 
     box_frame = raw[target] if cfg.det_target == "unseen" else raw[seen]
     b = _target_box(box_frame)
@@ -210,8 +238,8 @@ def make_sample(raw: dict, cfg: LoaderConfig, epoch: int) -> dict:
                          "(with --fraction matching data_fraction), or use caption_source active/human")
     return {
         "sample_id": raw["sample_id"],
-        "inputs": (prep(images["init"]), prep(images[seen])),  # HWC uint8; collate makes [B, 2, 3, H, W]
-        "target": prep(images[target]),
+        "inputs": out[:2],  # HWC uint8; the batch is [B, 2, 3, H, W]
+        "target": out[2],
         "seen_slot": SLOT_INDEX[seen],
         "target_slot": SLOT_INDEX[target],
         "box": box,
@@ -219,29 +247,37 @@ def make_sample(raw: dict, cfg: LoaderConfig, epoch: int) -> dict:
     }
 
 
-def collate(samples: list[dict], tokenizer: Callable | None, max_len: int) -> dict:
-    """Stack a batch; each image is copied once, into the batch array, then viewed channels-first."""
-    h, w = samples[0]["target"].shape[:2]
-    inputs = np.empty((len(samples), 2, h, w, 3), np.uint8)
-    target = np.empty((len(samples), h, w, 3), np.uint8)
-    for i, s in enumerate(samples):
-        inputs[i, 0], inputs[i, 1] = s["inputs"]
-        target[i] = s["target"]
-    batch = {
-        "sample_id": [s["sample_id"] for s in samples],
-        "inputs": torch.from_numpy(inputs).permute(0, 1, 4, 2, 3),
-        "target": torch.from_numpy(target).permute(0, 3, 1, 2),
-        "seen_slot": torch.tensor([s["seen_slot"] for s in samples], dtype=torch.long),
-        "target_slot": torch.tensor([s["target_slot"] for s in samples], dtype=torch.long),
-        "box": torch.tensor([s["box"] for s in samples], dtype=torch.float32),
-        "caption": [s["caption"] for s in samples],
-    }
-    if tokenizer is not None:
-        tok = tokenizer(batch["caption"], padding="max_length", truncation=True, max_length=max_len,
-                        return_tensors="pt")
-        batch["input_ids"] = tok["input_ids"].long()
-        batch["attention_mask"] = tok["attention_mask"].long()
-    return batch
+class _Batch:
+    """Batch arrays allocated once per batch; each sample's images are written into its row, never copied again."""
+
+    def __init__(self, batch_size: int, size: int):
+        self.inputs = np.empty((batch_size, 2, size, size, 3), np.uint8)
+        self.target = np.empty((batch_size, size, size, 3), np.uint8)
+        self.samples: list[dict] = []
+
+    def rows(self) -> tuple[np.ndarray, ...]:
+        """Where the next sample's (input 0, input 1, target) go."""
+        i = len(self.samples)
+        return self.inputs[i, 0], self.inputs[i, 1], self.target[i]
+
+    def collate(self, tokenizer: Callable | None, max_len: int) -> dict:
+        """The batch as tensors, channels-first views of the batch arrays."""
+        n, samples = len(self.samples), self.samples
+        batch = {
+            "sample_id": [s["sample_id"] for s in samples],
+            "inputs": torch.from_numpy(self.inputs[:n]).permute(0, 1, 4, 2, 3),
+            "target": torch.from_numpy(self.target[:n]).permute(0, 3, 1, 2),
+            "seen_slot": torch.tensor([s["seen_slot"] for s in samples], dtype=torch.long),
+            "target_slot": torch.tensor([s["target_slot"] for s in samples], dtype=torch.long),
+            "box": torch.tensor([s["box"] for s in samples], dtype=torch.float32),
+            "caption": [s["caption"] for s in samples],
+        }
+        if tokenizer is not None:
+            tok = tokenizer(batch["caption"], padding="max_length", truncation=True, max_length=max_len,
+                            return_tensors="pt")
+            batch["input_ids"] = tok["input_ids"].long()
+            batch["attention_mask"] = tok["attention_mask"].long()
+        return batch
 
 
 # ---- the dataset ---------------------------------------------------------------------------------------------------------
@@ -295,27 +331,29 @@ class TripletStream(IterableDataset):
         raw = (row for p in pieces for row in self._read_or_skip(p, corrupt))
         stream = _shuffled(raw, self.cfg.shuffle_buffer, _rng(self.cfg.seed, self.epoch, "shuffle", consumer))
         to_skip = self.skip.get(role, 0) * bs
-        batch: list[dict] = []
+        size = self.cfg.image_size
+        batch = _Batch(bs, size)
         rows = 0
         for i, row in enumerate(stream):
             if i < to_skip:
                 continue
             rows += 1
             try:
-                batch.append(make_sample(row, self.cfg, self.epoch))
+                batch.samples.append(make_sample(row, self.cfg, self.epoch, batch.rows()))
             except CorruptShard as e:
                 self._corrupt(e, corrupt)
             if rows == bs:
-                if batch:
+                if batch.samples:
                     yield self._collate(batch, corrupt)
-                batch, rows = [], 0
-        if batch and not self.cfg.drop_last:
+                    batch = _Batch(bs, size)
+                rows = 0
+        if batch.samples and not self.cfg.drop_last:
             yield self._collate(batch, corrupt)
         elif corrupt:  # skipped after the last batch: still reported
             yield {"sample_id": [], "corrupt": corrupt}
 
-    def _collate(self, batch: list[dict], corrupt: list[str]) -> dict:
-        out = collate(batch, self.tokenizer, self.cfg.text_max_len)
+    def _collate(self, batch: _Batch, corrupt: list[str]) -> dict:
+        out = batch.collate(self.tokenizer, self.cfg.text_max_len)
         out["corrupt"] = corrupt[:]
         corrupt.clear()
         return out
