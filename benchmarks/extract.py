@@ -15,9 +15,11 @@ and times in one run:
   (c)  floor: PyAV decode-only, same threading, of exactly the frames that must be decoded (from each needed keyframe
        to the last target after it, each once), RGB conversion of the kept frames only; keyframe positions for free
 
-Each method hands every kept frame to the same barcode reader. Prints wall and process CPU time (all threads) per
-keyframe, the ratios a/b and b/c, and how many frames each method got right. CPU time is the steadier measure
-when other work shares the machine.
+Each method hands every kept frame to the same barcode reader. Runs are paired: each of --repeat repeats runs every
+method back to back, and the ratios a/b, b/c and b'/c are taken within a repeat (the machine's load is about the same
+for both sides), then their min and median over the repeats printed. Prints wall and process CPU time (all threads)
+per keyframe of each method's median repeat and how many frames each method got right. CPU time is the steadier
+measure when other work shares the machine.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import argparse
 import bisect
 import csv
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -257,7 +260,8 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=1080)
     ap.add_argument("--gop", type=int, default=250)
     ap.add_argument("--threads", type=int, default=0, help="decoder threads for (b) and (c); 0 = FFmpeg's choice")
-    ap.add_argument("--repeat", type=int, default=1, help="runs of (b), (b') and (c), interleaved; the best is shown")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="paired repeats: every method once per repeat, ratios taken within each repeat")
     ap.add_argument("--keep-video", type=Path, default=None, help="folder to keep (and reuse) the generated video in")
     ap.add_argument("--skip-reference", action="store_true", help="do not run (a)")
     ap.add_argument(
@@ -292,40 +296,42 @@ def main() -> None:
         f"{args.actions} actions x 3 = {n_kf} keyframes; {os.cpu_count()} cpus, load {os.getloadavg()[0]:.1f}"
     )
 
-    def best(runs: list[Run]) -> Run:
-        return min(runs, key=lambda r: r.cpu)
-
-    b_runs: list[Run] = []
-    b0_runs: list[Run] = []
-    c_runs: list[Run] = []
-    for _ in range(max(1, args.repeat)):
-        b_runs.append(run_ours(video, keyframes, read, args.threads, skip_nonref=True))
-        b0_runs.append(run_ours(video, keyframes, read, args.threads, skip_nonref=False))
-        c_runs.append(run_floor(video, keyframes, read, args.threads))
-    rows = {
-        "(b) decode_frames": best(b_runs),
-        "(b') skip_nonref=False": best(b0_runs),
-        "(c) decode floor": best(c_runs),
+    methods: dict[str, Callable[[], Run]] = {
+        "(b) decode_frames": lambda: run_ours(video, keyframes, read, args.threads, skip_nonref=True),
+        "(b') skip_nonref=False": lambda: run_ours(video, keyframes, read, args.threads, skip_nonref=False),
+        "(c) decode floor": lambda: run_floor(video, keyframes, read, args.threads),
     }
     if not args.skip_reference:
-        rows = {"(a) OpenCV seek+read": run_reference(video, keyframes, read), **rows}
+        methods = {"(a) OpenCV seek+read": lambda: run_reference(video, keyframes, read), **methods}
+    repeats = [{name: method() for name, method in methods.items()} for _ in range(max(1, args.repeat))]
 
-    print(f"\n{'method':<24}{'wall s':>8}{'cpu s':>8}{'wall ms/kf':>12}{'cpu ms/kf':>11}{'right':>9}{'decoded':>9}")
-    for name, r in rows.items():
+    print(f"\n{len(repeats)} paired repeat(s): every method back to back in each; times are the median repeat's")
+    print(f"{'method':<24}{'wall s':>8}{'cpu s':>8}{'wall ms/kf':>12}{'cpu ms/kf':>11}{'right':>9}{'decoded':>9}")
+    for name in methods:
+        runs = [now[name] for now in repeats]
+        wall, cpu = statistics.median(r.wall for r in runs), statistics.median(r.cpu for r in runs)
+        r = runs[0]
+        right = min(x.right for x in runs)  # the worst repeat's count
         decoded = "" if r.decoded is None else str(r.decoded)
         print(
-            f"{name:<24}{r.wall:>8.2f}{r.cpu:>8.2f}{1000 * r.wall / n_kf:>12.1f}{1000 * r.cpu / n_kf:>11.1f}"
-            f"{f'{r.right}/{n_kf}':>9}{decoded:>9}"
+            f"{name:<24}{wall:>8.2f}{cpu:>8.2f}{1000 * wall / n_kf:>12.1f}{1000 * cpu / n_kf:>11.1f}"
+            f"{f'{right}/{n_kf}':>9}{decoded:>9}"
         )
     print(f"\nindex pass (probe_video): {1000 * probe_clock.wall:.0f} ms wall")
-    b, b0, c = rows["(b) decode_frames"], rows["(b') skip_nonref=False"], rows["(c) decode floor"]
-    print(f"{'ratio':<10}{'wall':>8}{'cpu':>8}")
+
+    def ratio(a: str, b: str, clock: str) -> str:
+        """a's time over b's, taken within each repeat: min and median over the repeats."""
+        values = [getattr(now[a], clock) / getattr(now[b], clock) for now in repeats]
+        return f"{min(values):>7.3f} {statistics.median(values):>7.3f}"
+
+    print(f"{'ratio':<10}{'wall min':>8}{'median':>8}{'cpu min':>8}{'median':>8}")
     if not args.skip_reference:
-        a = rows["(a) OpenCV seek+read"]
-        print(f"{'a/b':<10}{a.wall / b.wall:>8.2f}{a.cpu / b.cpu:>8.2f}   target >= 3")
-    print(f"{'b/c':<10}{b.wall / c.wall:>8.3f}{b.cpu / c.cpu:>8.3f}   target <= 1.25")
+        a, b = "(a) OpenCV seek+read", "(b) decode_frames"
+        print(f"{'a/b':<10} {ratio(a, b, 'wall')} {ratio(a, b, 'cpu')}   target >= 3")
+    b, b0, c = "(b) decode_frames", "(b') skip_nonref=False", "(c) decode floor"
+    print(f"{'b/c':<10} {ratio(b, c, 'wall')} {ratio(b, c, 'cpu')}   target <= 1.25")
     label = "b'/c"
-    print(f"{label:<10}{b0.wall / c.wall:>8.3f}{b0.cpu / c.cpu:>8.3f}   same frames decoded as (c)")
+    print(f"{label:<10} {ratio(b0, c, 'wall')} {ratio(b0, c, 'cpu')}   same frames decoded as (c)")
     print(f"load average at the end: {os.getloadavg()[0]:.1f}")
 
 

@@ -101,10 +101,10 @@ def _read_piece(shard: ShardRef, rows: tuple[int, ...]) -> Iterator[dict]:
                 start += n
             return
         count = 0
-        for i, sample in enumerate(iter_tar_samples(data)):
+        for i, sample in enumerate(_tar_samples(data)):
             count += 1
             if i in wanted:
-                row = json.loads(sample["json"])
+                row = json.loads(bytes(sample["json"]))
                 row["images"] = {s: next((v for k, v in sample.items() if k.startswith(f"{s}.")), None)
                                  for s in FRAME_SLOTS}
                 row["shard"] = entry.file
@@ -115,6 +115,60 @@ def _read_piece(shard: ShardRef, rows: tuple[int, ...]) -> Iterator[dict]:
         raise
     except Exception as e:  # noqa: BLE001 - a parser's failure on verified bytes: the index itself was edited
         raise CorruptShard(f"{entry.file}: does not parse ({error_line(e)})") from None
+
+
+class _NotPlain(Exception):
+    """A tar member this reader does not handle itself (an extended header, a link, a meta member...)."""
+
+
+_PLAIN_TYPES = (b"0", b"\0")
+
+
+def _plain_members(data: bytearray) -> list[tuple[str, memoryview]]:
+    """(name, bytes) of every member of a tar made only of plain ustar files, read from the 512-byte headers
+    without copying the contents; `_NotPlain` for anything else, which webdataset's own reader then takes."""
+    view = memoryview(data)
+    members, pos, end = [], 0, len(data)
+    while pos + 512 <= end:
+        header = data[pos:pos + 512]
+        if not header.strip(b"\0"):  # the end-of-archive blocks
+            return members
+        if header[156:157] not in _PLAIN_TYPES or header[257:262] != b"ustar" or header[345:346] != b"\0":
+            raise _NotPlain
+        name = header[:100].split(b"\0", 1)[0].decode()
+        if name.startswith((".", "__")) or "/" in name or "." not in name:
+            raise _NotPlain
+        size = int(header[124:136].split(b"\0", 1)[0].strip() or b"0", 8)
+        pos += 512
+        if pos + size > end:
+            raise _NotPlain
+        members.append((name, view[pos:pos + size]))
+        pos += -(-size // 512) * 512
+    raise _NotPlain  # no end-of-archive blocks
+
+
+def _tar_samples(data: bytearray) -> Iterator[dict]:
+    """Raw samples ({__key__, member: bytes}) of a verified tar: members grouped by key (the name up to its first
+    dot; the rest, lower-cased, names the member) in order, as webdataset groups them; a tar holding anything but
+    plain files goes through webdataset's own reader."""
+    try:
+        members = _plain_members(data)
+    except _NotPlain:
+        yield from iter_tar_samples(data)
+        return
+    sample: dict = {}
+    for name, content in members:
+        key, _, suffix = name.partition(".")
+        suffix = suffix.lower()
+        if sample.get("__key__") != key:
+            if sample:
+                yield sample
+            sample = {"__key__": key}
+        if suffix in sample:
+            raise ValueError(f"{name}: duplicate file name in tar file")
+        sample[suffix] = content
+    if sample:
+        yield sample
 
 
 def _shuffled(items: Iterator[dict], buffer: int, rng: random.Random) -> Iterator[dict]:
