@@ -104,7 +104,7 @@ def _read_piece(shard: ShardRef, rows: tuple[int, ...]) -> Iterator[dict]:
         for i, sample in enumerate(_tar_samples(data)):
             count += 1
             if i in wanted:
-                row = json.loads(bytes(sample["json"]))
+                row = json.loads(sample["json"])
                 row["images"] = {s: next((v for k, v in sample.items() if k.startswith(f"{s}.")), None)
                                  for s in FRAME_SLOTS}
                 row["shard"] = entry.file
@@ -124,9 +124,10 @@ class _NotPlain(Exception):
 _PLAIN_TYPES = (b"0", b"\0")
 
 
-def _plain_members(data: bytearray) -> list[tuple[str, memoryview]]:
-    """(name, bytes) of every member of a tar made only of plain ustar files, read from the 512-byte headers
-    without copying the contents; `_NotPlain` for anything else, which webdataset's own reader then takes."""
+def _plain_members(data: bytearray) -> list[tuple[str, bytes]]:
+    """(name, bytes) of every member of a tar made only of plain ustar files, read from the 512-byte headers;
+    `_NotPlain` for anything else, which webdataset's own reader then takes. The contents are copied out, so that
+    samples waiting in the shuffle buffer do not keep their whole shard in memory."""
     view = memoryview(data)
     members, pos, end = [], 0, len(data)
     while pos + 512 <= end:
@@ -142,7 +143,7 @@ def _plain_members(data: bytearray) -> list[tuple[str, memoryview]]:
         pos += 512
         if pos + size > end:
             raise _NotPlain
-        members.append((name, view[pos:pos + size]))
+        members.append((name, bytes(view[pos:pos + size])))
         pos += -(-size // 512) * 512
     raise _NotPlain  # no end-of-archive blocks
 

@@ -13,7 +13,7 @@ from tests.loader.test_dataset import _sample
 
 
 def _same(data: bytearray) -> list[dict]:
-    ours = [{k: v if k == "__key__" else bytes(v) for k, v in s.items()} for s in _tar_samples(data)]
+    ours = list(_tar_samples(data))
     assert ours == list(iter_tar_samples(data))
     return ours
 
@@ -44,7 +44,7 @@ def test_extended_headers_and_upper_case_suffixes_read_as_webdataset_reads_them(
 
 def _outcome(read, data: bytearray):
     try:
-        return [{k: v if k == "__key__" else bytes(v) for k, v in s.items()} for s in read(data)]
+        return list(read(data))
     except Exception as e:  # noqa: BLE001 - the failure itself is what is compared
         return type(e)
 
