@@ -18,7 +18,7 @@ and times in one run:
 Each method hands every kept frame to the same barcode reader. Runs are paired: each of --repeat repeats runs every
 method back to back, and the ratios a/b, b/c and b'/c are taken within a repeat (the machine's load is about the same
 for both sides), then their min and median over the repeats printed. Prints wall and process CPU time (all threads)
-per keyframe of each method's median repeat and how many frames each method got right. CPU time is the steadier
+per keyframe (medians over the repeats) and how many frames each method got right (in its worst repeat). CPU time is the steadier
 measure when other work shares the machine.
 """
 
@@ -305,7 +305,7 @@ def main() -> None:
         methods = {"(a) OpenCV seek+read": lambda: run_reference(video, keyframes, read), **methods}
     repeats = [{name: method() for name, method in methods.items()} for _ in range(max(1, args.repeat))]
 
-    print(f"\n{len(repeats)} paired repeat(s): every method back to back in each; times are the median repeat's")
+    print(f"\n{len(repeats)} paired repeat(s): every method back to back in each; times are medians over the repeats")
     print(f"{'method':<24}{'wall s':>8}{'cpu s':>8}{'wall ms/kf':>12}{'cpu ms/kf':>11}{'right':>9}{'decoded':>9}")
     for name in methods:
         runs = [now[name] for now in repeats]
