@@ -18,8 +18,8 @@ and times in one run:
 Each method hands every kept frame to the same barcode reader. Runs are paired: each of --repeat repeats runs every
 method back to back, and the ratios a/b, b/c and b'/c are taken within a repeat (the machine's load is about the same
 for both sides), then their min and median over the repeats printed. Prints wall and process CPU time (all threads)
-per keyframe (medians over the repeats) and how many frames each method got right (in its worst repeat). CPU time is the steadier
-measure when other work shares the machine.
+per keyframe (medians over the repeats) and how many frames each method got right (in its worst repeat). CPU time
+is the steadier measure when other work shares the machine.
 """
 
 from __future__ import annotations
