@@ -69,7 +69,8 @@ def _before(raw: dict, images: dict, cfg: LoaderConfig, epoch: int) -> dict:
     rng = _rng(cfg.seed, epoch, raw["sample_id"])
     alpha = rng.random() < cfg.p
     seen, target = ("final", "trans") if alpha else ("trans", "final")
-    decoded = {s: cv2.imdecode(np.frombuffer(images[s], np.uint8), cv2.IMREAD_COLOR_RGB) for s in ("init", seen, target)}
+    decoded = {s: cv2.imdecode(np.frombuffer(images[s], np.uint8), cv2.IMREAD_COLOR_RGB)
+               for s in ("init", seen, target)}
     h, w = decoded["init"].shape[:2]
     x0 = y0 = 0
     side = w
@@ -86,7 +87,6 @@ def _before(raw: dict, images: dict, cfg: LoaderConfig, epoch: int) -> dict:
     bx0, by0 = np.clip(b[0] - x0, 0, side), np.clip(b[1] - y0, 0, side)
     bx1, by1 = np.clip(b[2] - x0, 0, side), np.clip(b[3] - y0, 0, side)
     return {"inputs": np.stack([prep(decoded["init"]), prep(decoded[seen])]), "target": prep(decoded[target]),
-            "target_slot": {"trans": 1, "final": 2}[target],
             "box": ((bx0 + bx1) / 2 / side, (by0 + by1) / 2 / side, (bx1 - bx0) / side, (by1 - by0) / side)}
 
 

@@ -39,7 +39,8 @@ def test_extended_headers_and_upper_case_suffixes_read_as_webdataset_reads_them(
     long_key = "k" * 120  # longer than a ustar name: a pax header
     _same(_tar([(f"{long_key}.json", b"{}"), (f"{long_key}.init.jpg", b"x" * 700), ("b.JSON", b"[]")],
                tarfile.PAX_FORMAT))
-    assert [s["__key__"] for s in _same(_tar([("a.json", b"{}"), ("a.Init.JPG", b"y"), ("b.json", b"1")]))] == ["a", "b"]
+    samples = _same(_tar([("a.json", b"{}"), ("a.Init.JPG", b"y"), ("b.json", b"1")]))
+    assert [sorted(s) for s in samples] == [["__key__", "init.jpg", "json"], ["__key__", "json"]]
 
 
 def _outcome(read, data: bytearray):
