@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import ModelConfig
-from .layers import sincos_2d_position_embedding
+from .layers import init_weights_mae, sincos_2d_position_embedding
 from .losses import box_cxcywh_to_xyxy, patchify
 
 FROZEN_LM_PREFIX = "lm."
@@ -360,14 +360,7 @@ class OfficialMPI(nn.Module):
         nn.init.xavier_uniform_(self.patch2embed.proj.weight.data.view(self.patch2embed.proj.weight.shape[0], -1))
         for p in (self.img_token, self.lang_token, self.vis_latents, self.lang_latents):
             nn.init.normal_(p, std=0.02)
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.xavier_uniform_(m.weight)
-                if m.bias is not None:
-                    nn.init.zeros_(m.bias)
-            elif isinstance(m, nn.LayerNorm):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
+        self.apply(init_weights_mae)
 
     def train(self, mode: bool = True) -> OfficialMPI:
         super().train(mode)
