@@ -80,3 +80,23 @@ def tiny_text_encoder(tmp_path_factory) -> str:
     BertModel(config).save_pretrained(folder)
     tokenizer.save_pretrained(folder)
     return str(folder)
+
+
+@pytest.fixture(scope="session")
+def s3():
+    """A local S3 endpoint (moto server) that s3fs reaches over HTTP, with this process's AWS variables set to it."""
+    import os
+
+    from tests.s3 import apply_env, start_s3
+
+    server = start_s3()
+    old = apply_env(server.env)
+    try:
+        yield server
+    finally:
+        server.stop()
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v

@@ -1,0 +1,83 @@
+"""Locations that are local folders or URLs of an object store (`s3://bucket/prefix`, `gs://…`, anything fsspec knows).
+
+Stages take a location as a string or a path. `location()` gives a pathlib-like object for either (a `Path`, or a
+universal-pathlib `UPath` over the fsspec file system of the URL), so reading code is the same for both. Writing a
+build to a URL goes through a local folder first: `publish()` uploads it file by file, each file whole, with
+`index.json` last — object stores have no rename, so the index is the commit point and a reader never finds a
+partial upload listed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+# the packages that serve a protocol, as the `mpi-data[s3]` extra and the error message name them
+_PACKAGES = {"s3": "s3fs", "s3a": "s3fs", "gs": "gcsfs", "gcs": "gcsfs"}
+
+
+class StorageError(RuntimeError):
+    """A location that cannot be used: an unknown protocol, a missing package, a bucket that cannot be reached."""
+
+
+def is_url(loc: str | os.PathLike) -> bool:
+    """True for `proto://…` other than `file://` (a local path written as a URL is a local path)."""
+    return isinstance(loc, str) and bool(_URL.match(loc)) and not loc.startswith("file://")
+
+
+def local_path(loc: str | os.PathLike) -> Path:
+    return Path(loc.removeprefix("file://")) if isinstance(loc, str) else Path(loc)
+
+
+def location(loc: str | os.PathLike):
+    """`Path` for a local location, `UPath` for a URL; `StorageError` naming the URL when it cannot be served."""
+    if not is_url(loc):
+        return local_path(loc)
+    from upath import UPath
+
+    protocol = loc.split("://", 1)[0].lower()
+    try:
+        path = UPath(loc)
+        path.fs  # noqa: B018 - creating the file system is what fails when its package is missing
+    except ImportError:
+        package = _PACKAGES.get(protocol, f"the fsspec implementation of {protocol}://")
+        extra = " (pip install 'mpi-data[s3]')" if package == "s3fs" else ""
+        raise StorageError(f"{loc}: {protocol}:// needs {package}{extra}") from None
+    except ValueError as e:
+        raise StorageError(f"{loc}: {e}") from None
+    return path
+
+
+def staging(url: str) -> Path:
+    """The local folder a build for `url` is made in before `publish()`: one per URL, so a rerun resumes there.
+    Under `$MPI_DATA_STAGING` if set, else `~/.cache/mpi-data/staging/`."""
+    base = os.environ.get("MPI_DATA_STAGING") or Path.home() / ".cache" / "mpi-data" / "staging"
+    return Path(base) / hashlib.sha256(url.rstrip("/").encode()).hexdigest()[:16]
+
+
+def files_under(folder: Path) -> list[str]:
+    """Every file under `folder`, as sorted POSIX names relative to it."""
+    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
+
+
+def publish(local: Path, url: str, names: Iterable[str], last: str,
+            progress: Callable[[int, int], None] | None = None) -> None:
+    """Upload `names` (POSIX paths relative to `local`), each whole, then `last`: the commit point of the folder.
+
+    A rerun after a failed upload uploads again; nothing is listed by `last` before every other file is in place.
+    """
+    dest = location(url)
+    names = [n for n in names if n != last]
+    fs = dest.fs
+    fs.makedirs(dest.path, exist_ok=True)
+    for i, name in enumerate(names):
+        fs.put_file(str(local / name), f"{dest.path.rstrip('/')}/{name}")
+        if progress:
+            progress(i + 1, len(names) + 1)
+    fs.put_file(str(local / last), f"{dest.path.rstrip('/')}/{last}")
+    if progress:
+        progress(len(names) + 1, len(names) + 1)
