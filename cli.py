@@ -81,11 +81,13 @@ def synth(
 
 @app.command()
 def ingest(
-    root: Annotated[Path, typer.Argument(metavar="ROOT", help="Ego4D root, as written by the Ego4D CLI")],
-    out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder of the build")],
+    root: Annotated[str, typer.Argument(metavar="ROOT", help="Ego4D root, as written by the Ego4D CLI: a folder or "
+                                        "a URL (s3://bucket/prefix)")],
+    out: Annotated[str, typer.Argument(metavar="OUT", help="output folder of the build, or a URL: built in a local "
+                                       "staging folder, then uploaded with index.json last")],
     recipe: Annotated[Path | None, typer.Option(help="TOML recipe (see pipelines/); options below override it")] = None,
     annotations: Annotated[
-        list[Path] | None,
+        list[str] | None,
         typer.Option("--annotations", help="annotation file to read (repeatable); default: detect under ROOT"),
     ] = None,
     videos: Annotated[Literal["clips", "full_scale"] | None, _recipe_option(IngestConfig, "videos")] = None,
@@ -156,7 +158,8 @@ class _Bars:
     """One rich progress bar per phase."""
 
     LABELS = {"videos": "encoding videos", "annotations": "reading annotations", "frames": "decoding videos",
-              "shards": "writing shards", "autolabel": "labelling samples", "train": "training"}
+              "shards": "writing shards", "upload": "uploading", "autolabel": "labelling samples",
+              "train": "training"}
 
     def __init__(self):
         self.progress = Progress(TextColumn("{task.description:<20}"), BarColumn(), MofNCompleteColumn(),

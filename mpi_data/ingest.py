@@ -52,6 +52,7 @@ from mpi_data.io import (
 from mpi_data.records import SCHEMA_VERSION, FramesConfig, Recipe, Reject, TripletRecord
 from mpi_data.report.card import write_card
 from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
+from mpi_data.storage import files_under, is_url, location, publish, staging
 from mpi_data.shards.writer import Sample, ShardInfo, parquet_name, wds_name, write_parquet_shard, write_wds_shard
 
 MANIFEST = "manifest.parquet"
@@ -103,18 +104,22 @@ class IngestResult:
 
 
 def annotation_files(recipe: Recipe) -> tuple[list[Path], list[str]]:
+    """The annotation files to read (`Path`s, or `UPath`s for URLs) and a note on the choice, if one was made."""
     cfg = recipe.ingest
     if cfg.annotations:
-        return [Path(p) for p in cfg.annotations], []
-    files, note = find_annotations(Path(cfg.root))
+        return [location(p) for p in cfg.annotations], []
+    files, note = find_annotations(location(cfg.root))
     return files, [note] if note else []
 
 
 def build_key(recipe: Recipe, files: list[Path], manifest_only: bool) -> dict:
-    root = Path(recipe.ingest.root).resolve()
+    root = location(recipe.ingest.root)
+    local = not is_url(recipe.ingest.root)
+    root = root.resolve() if local else root
     names = []
     for p in files:
-        p = Path(p).resolve()
+        p = location(p)
+        p = p.resolve() if local and not is_url(str(p)) else p
         rel = p.relative_to(root).as_posix() if p.is_relative_to(root) else str(p)
         names.append({"file": rel, "bytes": p.stat().st_size if p.exists() else None})
     return {"recipe": recipe.fingerprint(), "annotations": names, "manifest_only": manifest_only}
@@ -131,9 +136,13 @@ def ingest(
 ) -> IngestResult:
     """Build OUT from the recipe; see the module docstring for the phases and what a rerun does.
 
-    ``workers``: frame-extraction processes, at least 1; None = one per core. Raises ``IngestError`` (bad arguments,
-    OUT in use or holding something else, a failed write under OUT) with a one-line message.
+    ``out`` is a folder or a URL (see `_ingest_to_url`). ``workers``: frame-extraction processes, at least 1;
+    None = one per core. Raises ``IngestError`` (bad arguments, OUT in use or holding something else, a failed
+    write under OUT) with a one-line message.
     """
+    if is_url(str(out)):
+        return _ingest_to_url(recipe, str(out), manifest_only=manifest_only, workers=workers, overwrite=overwrite,
+                              progress=progress or (lambda phase, done, total: None))
     out = Path(out)
     _check_arguments(recipe, out, workers)
     files, notes = annotation_files(recipe)
@@ -157,14 +166,88 @@ def ingest(
             out.rmdir()  # a run that wrote nothing leaves nothing
 
 
+def _ingest_to_url(recipe: Recipe, url: str, *, manifest_only: bool, workers: int | None, overwrite: bool,
+                   progress: Progress) -> IngestResult:
+    """A build whose OUT is a URL: made in a local staging folder (`storage.staging`; a killed run resumes there),
+    then uploaded file by file, each whole, `index.json` last. The remote folder is judged as a local OUT is: a
+    finished build of the same key is up to date, one of another key is replaced only with `overwrite`, a folder
+    holding anything that is not ours is never written into. Object stores have no lock: one run per URL at a time
+    is the user's to keep."""
+    remote = location(url)
+    remote.fs.invalidate_cache(remote.path)  # listings cached by an earlier run in this process may be stale
+    files, _ = annotation_files(recipe)
+    key = build_key(recipe, files, manifest_only)
+    index = _remote_index(remote, url)
+    if index is not None and index.get("build_key") == key and not overwrite:
+        result = _result_from_index(url, index)
+        shutil.rmtree(staging(url), ignore_errors=True)  # what a run stopped after its upload left
+        return result
+    if index is not None and not overwrite:
+        raise BuildExists(f"{url} holds a build of another recipe or other annotations; "
+                          "pass --overwrite to replace it, or choose another OUT")
+    present = _remote_files(remote)
+    foreign = sorted(n for n in present if n.split("/", 1)[0] not in OUTPUTS)
+    if foreign:
+        raise BuildExists(f"{url} is not empty and holds no mpi-data build ({foreign[0]}, ...): "
+                          "choose an empty or new prefix")
+    local = staging(url)
+    local.parent.mkdir(parents=True, exist_ok=True)
+    result = ingest(recipe, local, manifest_only=manifest_only, workers=workers, overwrite=overwrite,
+                    progress=progress)
+    names = [n for n in files_under(local) if n != LOCK]
+    try:
+        if INDEX in present:
+            remote.fs.rm_file(f"{remote.path}/{INDEX}")  # the old build is no longer listed from here on
+        publish(local, url, names, last=INDEX, progress=lambda done, total: progress("upload", done, total),
+                before_last=lambda: _remove_remote(remote, sorted(set(present) - set(names) - {INDEX})))
+    except OSError as e:
+        raise OutputError(f"cannot upload to {url}: {e}; rerun to resume the upload") from None
+    shutil.rmtree(local)
+    result.out = url
+    return result
+
+
+def _remote_index(remote, url: str) -> dict | None:
+    path = remote / INDEX
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise IngestError(f"cannot read {url}/{INDEX}: {e}") from None
+    try:
+        index = json.loads(data)
+    except (ValueError, UnicodeDecodeError):
+        index = None
+    if not isinstance(index, dict) or not isinstance(index.get("build_key"), dict):
+        raise BuildExists(f"{url}/{INDEX} is not the index of an mpi-data build; choose an empty or new prefix")
+    return index
+
+
+def _remote_files(remote) -> list[str]:
+    """Files under the remote folder, as names relative to it (none when the prefix does not exist)."""
+    base = remote.path.rstrip("/")
+    try:
+        return sorted(p[len(base) + 1:] for p in remote.fs.find(base))
+    except FileNotFoundError:
+        return []
+
+
+def _remove_remote(remote, names: list[str]) -> None:
+    """Files of an earlier, unfinished upload that the new build does not have."""
+    base = remote.path.rstrip("/")
+    if names:
+        remote.fs.rm([f"{base}/{n}" for n in names])
+
+
 def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
-    root = Path(recipe.ingest.root)
+    root = location(recipe.ingest.root)
     try:
         if not root.exists():
             raise IngestError(f"ROOT {root} does not exist")
         if not root.is_dir():
             raise IngestError(f"ROOT {root} is not a folder")
-        os.listdir(root)
+        next(iter(root.iterdir()), None)
     except OSError as e:
         raise IngestError(f"ROOT {root} cannot be read: {e.strerror}") from None
     if out.is_file() or (out.exists() and not out.is_dir()):
@@ -399,7 +482,7 @@ def stage_video(root: str, video_file: str, records_json: list[str], frames: dic
     cfg = FramesConfig.model_validate(frames)
     expanded = [x for r in records_json for x in expand(TripletRecord.model_validate_json(r), cfg)]
     records = [x for x in expanded if isinstance(x, TripletRecord)]
-    result = extract_video(Path(root), video_file, records, cfg, threads) if records else VideoResult(video_file)
+    result = extract_video(root, video_file, records, cfg, threads) if records else VideoResult(video_file)
     result.rejects[:0] = [x for x in expanded if isinstance(x, Reject)]
     rows = []
     for rec, images in result.samples:

@@ -11,6 +11,7 @@ is the whole frame and `geometry.size` the source size); after frame extraction 
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 from enum import StrEnum
 from pathlib import Path
@@ -199,13 +200,23 @@ class Reject(_Record):
 class IngestConfig(_Record):
     """What `mpi-data ingest` reads and how it decides."""
 
-    root: Path = Field(description="Ego4D root as written by the Ego4D CLI")
-    annotations: list[Path] = Field(
+    root: str = Field(description="Ego4D root as written by the Ego4D CLI: a folder or a URL (s3://bucket/prefix)")
+    annotations: list[str] = Field(
         default_factory=list, description="annotation files; empty = detect v2 fho_main.json and v1 fho_scod_*.json"
     )
     videos: VideoKind = Field("clips", description="decode clips (clip_frame_number) or full-scale videos")
     val_fraction: float = Field(0.1, ge=0.0, le=1.0, description="share of v2 videos put in the val split")
     keep_going: bool = Field(False, description="record malformed actions as schema_error rejects instead of failing")
+
+    @field_validator("root", mode="before")
+    @classmethod
+    def _location(cls, v: object) -> object:
+        return os.fspath(v) if isinstance(v, os.PathLike) else v
+
+    @field_validator("annotations", mode="before")
+    @classmethod
+    def _locations(cls, v: object) -> object:
+        return [os.fspath(p) if isinstance(p, os.PathLike) else p for p in v] if isinstance(v, list | tuple) else v
 
 
 class FramesConfig(_Record):

@@ -35,6 +35,8 @@ def local_path(loc: str | os.PathLike) -> Path:
 
 def location(loc: str | os.PathLike):
     """`Path` for a local location, `UPath` for a URL; `StorageError` naming the URL when it cannot be served."""
+    if hasattr(loc, "fs"):
+        return loc  # already a UPath
     if not is_url(loc):
         return local_path(loc)
     from upath import UPath
@@ -65,8 +67,9 @@ def files_under(folder: Path) -> list[str]:
 
 
 def publish(local: Path, url: str, names: Iterable[str], last: str,
-            progress: Callable[[int, int], None] | None = None) -> None:
+            progress: Callable[[int, int], None] | None = None, before_last: Callable[[], None] | None = None) -> None:
     """Upload `names` (POSIX paths relative to `local`), each whole, then `last`: the commit point of the folder.
+    `before_last` runs between the two (e.g. to remove what an earlier upload left).
 
     A rerun after a failed upload uploads again; nothing is listed by `last` before every other file is in place.
     """
@@ -78,6 +81,8 @@ def publish(local: Path, url: str, names: Iterable[str], last: str,
         fs.put_file(str(local / name), f"{dest.path.rstrip('/')}/{name}")
         if progress:
             progress(i + 1, len(names) + 1)
+    if before_last:
+        before_last()
     fs.put_file(str(local / last), f"{dest.path.rstrip('/')}/{last}")
     if progress:
         progress(len(names) + 1, len(names) + 1)

@@ -165,7 +165,7 @@ def read_head(path: Path) -> Head:
     """Read top-level scalars up to the first top-level array without parsing the array."""
     head = Head()
     try:
-        with open(path, "rb") as f:
+        with path.open("rb") as f:
             for prefix, event, value in ijson.parse(BoundedReader(f), use_float=True):
                 if prefix == "" and event != "map_key" and event != "start_map":
                     if event == "end_map":
@@ -257,7 +257,7 @@ def read_metadata(root: Path) -> dict[str, VideoInfo]:
     if not path.exists():
         return out
     try:
-        with open(path, "rb") as f:
+        with path.open("rb") as f:
             for v in ijson.items(BoundedReader(f), "videos.item", use_float=True):
                 md = (v or {}).get("video_metadata") or {}
                 uid = (v or {}).get("video_uid")

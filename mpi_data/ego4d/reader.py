@@ -22,6 +22,7 @@ import ijson
 from pydantic import ValidationError
 
 from mpi_data.ego4d import layout
+from mpi_data.storage import is_url, location
 from mpi_data.ego4d.layout import AnnotationError, VideoInfo
 from mpi_data.ego4d.models import InBox, Interval, NarratedAction, V1Clip, Video
 from mpi_data.ego4d.text import clean_narration, readable
@@ -140,7 +141,7 @@ class Ego4DReader:
 
     def __init__(self, cfg: IngestConfig):
         self.cfg = cfg
-        self.root = Path(cfg.root)
+        self.root = location(cfg.root)
         self.stats = ReadStats()
         self.sources: list[SourceFile] = []
         self._metadata: dict[str, VideoInfo] | None = None
@@ -152,7 +153,7 @@ class Ego4DReader:
     # ---- files -------------------------------------------------------------------------------------------------
     def read(self, path: Path, progress=None) -> Iterator[TripletRecord | Reject]:
         """Yield a record or a reject for every item of one annotation file. `progress(bytes_read)` is optional."""
-        path = Path(path)
+        path = location(path)
         if not path.is_file():
             raise AnnotationError(path, "", "file not found")
         head = layout.read_head(path)
@@ -168,7 +169,7 @@ class Ego4DReader:
                 if guess is None:
                     raise AnnotationError(path, "split", f"v1 file without a train/val split (got {_describe(split)})")
                 split = guess
-        with open(path, "rb") as f:
+        with path.open("rb") as f:
             reader = layout.HashingReader(f)
             rows = ijson.items(reader, f"{head.list_key}.item", use_float=True)
             index = -1
@@ -194,10 +195,11 @@ class Ego4DReader:
         )
 
     def _rel(self, path: Path) -> str:
+        local = not is_url(str(path))
         try:
-            return path.resolve().relative_to(self.root.resolve()).as_posix()
+            return (path.resolve().relative_to(self.root.resolve()) if local else path.relative_to(self.root)).as_posix()
         except ValueError:
-            return str(path.resolve())
+            return str(path.resolve() if local else path)
 
     # ---- v2 ------------------------------------------------------------------------------------------------------
     def _v2_video(self, rel: str, jp: str, row: object) -> Iterator[TripletRecord | Reject]:

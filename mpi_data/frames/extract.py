@@ -5,6 +5,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +24,7 @@ from mpi_data.frames.geometry import (
     rotate_image,
     transform_record_box,
 )
+from mpi_data.storage import is_url, location
 from mpi_data.records import (
     FRAME_SLOTS,
     FramesConfig,
@@ -45,14 +50,50 @@ def _reject(rec: TripletRecord, reason: RejectReason, detail: str) -> Reject:
                   action_uid=s.action_uid, sample_id=rec.sample_id)
 
 
-def extract_video(root: Path, video_file: str, records: list[TripletRecord], cfg: FramesConfig,
+def extract_video(root: str | Path, video_file: str, records: list[TripletRecord], cfg: FramesConfig,
                   threads: int = 0) -> VideoResult:
     """Decode the keyframes of `records` (all from `video_file`) and return stored samples and rejects.
 
-    `threads` is the decoder's thread count (0: FFmpeg's choice); one per process when processes run in parallel.
+    `root` is a folder or a URL. `threads` is the decoder's thread count (0: FFmpeg's choice); one per process when
+    processes run in parallel.
     """
+    try:
+        with video_on_disk(root, video_file) as path:
+            return _extract(path, video_file, records, cfg, threads)
+    except VideoError as e:
+        return VideoResult(video_file, rejects=[_reject(r, e.reason, f"{video_file}: {e.detail}") for r in records])
+
+
+@contextlib.contextmanager
+def video_on_disk(root: str | Path, video_file: str) -> Iterator[Path]:
+    """The video as a local file: itself under a local root; under a URL, a download into a temporary file (in
+    `$MPI_DATA_VIDEO_CACHE`, else the system's temporary folder) removed after, so a worker holds one video at a time.
+
+    The decoder seeks and opens a file several times (probe, display matrix, decode); on local disk each is a system
+    call, through an object store each would be a ranged request: one sequential download is cheaper
+    (benchmarks/engines.py measures both)."""
+    if not is_url(str(root)):
+        yield Path(root) / video_file
+        return
+    src = location(str(root)) / video_file
+    fd, tmp = tempfile.mkstemp(suffix=Path(video_file).suffix, prefix=".video-",
+                               dir=os.environ.get("MPI_DATA_VIDEO_CACHE") or None)
+    os.close(fd)
+    try:
+        try:
+            src.fs.get_file(src.path, tmp)
+        except FileNotFoundError:
+            raise VideoError(str(src), RejectReason.video_missing, f"no such object: {src}") from None
+        except OSError as e:
+            raise VideoError(str(src), RejectReason.video_unreadable, f"cannot download {src}: {e}") from None
+        yield Path(tmp)
+    finally:
+        os.unlink(tmp)
+
+
+def _extract(path: Path, video_file: str, records: list[TripletRecord], cfg: FramesConfig,
+             threads: int) -> VideoResult:
     result = VideoResult(video_file)
-    path = Path(root) / video_file
     kind = records[0].source.videos
     try:
         info = probe_video(path, fps=records[0].source.fps)

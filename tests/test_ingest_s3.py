@@ -1,0 +1,107 @@
+"""`ingest` with ROOT and OUT in an object store (a real local S3 endpoint): the same bytes as a local build."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+
+from mpi_data.ingest import BuildExists, OutputError, ingest
+from mpi_data.records import IngestConfig, Recipe
+from tests.conftest import VAL_FRACTION
+from tests.s3 import upload_folder
+
+
+def _tree(fs, base: str) -> dict[str, str]:
+    """sha256 of every object under `base`, by name relative to it."""
+    base = base.rstrip("/")
+    fs.invalidate_cache()
+    return {p[len(base) + 1:]: hashlib.sha256(fs.cat_file(p)).hexdigest() for p in fs.find(base)}
+
+
+def _local_tree(folder: Path) -> dict[str, str]:
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def bucket_root(s3, synth):
+    bucket = s3.bucket()
+    upload_folder(synth.root, f"{bucket}/ego4d")
+    return bucket
+
+
+def _recipe(root) -> Recipe:
+    return Recipe(ingest=IngestConfig(root=root, val_fraction=VAL_FRACTION))
+
+
+def test_s3_to_s3_is_byte_identical_to_a_local_build(s3, synth, builds, bucket_root, tmp_path, monkeypatch):
+    import s3fs
+
+    monkeypatch.setenv("MPI_DATA_STAGING", str(tmp_path / "staging"))
+    url = f"{bucket_root}/out"
+    result = ingest(_recipe(f"{bucket_root}/ego4d"), url, workers=2)
+    assert result.out == url and not result.up_to_date
+    fs = s3fs.S3FileSystem(skip_instance_cache=True)
+    assert _tree(fs, url.removeprefix("s3://")) == _local_tree(builds("clips"))
+    assert not any((tmp_path / "staging").iterdir())  # the staging copy is gone once uploaded
+
+    again = ingest(_recipe(f"{bucket_root}/ego4d"), url, workers=2)
+    assert again.up_to_date and again.accepted == result.accepted
+
+
+def test_an_upload_stopped_before_the_index_is_no_build_and_a_rerun_finishes_it(s3, synth, builds, bucket_root,
+                                                                               tmp_path, monkeypatch):
+    import s3fs
+
+    import mpi_data.storage as storage
+
+    monkeypatch.setenv("MPI_DATA_STAGING", str(tmp_path / "staging"))
+    url = f"{bucket_root}/cut"
+    fs_used = storage.location(url).fs  # the file system instance the build uploads through (fsspec caches it)
+    real_put = fs_used.put_file
+
+    def put_file(lpath, rpath, **kw):
+        if rpath.endswith("/index.json"):
+            raise ConnectionError("connection reset")  # the upload dies at its commit point
+        return real_put(lpath, rpath, **kw)
+
+    monkeypatch.setattr(fs_used, "put_file", put_file)
+    with pytest.raises(OutputError, match="cannot upload to .*connection reset.*rerun to resume"):
+        ingest(_recipe(f"{bucket_root}/ego4d"), url, workers=2)
+    fs = s3fs.S3FileSystem(skip_instance_cache=True)
+    uploaded = _tree(fs, url.removeprefix("s3://"))
+    assert uploaded and "index.json" not in uploaded  # shards are there, but nothing lists them
+    monkeypatch.setattr(fs_used, "put_file", real_put)
+    ingest(_recipe(f"{bucket_root}/ego4d"), url, workers=2)
+    assert _tree(fs, url.removeprefix("s3://")) == _local_tree(builds("clips"))
+
+
+def test_a_prefix_holding_other_files_is_never_written_into(s3, synth, bucket_root, tmp_path, monkeypatch):
+    import s3fs
+
+    monkeypatch.setenv("MPI_DATA_STAGING", str(tmp_path / "staging"))
+    fs = s3fs.S3FileSystem(skip_instance_cache=True)
+    url = f"{bucket_root}/theirs"
+    fs.pipe_file(f"{url.removeprefix('s3://')}/notes.txt", b"keep me")
+    with pytest.raises(BuildExists, match="holds no mpi-data build"):
+        ingest(_recipe(f"{bucket_root}/ego4d"), url, workers=1)
+    assert fs.cat_file(f"{url.removeprefix('s3://')}/notes.txt") == b"keep me"
+    assert sorted(fs.find(url.removeprefix("s3://"))) == [f"{url.removeprefix('s3://')}/notes.txt"]
+
+
+def test_a_missing_video_in_the_bucket_is_a_video_missing_reject(s3, synth, tmp_path, monkeypatch):
+    import s3fs
+
+    monkeypatch.setenv("MPI_DATA_STAGING", str(tmp_path / "staging"))
+    bucket = s3.bucket()
+    upload_folder(synth.root, f"{bucket}/ego4d")
+    fs = s3fs.S3FileSystem(skip_instance_cache=True)
+    videos = sorted(p for p in fs.find(f"{bucket.removeprefix('s3://')}/ego4d") if p.endswith(".mp4"))
+    fs.rm_file(videos[0])
+    result = ingest(_recipe(f"{bucket}/ego4d"), tmp_path / "out", workers=1)
+    assert result.rejected_by_reason.get("video_missing", 0) > 0
+    rejects = json.dumps(result.rejected_by_reason)
+    assert result.accepted > 0, rejects
