@@ -92,13 +92,18 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def places(synth, builds, tmp_path_factory):
-    """What the README's placeholders stand for here."""
+def places(synth, builds, s3, tmp_path_factory):
+    """What the README's placeholders stand for here; `s3://bucket` is a bucket of the local S3 endpoint holding the
+    synthetic root at `ego4d/` and its build at `builds/fho-v2/`."""
     from tests.autolabel.tiny_models import build_tiny_llava
+    from tests.s3 import upload_folder
 
     models = tmp_path_factory.mktemp("readme_models")
+    bucket = s3.bucket()
+    upload_folder(synth.root, f"{bucket}/ego4d")
+    upload_folder(builds("clips"), f"{bucket}/builds/fho-v2")
     return {"ROOT": synth.root, "OUT": builds("clips"), "demo/out": builds("clips"),
-            "llava": build_tiny_llava(models / "tiny-llava")}
+            "llava": build_tiny_llava(models / "tiny-llava"), "s3://bucket": bucket}
 
 
 @pytest.fixture(scope="module")
@@ -124,6 +129,10 @@ def _bind(command: str, places: dict, work: Path) -> list[str]:
     for i, a in enumerate(args):
         if a == "OUT" and ingest:
             a = str(work / "out")
+        elif a.startswith("s3://bucket/builds/") and ingest:
+            a = f"{places['s3://bucket']}/{work.name}/out"  # a new prefix per test, as OUT is a new folder
+        elif a.startswith("s3://bucket/"):
+            a = places["s3://bucket"] + a.removeprefix("s3://bucket")
         elif a in ("ROOT", "OUT", "demo/out"):
             a = str(places[a])
         elif a.startswith(("demo/", "runs/")):
@@ -152,7 +161,7 @@ RUN = [(i, c) for i, c in enumerate(COMMANDS) if rule_for(c).skip is None]
 @pytest.mark.parametrize("command", [c for _, c in RUN], ids=[f"{i}:{c[:60]}" for i, c in RUN])
 def test_readme_command_runs_as_written(command, places, hf_cache, tmp_path):
     args = _bind(command, places, tmp_path)
-    env = {"HF_HUB_CACHE": str(hf_cache), "HF_HUB_OFFLINE": "1"}
+    env = {"HF_HUB_CACHE": str(hf_cache), "HF_HUB_OFFLINE": "1", "MPI_DATA_STAGING": str(tmp_path / "staging")}
     if " train " in f" {command} ":
         args += TINY_TRAIN
     if command.startswith("torchrun"):

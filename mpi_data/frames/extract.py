@@ -71,7 +71,7 @@ def video_on_disk(root: str | Path, video_file: str) -> Iterator[Path]:
 
     The decoder seeks and opens a file several times (probe, display matrix, decode); on local disk each is a system
     call, through an object store each would be a ranged request: one sequential download is cheaper
-    (benchmarks/engines.py measures both)."""
+    (benchmarks/video_read.py measures both)."""
     if not is_url(str(root)):
         yield Path(root) / video_file
         return
