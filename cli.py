@@ -211,7 +211,7 @@ def _print_summary(result) -> None:
 
 
 @app.command()
-def validate(out: Annotated[Path, typer.Argument(metavar="OUT", help="a built output folder")]) -> None:
+def validate(out: Annotated[str, typer.Argument(metavar="OUT", help="a built output folder or URL (s3://bucket/prefix)")]) -> None:
     """Check a build: index vs files (sha256, counts), schema, image sizes, boxes, unique ids, formats agree."""
     from mpi_data.shards.validate import CHECKS, MAX_LISTED
     from mpi_data.shards.validate import validate as run_validate
@@ -241,15 +241,18 @@ def validate(out: Annotated[Path, typer.Argument(metavar="OUT", help="a built ou
 
 @app.command()
 def inspect(
-    out: Annotated[Path, typer.Argument(metavar="OUT", help="a built output folder")],
+    out: Annotated[str, typer.Argument(metavar="OUT", help="a built output folder or URL (s3://bucket/prefix)")],
     n: Annotated[int, typer.Option("--n", help="number of samples on the sheet")] = 16,
-    sheet: Annotated[Path | None, typer.Option("--out", help="PNG to write [OUT/inspect.png]")] = None,
+    sheet: Annotated[Path | None, typer.Option("--out", help="PNG to write [OUT/inspect.png; ./inspect.png when OUT "
+                                                         "is a URL]")] = None,
     split: Annotated[str | None, typer.Option(help="only samples of this split")] = None,
 ) -> None:
     """Draw a contact sheet of triplets (init | trans | final) with every box and the caption."""
     from mpi_data.report.inspect import inspect as run_inspect
 
-    target = sheet or out / "inspect.png"
+    from mpi_data.storage import is_url
+
+    target = sheet or (Path("inspect.png") if is_url(out) else Path(out) / "inspect.png")
     try:
         count = run_inspect(out, target, n=n, split=split)
     except (FileNotFoundError, ValueError) as e:
@@ -269,8 +272,9 @@ def _autolabel_help(name: str) -> str:
 
 @app.command()
 def autolabel(
-    src: Annotated[Path, typer.Argument(metavar="SRC", help="a built dataset folder")],
-    out: Annotated[Path, typer.Argument(metavar="OUT", help="new folder for the labelled version (lineage in its index.json)")],
+    src: Annotated[str, typer.Argument(metavar="SRC", help="a built dataset: folder or URL (s3://bucket/prefix)")],
+    out: Annotated[str, typer.Argument(metavar="OUT", help="new folder or URL (s3://bucket/prefix) for the labelled version (lineage in its "
+                                                           "index.json)")],
     model: Annotated[str | None, typer.Option(help=_autolabel_help("model"))] = None,
     backend: Annotated[Literal["transformers", "openai"] | None, typer.Option(help=_autolabel_help("backend"))] = None,
     mode: Annotated[Literal["fill-missing", "replace", "add"] | None, typer.Option(help=_autolabel_help("mode"))] = None,
@@ -341,7 +345,7 @@ def _train_help(name: str) -> str:
 
 @app.command()
 def train(
-    shards: Annotated[Path, typer.Option(help="a finished mpi-data build to train on")],
+    shards: Annotated[str, typer.Option(help="a finished mpi-data build to train on: folder or URL (s3://bucket/prefix)")],
     config: Annotated[Path | None, typer.Option(help="TOML training recipe (pipelines/mpi-tiny.toml, "
                                                       "mpi-small.toml, mpi-base.toml); options override it")] = None,
     # not `--run`: torchrun would read that as an abbreviation of its own `--run-path` and stop
@@ -434,7 +438,7 @@ def ablate(
 @app.command()
 def probe(
     checkpoint: Annotated[Path, typer.Option(help="a training checkpoint (RUN/last.pt)")],
-    shards: Annotated[Path, typer.Option(help="the build to probe on")],
+    shards: Annotated[str, typer.Option(help="the build to probe on: folder or URL (s3://bucket/prefix)")],
 ) -> None:
     """Where-to-interact probe: a linear box head on the frozen aggregated feature, scored as mean IoU and AP@0.5."""
     from mpi_data.train.probe import probe as run_probe

@@ -33,10 +33,32 @@ def local_path(loc: str | os.PathLike) -> Path:
     return Path(loc.removeprefix("file://")) if isinstance(loc, str) else Path(loc)
 
 
+def _upath_url(loc) -> str | None:
+    """The URL of a `UPath` of a remote file system; None for anything else (a local `UPath` is a local path)."""
+    from upath import UPath
+
+    if isinstance(loc, UPath) and loc.protocol not in ("", "file", "local"):
+        return str(loc)
+    return None
+
+
+def normalize(loc: str | os.PathLike) -> str | Path:
+    """What a location is kept as between reads: the URL string, or a `Path`. A URL string (not a `UPath` holding
+    a file system instance) is what crosses a fork or a pickle: each process makes its own file system from it."""
+    url = loc if is_url(loc) else _upath_url(loc)
+    if url is not None:
+        return url
+    from upath import UPath
+
+    return Path(loc.path) if isinstance(loc, UPath) else local_path(loc)
+
+
 def location(loc: str | os.PathLike):
     """`Path` for a local location, `UPath` for a URL; `StorageError` naming the URL when it cannot be served."""
     if not is_url(loc):
-        return local_path(loc)
+        if _upath_url(loc) is not None:
+            return loc
+        return normalize(loc)
     from upath import UPath
 
     protocol = loc.split("://", 1)[0].lower()
@@ -50,6 +72,22 @@ def location(loc: str | os.PathLike):
     except ValueError as e:
         raise StorageError(f"{loc}: {e}") from None
     return path
+
+
+def arrow(path) -> tuple[str, object | None]:
+    """`(path, filesystem)` for pyarrow (`pq.read_table(*arrow(p))`): an fsspec file system for a URL's `UPath`,
+    None (pyarrow's own local one) for a `Path`."""
+    if _upath_url(path) is not None:
+        return path.path, path.fs
+    return str(path), None
+
+
+def describe(e: BaseException) -> str:
+    """One line for a failed read or write: the OS reason, or the library's exception type and first line."""
+    if isinstance(e, OSError) and e.strerror:
+        return e.strerror
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0][:200]}" if text else type(e).__name__
 
 
 def staging(url: str) -> Path:

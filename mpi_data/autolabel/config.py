@@ -6,13 +6,15 @@ the server URL, the key's variable name and the throughput knobs (batch size, co
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from mpi_data.records import FRAME_SLOTS
+from mpi_data.storage import normalize
 
 Slot = Literal["init", "trans", "final"]
 DEFAULT_PROMPT = Path("pipelines/autolabel-prompt.txt")
@@ -24,11 +26,17 @@ class AutolabelConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    src: Path = Field(description="a built dataset folder (holds index.json, manifest.parquet and shards)")
-    out: Path = Field(
-        description="a new folder for the labelled version; an existing non-empty one is refused unless `overwrite`, "
-        "except an unfinished run of the same config, which is resumed"
+    src: Path | str = Field(description="a built dataset folder or URL (holds index.json, manifest.parquet and "
+                            "shards); a URL stays a string, `s3://bucket/prefix`")
+    out: Path | str = Field(
+        description="a new folder or URL for the labelled version; an existing non-empty one is refused unless "
+        "`overwrite`, except an unfinished run of the same config, which is resumed"
     )
+
+    @field_validator("src", "out", mode="before")
+    @classmethod
+    def _location(cls, v):
+        return normalize(v) if isinstance(v, str | os.PathLike) else v
     backend: Literal["transformers", "openai"] = Field(
         "transformers", description="transformers: a local model folder; openai: an OpenAI-compatible server by `url`"
     )

@@ -21,11 +21,12 @@ import pyarrow.parquet as pq
 
 from mpi_data.records import in_fraction
 from mpi_data.shards.index import ShardEntry, read_index
+from mpi_data.storage import arrow, location, normalize
 
 
 @dataclass(frozen=True)
 class ShardRef:
-    out: Path  # the build folder
+    out: Path | str  # the build folder, or its URL (a string: each process makes its own file system)
     entry: ShardEntry  # as index.json lists it (path, size, sha256, samples)
 
     @property
@@ -45,7 +46,7 @@ class Piece:
     rows: tuple[int, ...]
 
 
-def list_shards(out: Path, split: str, fmt: str = "auto") -> list[ShardRef]:
+def list_shards(out: Path | str, split: str, fmt: str = "auto") -> list[ShardRef]:
     """The shards of one split of a build, in index order; `auto` prefers Parquet. `BadIndex` for a bad index."""
     shards = read_index(out).shards
     formats = {s.format for s in shards}
@@ -53,15 +54,16 @@ def list_shards(out: Path, split: str, fmt: str = "auto") -> list[ShardRef]:
         fmt = "parquet" if "parquet" in formats else "wds"
     if fmt not in formats:
         raise ValueError(f"{out} has no {fmt} shards (it has: {', '.join(sorted(formats)) or 'none'})")
-    refs = [ShardRef(Path(out), s) for s in shards if s.format == fmt and s.split == split]
+    refs = [ShardRef(normalize(out), s) for s in shards if s.format == fmt and s.split == split]
     if not refs:
         raise ValueError(f"{out} has no {split} samples")
     return refs
 
 
-def sample_ids(out: Path, split: str) -> list[str]:
+def sample_ids(out: Path | str, split: str) -> list[str]:
     """sample_ids of a split in shard order (the manifest is written in that order)."""
-    table = pq.read_table(Path(out) / "manifest.parquet", columns=["sample_id", "split"])
+    path, fs = arrow(location(out) / "manifest.parquet")
+    table = pq.read_table(path, columns=["sample_id", "split"], filesystem=fs)
     return [sid for sid, sp in zip(table["sample_id"].to_pylist(), table["split"].to_pylist()) if sp == split]
 
 

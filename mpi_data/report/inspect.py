@@ -9,7 +9,7 @@ from mpi_data.report.sheet import contact_sheet, encode_png
 from mpi_data.shards.index import read_index, read_samples
 
 
-def inspect(out: Path, target: Path, n: int = 16, split: str | None = None) -> int:
+def inspect(out: Path | str, target: Path, n: int = 16, split: str | None = None) -> int:
     """Write a PNG contact sheet of the first `n` samples (of `split`) and return how many it shows.
 
     `BadIndex` for a malformed index, `CorruptShard` for a shard that differs from it (both ValueErrors).

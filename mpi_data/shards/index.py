@@ -8,6 +8,10 @@ index says.
 
 `read_shard(OUT, entry)` reads a shard once, hashing while it reads, and returns its bytes only when their size and
 sha256 are the ones the index records; `CorruptShard` otherwise. Parsing then works on those bytes (no second pass).
+
+OUT may be a URL (`s3://bucket/prefix`, see `mpi_data.storage`): the same checks run on the objects, the size of a
+shard is taken from the object before a byte is read, and every read error names the URL. Symlinks do not exist
+there, and entry names are plain names in their folder (`ShardEntry`), so no path can leave the build's prefix.
 """
 
 from __future__ import annotations
@@ -23,10 +27,13 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from mpi_data.storage import StorageError, describe, is_url, location, normalize
+
 INDEX = "index.json"
 FOLDERS = {"parquet": ("parquet", ".parquet"), "wds": ("wds", ".tar")}  # format -> (folder, suffix)
 NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 READ_CHUNK = 1 << 20
+REMOTE_CHUNK = 16 << 20  # one ranged GET per chunk from an object store: few requests, bounded extra memory
 
 
 class BadIndex(ValueError):
@@ -116,23 +123,35 @@ def read_index(out: Path) -> BuildIndex:
     return read_index_bytes(out)[0]
 
 
-def read_index_bytes(out: Path) -> tuple[BuildIndex, bytes]:
+def read_index_bytes(out: Path | str) -> tuple[BuildIndex, bytes]:
     """`read_index` and the exact bytes it parsed (for lineage hashes and copies of the whole index)."""
-    path = Path(out) / INDEX
-    if not path.is_file():
+    try:
+        path = location(out) / INDEX
+    except StorageError as e:
+        raise BadIndex(str(e)) from None
+    try:
+        found = path.is_file()
+    except Exception as e:  # noqa: BLE001 - an object store's client raises its own errors (credentials, network)
+        raise BadIndex(f"{path}: cannot be read ({describe(e)})") from None
+    if not found:
         raise BadIndex(f"{path} not found: {out} is not a finished mpi-data build")
     try:
         data = path.read_bytes()
         index = BuildIndex.model_validate(json.loads(data))
+    except ValidationError as e:
+        raise BadIndex(f"{path}: {_one_line(e)}") from None
     except (OSError, ValueError) as e:
-        reason = _one_line(e) if isinstance(e, ValidationError) else f"{type(e).__name__}: {e}"
-        raise BadIndex(f"{path}: {reason}") from None
+        raise BadIndex(f"{path}: {type(e).__name__}: {e}") from None
+    except Exception as e:  # noqa: BLE001 - see above
+        raise BadIndex(f"{path}: cannot be read ({describe(e)})") from None
     for i, s in enumerate(index.shards):
         _confined(out, s, f"{path}: shards[{i}]")
     return index, data
 
 
-def _confined(out: Path, entry: ShardEntry, where: str) -> Path:
+def _confined(out: Path | str, entry: ShardEntry, where: str):
+    if is_url(normalize(out)):  # no symlinks in an object store; ShardEntry checked the name
+        return location(out) / entry.file
     folder = (Path(out) / FOLDERS[entry.format][0]).resolve()
     target = (Path(out) / entry.file).resolve()
     if target.parent != folder or Path(out).resolve() not in folder.parents:
@@ -141,34 +160,56 @@ def _confined(out: Path, entry: ShardEntry, where: str) -> Path:
     return target
 
 
-def shard_path(out: Path, entry: ShardEntry) -> Path:
-    """Where a listed shard lives, confined to OUT (checked again: the folder may have changed since the read)."""
-    return _confined(out, entry, f"{Path(out) / INDEX}")
+def shard_path(out: Path | str, entry: ShardEntry):
+    """Where a listed shard lives, confined to OUT (checked again: the folder may have changed since the read);
+    a `UPath` when OUT is a URL."""
+    return _confined(out, entry, f"{location(out) / INDEX}")
 
 
-def read_shard(out: Path, entry: ShardEntry) -> bytearray:
+def read_shard(out: Path | str, entry: ShardEntry) -> bytearray:
     """The shard's bytes, read once into one buffer and hashed while read; `CorruptShard` when its size or sha256
     differ from the index (the size is checked first, so a forged size never sizes a buffer)."""
     path = shard_path(out, entry)
     h = hashlib.sha256()
     try:
-        with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            if size != entry.bytes:
-                raise CorruptShard(f"{entry.file}: {size} bytes, index.json says {entry.bytes}")
-            buf = bytearray(size)
-            with memoryview(buf) as view:
-                done = 0
-                while done < size and (n := f.readinto(view[done:done + READ_CHUNK])):
-                    h.update(view[done:done + n])
-                    done += n
+        if isinstance(path, Path):
+            with open(path, "rb") as f:
+                buf = _sized_buffer(entry, os.fstat(f.fileno()).st_size)
+                done = _read_hashed(f, buf, h, READ_CHUNK)
+        else:  # an object: its size from the store, then ranged reads (one GET per chunk)
+            buf = _sized_buffer(entry, path.fs.size(path.path))
+            with path.fs.open(path.path, "rb", block_size=REMOTE_CHUNK, cache_type="none", size=len(buf)) as f:
+                done = _read_hashed(f, buf, h, REMOTE_CHUNK)
+    except CorruptShard:
+        raise
     except OSError as e:
-        raise CorruptShard(f"{entry.file}: cannot be read ({e.strerror or e})") from None
-    if done != size:
-        raise CorruptShard(f"{entry.file}: ended after {done} of {size} bytes (changed while read)")
+        if isinstance(path, Path):
+            raise CorruptShard(f"{entry.file}: cannot be read ({e.strerror or e})") from None
+        what = "not found" if isinstance(e, FileNotFoundError) else f"cannot be read ({describe(e)})"
+        raise CorruptShard(f"{path}: {what}") from None
+    except Exception as e:  # noqa: BLE001 - an object store's client raises its own errors (credentials, network)
+        raise CorruptShard(f"{path}: cannot be read ({describe(e)})") from None
+    if done != len(buf):
+        raise CorruptShard(f"{entry.file}: ended after {done} of {len(buf)} bytes (changed while read)")
     if h.hexdigest() != entry.sha256:
         raise CorruptShard(f"{entry.file}: sha256 differs from index.json (the file changed after the build)")
     return buf
+
+
+def _sized_buffer(entry: ShardEntry, size: int) -> bytearray:
+    if size != entry.bytes:
+        raise CorruptShard(f"{entry.file}: {size} bytes, index.json says {entry.bytes}")
+    return bytearray(size)
+
+
+def _read_hashed(f, buf: bytearray, h, chunk: int) -> int:
+    """Fill `buf` from `f` with `readinto`, hashing each chunk as it lands; returns the bytes read."""
+    done, size = 0, len(buf)
+    with memoryview(buf) as view:
+        while done < size and (n := f.readinto(view[done:done + chunk])):
+            h.update(view[done:done + n])
+            done += n
+    return done
 
 
 def iter_tar_samples(data: bytes | bytearray) -> Iterator[dict]:

@@ -13,7 +13,8 @@ Checks, each reported with the items that fail it:
   manifest   manifest.parquet holds exactly the shards' records; rejects.parquet holds the rejected count
 
 A check that cannot run (no usable index, no readable shard, a single shard format) says why in `Report.not_run`
-instead of passing with nothing checked.
+instead of passing with nothing checked. OUT may be a URL (`s3://bucket/prefix`): every check is the same, the
+shards read as objects and the Parquet tables through pyarrow over the fsspec file system.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import pyarrow.parquet as pq
 
 from mpi_data.records import FRAME_SLOTS, TripletRecord
 from mpi_data.shards.index import BadIndex, ShardEntry, Totals, iter_tar_samples, read_index, shard_path
+from mpi_data.storage import arrow, describe, location
 
 CHECKS = ("index", "files", "schema", "images", "boxes", "ids", "formats", "manifest")
 MAX_LISTED = 20
@@ -38,7 +40,7 @@ MAX_LISTED = 20
 
 @dataclass
 class Report:
-    out: Path
+    out: Path | str
     errors: dict[str, list[str]] = field(default_factory=lambda: defaultdict(list))
     checked: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     not_run: dict[str, str] = field(default_factory=dict)  # check -> why it could not run
@@ -116,8 +118,7 @@ def _check_sample(report: Report, where: str, rec: TripletRecord, images: dict) 
                                      f"{b.y1:.1f}) is not inside the {w}x{h} image")
 
 
-def validate(out: Path) -> Report:
-    out = Path(out)
+def validate(out: Path | str) -> Report:
     report = Report(out)
     try:
         index = read_index(out)
@@ -133,10 +134,11 @@ def validate(out: Path) -> Report:
         report.fail("index", "rejected_by_reason does not add up to rejected")
 
     listed = {s.file for s in index.shards}
+    root = location(out)
     for folder, suffix in (("parquet", ".parquet"), ("wds", ".tar")):
-        for p in sorted((out / folder).glob(f"*{suffix}")) if (out / folder).is_dir() else []:
-            if f"{folder}/{p.name}" not in listed:
-                report.fail("files", f"{folder}/{p.name} is not listed in index.json")
+        for name in _names(report, root / folder, suffix):
+            if f"{folder}/{name}" not in listed:
+                report.fail("files", f"{folder}/{name} is not listed in index.json")
 
     by_format: dict[str, list[tuple]] = defaultdict(list)  # fmt -> [(shard, rows)]
     for s in index.shards:
@@ -146,8 +148,8 @@ def validate(out: Path) -> Report:
         except BadIndex as e:
             report.fail("files", str(e))
             continue
-        except OSError as e:
-            what = "missing" if isinstance(e, FileNotFoundError) else f"unreadable ({e.strerror})"
+        except Exception as e:  # noqa: BLE001 - an OSError, or an object store client's own error
+            what = "missing" if isinstance(e, FileNotFoundError) else f"unreadable ({describe(e)})"
             report.fail("files", f"{s.file}: listed in index.json but {what}")
             continue
         if len(data) != s.bytes:
@@ -188,8 +190,17 @@ def validate(out: Path) -> Report:
     if len(by_format) < 2:
         report.not_run["formats"] = why if not by_format else f"only {next(iter(by_format))} shards to compare"
     _compare_formats(report, by_format)
-    _check_manifest(report, out, by_format, totals)
+    _check_manifest(report, root, by_format, totals)
     return report
+
+
+def _names(report: Report, folder, suffix: str) -> list[str]:
+    """Sorted names of the files `*suffix` in a folder of the build (none when it does not exist)."""
+    try:
+        return sorted(p.name for p in folder.glob(f"*{suffix}")) if folder.is_dir() else []
+    except Exception as e:  # noqa: BLE001 - a listing that fails is a finding, not a crash
+        report.fail("files", f"{folder}: cannot be listed ({describe(e)})")
+        return []
 
 
 def _check_accounting(report: Report, t: Totals) -> None:
@@ -228,11 +239,13 @@ def _compare_formats(report: Report, by_format: dict) -> None:
             report.fail("formats", f"{x.sample_id}: image bytes differ between {fa} and {fb}")
 
 
-def _check_manifest(report: Report, out: Path, by_format: dict, totals: Totals) -> None:
+def _check_manifest(report: Report, root, by_format: dict, totals: Totals) -> None:
     report.checked["manifest"] += 1
     try:
-        manifest = [TripletRecord.model_validate(r) for r in pq.read_table(out / "manifest.parquet").to_pylist()]
-        rejected = pq.read_metadata(out / "rejects.parquet").num_rows
+        path, fs = arrow(root / "manifest.parquet")
+        manifest = [TripletRecord.model_validate(r) for r in pq.read_table(path, filesystem=fs).to_pylist()]
+        path, fs = arrow(root / "rejects.parquet")
+        rejected = pq.read_metadata(path, filesystem=fs).num_rows
     except Exception as e:  # noqa: BLE001
         report.fail("manifest", f"manifest.parquet / rejects.parquet unreadable: {e}")
         return

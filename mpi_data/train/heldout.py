@@ -75,7 +75,7 @@ def held_out_losses(model: MPI, shards: Path, split: str, loader: LoaderConfig, 
                     ) -> HeldOut:
     """Mean losses of `model` on `split` of the build `shards` and their baselines; see the module docstring."""
     cfg = loader.model_copy(update={"shuffle_buffer": 1, "drop_last": True})
-    stream = TripletStream(Path(shards), split, cfg, tokenizer if model.cfg.language else None)
+    stream = TripletStream(shards, split, cfg, tokenizer if model.cfg.language else None)
     sums: dict[str, float] = {}
     boxes, n = [], 0
     was_training = model.training

@@ -64,6 +64,7 @@ from mpi_data.model.features import checkpoint_dict, load_into
 from mpi_data.model.official_ckpt import read_init_weights
 from mpi_data.model.text import load_tokenizer
 from mpi_data.shards.index import read_index
+from mpi_data.storage import normalize
 from mpi_data.train.checkpoint import load_checkpoint
 from mpi_data.train.config import TrainConfig
 from mpi_data.train.plot import draw_loss_curve
@@ -320,7 +321,7 @@ def train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool = False, o
     `init_from` starts a new run from the weights of a checkpoint of ours or of a released official folder (same
     architecture as `cfg.model`; optimiser, schedule and data start afresh).
     """
-    shards, run_dir = Path(shards), Path(run_dir)
+    shards, run_dir = normalize(shards), Path(run_dir)
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     check_frames(shards, cfg.frames)
     procs = setup_processes(cfg.device)

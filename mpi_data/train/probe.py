@@ -180,7 +180,7 @@ def probe(checkpoint: Path, shards: Path, cfg: ProbeConfig | None = None) -> Pro
     if val_split == "auto":
         val_split = "val" if "val" in build_splits(shards) else "holdout"
     encoder = load_encoder(checkpoint, device=device)
-    x_train, y_train, ids = split_features(encoder, Path(shards), cfg.train_split, cfg, device)
+    x_train, y_train, ids = split_features(encoder, shards, cfg.train_split, cfg, device)
     if val_split == "holdout":
         held = torch.tensor([in_holdout(i) for i in ids])
         x_val, y_val = x_train[held], y_train[held]
@@ -189,7 +189,7 @@ def probe(checkpoint: Path, shards: Path, cfg: ProbeConfig | None = None) -> Pro
         if len(x_val) == 0:
             raise ValueError(f"the held-out share of {cfg.train_split} is empty; the build needs more samples")
     else:
-        x_val, y_val, _ = split_features(encoder, Path(shards), val_split, cfg, device)
+        x_val, y_val, _ = split_features(encoder, shards, val_split, cfg, device)
         val_source = val_split
     if len(x_train) < 2:
         raise ValueError(f"the {cfg.train_split} split has {len(x_train)} sample(s); the probe needs at least 2")
