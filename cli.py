@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -42,7 +43,8 @@ def main(
 
 
 def _fail(message: str) -> None:
-    console.print(f"[bold red]error:[/] {message}", soft_wrap=True, markup=True, highlight=False)
+    # the message is text: brackets in it ("mpi-data[s3]", "[Errno 2]") are not markup
+    console.print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True, markup=True, highlight=False)
     raise typer.Exit(1)
 
 
@@ -230,7 +232,7 @@ def validate(out: Annotated[str, typer.Argument(metavar="OUT", help="a built out
     console.print(table)
     for check in CHECKS:
         for msg in report.errors.get(check, [])[:MAX_LISTED]:
-            console.print(f"[red]{check}:[/] {msg}")
+            console.print(f"[red]{check}:[/] {escape(msg)}")
         extra = len(report.errors.get(check, [])) - MAX_LISTED
         if extra > 0:
             console.print(f"[red]{check}:[/] … and {extra} more")
@@ -302,6 +304,7 @@ def autolabel(
 
     from mpi_data.autolabel import AutolabelConfig, OutputExists
     from mpi_data.autolabel import autolabel as run_autolabel
+    from mpi_data.storage import StorageError
 
     values = {}
     if config is not None:
@@ -319,7 +322,7 @@ def autolabel(
     with _Bars() as bars:
         try:
             result = run_autolabel(cfg, progress=lambda d, t: bars.update("autolabel", d, t))
-        except (OutputExists, ValueError, FileNotFoundError) as e:
+        except (OutputExists, StorageError, ValueError, FileNotFoundError) as e:
             _fail(str(e))
     if result.up_to_date:
         console.print(f"{out} is already labelled with this configuration: nothing to do")

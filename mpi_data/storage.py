@@ -4,7 +4,11 @@ Stages take a location as a string or a path. `location()` gives a pathlib-like 
 universal-pathlib `UPath` over the fsspec file system of the URL), so reading code is the same for both. Writing a
 build to a URL goes through a local folder first: `publish()` uploads it file by file, each file whole, with
 `index.json` last — object stores have no rename, so the index is the commit point and a reader never finds a
-partial upload listed.
+partial upload listed. `build_remote()` is the whole round for a stage: build in `staging(url)` (where a killed run
+resumes), clear the outputs of a replaced build (index first), publish.
+
+Credentials and endpoints come from the file system's own configuration: for s3fs the usual AWS variables and
+files (`AWS_PROFILE`, `AWS_ACCESS_KEY_ID`, ..., `AWS_ENDPOINT_URL` for a non-AWS endpoint).
 """
 
 from __future__ import annotations
@@ -12,8 +16,12 @@ from __future__ import annotations
 import hashlib
 import os
 import re
-from collections.abc import Callable, Iterable
+import posixpath
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from typing import TypeVar
+
+T = TypeVar("T")
 
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 # the packages that serve a protocol, as the `mpi-data[s3]` extra and the error message name them
@@ -119,3 +127,45 @@ def publish(local: Path, url: str, names: Iterable[str], last: str,
     fs.put_file(str(local / last), f"{dest.path.rstrip('/')}/{last}")
     if progress:
         progress(len(names) + 1, len(names) + 1)
+
+
+def remote_outputs(url: str) -> list[str]:
+    """The top-level names (files and folders) under `url`, sorted; empty when nothing is there."""
+    dest = location(url)
+    try:
+        entries = dest.fs.ls(dest.path, detail=False, refresh=True)
+    except FileNotFoundError:
+        return []
+    base = dest.path.rstrip("/")
+    return sorted({posixpath.basename(e.rstrip("/")) for e in entries if e.rstrip("/") != base})
+
+
+def clear(url: str, names: Iterable[str], first: str | None = "index.json") -> None:
+    """Remove `names` (files, or folders with all under them) from under `url`, leaving anything else; `first`
+    (the commit point) goes before the rest, so no index ever lists a removed file."""
+    dest = location(url)
+    present = set(remote_outputs(url))
+    names = [n for n in names if n in present]
+    for name in sorted(names, key=lambda n: n != first):
+        dest.fs.rm(f"{dest.path.rstrip('/')}/{name}", recursive=True)
+
+
+def build_remote(url: str, build: Callable[[Path], T], outputs: Sequence[str], clear_first: bool,
+                 last: str = "index.json") -> T:
+    """Run `build(local)` in `staging(url)`, then publish its `outputs` (top-level names) to `url`, `last` last.
+
+    `clear_first` (an overwrite of another build) removes those outputs from `url` first. The staged outputs are
+    deleted once published; whatever else the build keeps in staging (a cache) stays there for the next run. A run
+    killed at any point reruns to the same result: the build resumes in staging, the upload starts again.
+    """
+    from mpi_data.io import remove_outputs
+
+    local = staging(url)
+    local.mkdir(parents=True, exist_ok=True)
+    result = build(local)
+    if clear_first:
+        clear(url, outputs, first=last)
+    names = [n for n in files_under(local) if n.split("/", 1)[0] in outputs]
+    publish(local, url, names, last=last)
+    remove_outputs(local, outputs)
+    return result

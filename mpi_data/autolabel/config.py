@@ -6,7 +6,6 @@ the server URL, the key's variable name and the throughput knobs (batch size, co
 
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 from typing import Literal
@@ -26,17 +25,17 @@ class AutolabelConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    src: Path | str = Field(description="a built dataset folder or URL (holds index.json, manifest.parquet and "
+    src: str | Path = Field(description="a built dataset folder or URL (holds index.json, manifest.parquet and "
                             "shards); a URL stays a string, `s3://bucket/prefix`")
-    out: Path | str = Field(
+    out: str | Path = Field(
         description="a new folder or URL for the labelled version; an existing non-empty one is refused unless "
         "`overwrite`, except an unfinished run of the same config, which is resumed"
     )
 
-    @field_validator("src", "out", mode="before")
+    @field_validator("src", "out")
     @classmethod
-    def _location(cls, v):
-        return normalize(v) if isinstance(v, str | os.PathLike) else v
+    def _location(cls, v: Path | str) -> Path | str:
+        return normalize(v)  # a URL stays a string (a Path would fold s3://b into s3:/b), a folder is a Path
     backend: Literal["transformers", "openai"] = Field(
         "transformers", description="transformers: a local model folder; openai: an OpenAI-compatible server by `url`"
     )

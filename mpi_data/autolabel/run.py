@@ -14,11 +14,17 @@ Phases, each safe to kill and rerun (the run resumes when OUT holds an unfinishe
             `index.json` last: the parent's index with the new shards and a `lineage` entry.
 
 The same parent and config give the same bytes, whether the run was interrupted or not.
+
+SRC and OUT may be URLs (`s3://bucket/prefix`, see `mpi_data.storage`). SRC is read as objects. An OUT URL is
+checked first as a folder would be (a finished run of this config is up to date; another build needs `overwrite`; a
+non-empty prefix without one of ours is refused); the run then happens in `storage.staging(OUT)`, where a killed run
+resumes, and is published with `index.json` last.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import shutil
@@ -57,6 +63,7 @@ from mpi_data.records import TripletRecord, in_fraction
 from mpi_data.shards.index import BadIndex, CorruptShard, ShardEntry, read_index_bytes, read_samples
 from mpi_data.shards.tables import read_records, write_records
 from mpi_data.shards.writer import Sample, ShardInfo, write_parquet_shard, write_wds_shard
+from mpi_data.storage import build_remote, is_url, location, normalize, remote_outputs, staging
 
 INDEX = "index.json"
 MANIFEST = "manifest.parquet"
@@ -88,7 +95,7 @@ class LabelFailure:
 
 @dataclass
 class AutolabelResult:
-    out: Path
+    out: Path | str
     up_to_date: bool
     samples: int
     caption_source: str | None  # the tag written on auto captions, auto:<model>@<prompt-hash>
@@ -116,12 +123,14 @@ class AutolabelResult:
 def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> AutolabelResult:
     """Write cfg.out: cfg.src with auto captions (and boxes) and lineage; see the module docstring for the phases."""
     progress = progress or (lambda done, total: None)
-    src, out = Path(cfg.src), Path(cfg.out)
+    src, out = normalize(cfg.src), normalize(cfg.out)
     parent, parent_sha = _read_parent(src)
     _check_paths(src, out)
     template = load_template(cfg.prompt_path())
     fingerprint = cfg.fingerprint(template.sha256)
     key = {"parent_index_sha256": parent_sha, "autolabel": fingerprint}
+    if is_url(out):
+        return _autolabel_to_url(cfg, out, key, progress)
     finished = _check_out(out, key, cfg.overwrite)
     if finished is not None:
         return finished
@@ -129,7 +138,8 @@ def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> Autolab
     remove_stale_temps(out)
     write_json_atomic(work / "key.json", key)
 
-    records = list(read_records(src / MANIFEST, TripletRecord))
+    with (location(src) / MANIFEST).open("rb") as f:
+        records = list(read_records(f, TripletRecord))
     plan = _Plan.make(records, cfg, template)
     cap_tag = caption_tag(cfg.caption_model_name, template) if cfg.fraction > 0 else None
     box_tag = f"auto:{cfg.box_model_name}" if cfg.boxes else None
@@ -148,11 +158,11 @@ def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> Autolab
     shards = _phase_shards(src, out, groups, updated)
 
     write_records(out / MANIFEST, TripletRecord, [updated[r.sample_id] for r in records])
-    _copy_atomic(src / REJECTS, out / REJECTS)
+    _copy_atomic(location(src) / REJECTS, out / REJECTS)
     lines = "".join(json.dumps(f.to_json(), sort_keys=True) + "\n" for f in failures)
     write_bytes_atomic(out / FAILURES, lines.encode())
     lineage = {
-        "parent": str(src.resolve()),
+        "parent": src.rstrip("/") if is_url(src) else str(src.resolve()),
         "parent_index_sha256": parent_sha,
         "autolabel": fingerprint,
         "prompt_sha256": template.sha256,
@@ -171,7 +181,7 @@ def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> Autolab
 
 # ---- source and OUT ------------------------------------------------------------------------------------------------
 
-def _read_parent(src: Path) -> tuple[dict, str]:
+def _read_parent(src: Path | str) -> tuple[dict, str]:
     """The parent's index (checked by `read_index`: shard paths confined to src), as a dict, and its sha256."""
     checked, data = read_index_bytes(src)
     index = json.loads(data)
@@ -179,14 +189,18 @@ def _read_parent(src: Path) -> tuple[dict, str]:
         raise ValueError(f"{src} has no shards (a --manifest-only build?): autolabel needs the stored images; "
                          "build the dataset with frames first")
     for name in (MANIFEST, REJECTS):
-        if not (src / name).exists():
-            raise FileNotFoundError(f"{src / name} is missing; run `mpi-data validate {src}`")
+        if not (location(src) / name).exists():
+            raise FileNotFoundError(f"{location(src) / name} is missing; run `mpi-data validate {src}`")
     return index, hashlib.sha256(data).hexdigest()
 
 
-def _check_paths(src: Path, out: Path) -> None:
-    s, o = src.resolve(), out.resolve()
-    if s == o or s.is_relative_to(o):
+def _check_paths(src: Path | str, out: Path | str) -> None:
+    if is_url(src) or is_url(out):  # a folder and a URL never overlap; two URLs by their prefixes
+        same = is_url(src) and is_url(out) and f"{src.rstrip('/')}/".startswith(f"{out.rstrip('/')}/")
+    else:
+        s, o = src.resolve(), out.resolve()
+        same = s == o or s.is_relative_to(o)
+    if same:
         raise ValueError(f"out {out} would hold or replace the source {src}: choose a new folder for the new version")
 
 
@@ -231,6 +245,61 @@ def _check_out(out: Path, key: dict, overwrite: bool) -> AutolabelResult | None:
     return None
 
 
+def _autolabel_to_url(cfg: AutolabelConfig, url: str, key: dict, progress: Progress) -> AutolabelResult:
+    """The run for an OUT URL: the folder checks against the bucket, the run in staging, then the upload."""
+    replace = _check_remote(url, key, cfg.overwrite)
+    if isinstance(replace, AutolabelResult):
+        return replace
+
+    def build(local: Path) -> AutolabelResult:
+        # staging is ours alone: a run of another config left there is replaced (its answer caches are kept)
+        staged = cfg.model_copy(update={"out": local, "overwrite": _staged_key(local) not in (None, key)})
+        return autolabel(staged, progress)
+
+    result = build_remote(url, build, OUTPUTS, clear_first=replace)
+    return dataclasses.replace(result, out=url, up_to_date=False)
+
+
+def _check_remote(url: str, key: dict, overwrite: bool) -> AutolabelResult | bool:
+    """`_check_out` for a URL: a result when it holds this run, finished; else whether to remove what it holds."""
+    names = remote_outputs(url)
+    if INDEX in names:
+        try:
+            index = json.loads(read_index_bytes(url)[1])
+        except BadIndex as e:
+            if not overwrite:
+                raise OutputExists(f"{url} holds an index.json that is not a finished build ({e}); pass overwrite "
+                                   "(--overwrite) to replace it, or choose a new folder") from None
+            return True
+        lineage = index.get("lineage") or {}
+        same = {"parent_index_sha256": lineage.get("parent_index_sha256"), "autolabel": lineage.get("autolabel")}
+        if same == key and not overwrite:
+            return _result_from_index(url, index)
+        if not overwrite:
+            raise OutputExists(f"{url} holds another build; pass overwrite (--overwrite) to replace it, or choose a "
+                               "new folder")
+        return True
+    if names and _staged_key(staging(url)) != key:  # not an interrupted upload of this run
+        if not overwrite:
+            raise OutputExists(f"{url} is not empty: choose a new folder for the new version, or pass overwrite "
+                               "(--overwrite)")
+        return True
+    return False
+
+
+def _staged_key(local: Path) -> dict | None:
+    """The key of the run a staging folder holds, finished (index.json) or not (.work/key.json); None if none."""
+    try:
+        if (local / INDEX).exists():
+            lineage = json.loads((local / INDEX).read_text()).get("lineage") or {}
+            return {"parent_index_sha256": lineage.get("parent_index_sha256"), "autolabel": lineage.get("autolabel")}
+        if (local / WORK / "key.json").exists():
+            return json.loads((local / WORK / "key.json").read_text())
+    except ValueError:  # a damaged file: not a run to resume
+        return {}
+    return None
+
+
 def _clear(out: Path) -> None:
     """Remove what a run writes, except the answer caches (keyed by what decides the answers, so still valid)."""
     remove_outputs(out, OUTPUTS)
@@ -238,9 +307,11 @@ def _clear(out: Path) -> None:
         (out / WORK / name).unlink(missing_ok=True)
 
 
-def _copy_atomic(src: Path, dst: Path) -> None:
+def _copy_atomic(src, dst: Path) -> None:
+    """Copy `src` (a `Path` or a `UPath`) to the local `dst`, which appears whole or not at all."""
     tmp = temp_path(dst)
-    shutil.copyfile(src, tmp)
+    with src.open("rb") as f, open(tmp, "wb") as g:
+        shutil.copyfileobj(f, g, 1 << 20)
     commit(tmp, dst)
 
 
@@ -511,7 +582,7 @@ def _readme(index: dict, cfg: AutolabelConfig) -> str:
     return "\n".join(lines)
 
 
-def _result(out: Path, up_to_date: bool, lineage: dict, failures: list[LabelFailure], shards: list[ShardInfo],
+def _result(out: Path | str, up_to_date: bool, lineage: dict, failures: list[LabelFailure], shards: list[ShardInfo],
             computed: int, cached: int) -> AutolabelResult:
     c = lineage["counts"]
     return AutolabelResult(
@@ -524,9 +595,9 @@ def _result(out: Path, up_to_date: bool, lineage: dict, failures: list[LabelFail
     )
 
 
-def _result_from_index(out: Path, index: dict) -> AutolabelResult:
+def _result_from_index(out: Path | str, index: dict) -> AutolabelResult:
     failures = []
-    path = out / FAILURES
+    path = location(out) / FAILURES
     if path.exists():
         failures = [LabelFailure(**json.loads(line)) for line in path.read_text().splitlines() if line.strip()]
     shards = [ShardInfo(**s) for s in index["shards"]]

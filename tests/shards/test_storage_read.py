@@ -40,6 +40,19 @@ def test_validate_from_s3_gives_the_local_report(builds, remote):
     assert read_index(remote) == read_index(builds("clips"))
 
 
+def test_validate_and_inspect_cli_take_a_url(remote, tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    runner = CliRunner()
+    res = runner.invoke(app, ["validate", remote])
+    assert res.exit_code == 0 and f"{remote} is valid" in res.output, res.output
+    monkeypatch.chdir(tmp_path)
+    res = runner.invoke(app, ["inspect", remote, "--n", "2"])
+    assert res.exit_code == 0 and (tmp_path / "inspect.png").stat().st_size > 0, res.output
+
+
 def test_a_flipped_byte_in_the_bucket_fails_like_on_disk(builds, s3, tmp_path):
     local = tmp_path / "out"
     shutil.copytree(builds("clips"), local)
