@@ -13,11 +13,12 @@ files (`AWS_PROFILE`, `AWS_ACCESS_KEY_ID`, ..., `AWS_ENDPOINT_URL` for a non-AWS
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import re
 import posixpath
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TypeVar
 
@@ -117,16 +118,26 @@ def publish(local: Path, url: str, names: Iterable[str], last: str,
     A rerun after a failed upload uploads again; nothing is listed by `last` before every other file is in place.
     """
     dest = location(url)
-    names = [n for n in names if n != last]
+    names = [n for n in names if n != last] + [last]
     fs = dest.fs
-    fs.makedirs(dest.path, exist_ok=True)
+    with _remote(f"{url}: cannot be written", "; rerun to upload again"):
+        fs.makedirs(dest.path, exist_ok=True)
     for i, name in enumerate(names):
-        fs.put_file(str(local / name), f"{dest.path.rstrip('/')}/{name}")
+        with _remote(f"{url.rstrip('/')}/{name}: upload failed", "; rerun to upload again"):
+            fs.put_file(str(local / name), f"{dest.path.rstrip('/')}/{name}")
         if progress:
-            progress(i + 1, len(names) + 1)
-    fs.put_file(str(local / last), f"{dest.path.rstrip('/')}/{last}")
-    if progress:
-        progress(len(names) + 1, len(names) + 1)
+            progress(i + 1, len(names))
+
+
+@contextlib.contextmanager
+def _remote(what: str, fix: str = "") -> Iterator[None]:
+    """Any failure of the store's client inside the block becomes a one-line `StorageError`: `what (why)fix`."""
+    try:
+        yield
+    except StorageError:
+        raise
+    except Exception as e:  # noqa: BLE001 - OSError, or the client's own errors (credentials, network)
+        raise StorageError(f"{what} ({describe(e)}){fix}") from None
 
 
 def remote_outputs(url: str) -> list[str]:
@@ -136,6 +147,8 @@ def remote_outputs(url: str) -> list[str]:
         entries = dest.fs.ls(dest.path, detail=False, refresh=True)
     except FileNotFoundError:
         return []
+    except Exception as e:  # noqa: BLE001 - OSError, or the client's own errors (credentials, network)
+        raise StorageError(f"{url}: cannot be listed ({describe(e)})") from None
     base = dest.path.rstrip("/")
     return sorted({posixpath.basename(e.rstrip("/")) for e in entries if e.rstrip("/") != base})
 
@@ -147,7 +160,8 @@ def clear(url: str, names: Iterable[str], first: str | None = "index.json") -> N
     present = set(remote_outputs(url))
     names = [n for n in names if n in present]
     for name in sorted(names, key=lambda n: n != first):
-        dest.fs.rm(f"{dest.path.rstrip('/')}/{name}", recursive=True)
+        with _remote(f"{url.rstrip('/')}/{name}: cannot be removed"):
+            dest.fs.rm(f"{dest.path.rstrip('/')}/{name}", recursive=True)
 
 
 def build_remote(url: str, build: Callable[[Path], T], outputs: Sequence[str], clear_first: bool,

@@ -129,21 +129,23 @@ def read_index_bytes(out: Path | str) -> tuple[BuildIndex, bytes]:
         path = location(out) / INDEX
     except StorageError as e:
         raise BadIndex(str(e)) from None
+    not_found = BadIndex(f"{path} not found: {out} is not a finished mpi-data build")
+    if isinstance(path, Path) and not path.is_file():
+        raise not_found
     try:
-        found = path.is_file()
+        data = path.read_bytes()  # an object is read at once: a failed read says why (a missing key, no access)
+    except FileNotFoundError:
+        raise not_found from None
+    except OSError as e:
+        raise BadIndex(f"{path}: {type(e).__name__}: {e}") from None
     except Exception as e:  # noqa: BLE001 - an object store's client raises its own errors (credentials, network)
         raise BadIndex(f"{path}: cannot be read ({describe(e)})") from None
-    if not found:
-        raise BadIndex(f"{path} not found: {out} is not a finished mpi-data build")
     try:
-        data = path.read_bytes()
         index = BuildIndex.model_validate(json.loads(data))
     except ValidationError as e:
         raise BadIndex(f"{path}: {_one_line(e)}") from None
-    except (OSError, ValueError) as e:
+    except ValueError as e:
         raise BadIndex(f"{path}: {type(e).__name__}: {e}") from None
-    except Exception as e:  # noqa: BLE001 - see above
-        raise BadIndex(f"{path}: cannot be read ({describe(e)})") from None
     for i, s in enumerate(index.shards):
         _confined(out, s, f"{path}: shards[{i}]")
     return index, data
