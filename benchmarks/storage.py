@@ -8,9 +8,11 @@ Then, each in a fresh process (torch and OpenCV single-threaded):
   shards-local / shards-s3   `read_shard` of every shard of the format: the bytes, sized and hashed (MB/s)
   loader-local / loader-s3   TripletStream + TripletLoader over the train split, num_workers=0: read and verify,
                              shuffle, decode, batch (samples/s)
-Runs are paired: each repeat runs the local and the s3 reader back to back, the s3 / local ratio is taken within a
-repeat, and its min and median over the repeats are printed. The endpoint is on loopback and holds the objects in
-memory, so the ratio measures the cost of the client path (HTTP, ranged GETs, s3fs), not a network.
+Each reader first reads index.json; that first read (for s3: importing s3fs and aiobotocore, the session, the first
+connection) is timed apart as `open`, and the rates are of what follows. Runs are paired: each repeat runs the local
+and the s3 reader back to back, the s3 / local ratio is taken within a repeat, and its min and median over the
+repeats are printed. The endpoint is on loopback and holds the objects in memory, so the ratio measures the cost of
+the client path (HTTP, ranged GETs, s3fs) and of moto's server, not a network.
 """
 
 from __future__ import annotations
@@ -39,12 +41,15 @@ def _child(kind: str, out: str, fmt: str, batch: int) -> dict:
     from mpi_data.shards.index import read_index, read_shard
 
     t = time.perf_counter()
+    index = read_index(out)
+    opened = time.perf_counter() - t
+    t = time.perf_counter()
     if kind.startswith("shards"):
-        n = sum(len(read_shard(out, s)) for s in read_index(out).shards if s.format == fmt)
+        n = sum(len(read_shard(out, s)) for s in index.shards if s.format == fmt)
     else:
         cfg = LoaderConfig(batch_size=batch, format=fmt, shuffle_buffer=256)
         n = sum(len(b["sample_id"]) for b in TripletLoader(TripletStream(out, "train", cfg), num_workers=0))
-    return {"n": n, "seconds": time.perf_counter() - t}
+    return {"n": n, "seconds": time.perf_counter() - t, "open_s": opened}
 
 
 def run(kind: str, out: str, fmt: str, batch: int, env: dict) -> dict:
@@ -98,6 +103,9 @@ def main() -> None:
         ratio = [rate(r[f"{what}-s3"]) / rate(r[f"{what}-local"]) for r in rounds]
         print(f"{what:<7} local {local_rate:8.1f} {unit}, s3 {s3_rate:8.1f} {unit}; s3 / local min {min(ratio):.3f}, "
               f"median {statistics.median(ratio):.3f}")
+    for where in ("local", "s3"):
+        opens = [r[f"{what}-{where}"]["open_s"] for r in rounds for what in ("shards", "loader")]
+        print(f"open (first index.json read) {where}: median {statistics.median(opens):.3f} s")
 
 
 if __name__ == "__main__":
