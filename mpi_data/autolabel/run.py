@@ -216,9 +216,7 @@ def _check_out(out: Path, key: dict, overwrite: bool) -> AutolabelResult | None:
                                    "(--overwrite) to replace it, or choose a new folder") from None
             _clear(out)
             return None
-        lineage = index.get("lineage") or {}
-        same = {"parent_index_sha256": lineage.get("parent_index_sha256"), "autolabel": lineage.get("autolabel")}
-        if same == key and not overwrite:
+        if _lineage_key(index) == key and not overwrite:
             return _result_from_index(out, index)
         if not overwrite:
             raise OutputExists(f"{out} holds another build; pass overwrite (--overwrite) to replace it, or choose a "
@@ -271,9 +269,7 @@ def _check_remote(url: str, key: dict, overwrite: bool) -> AutolabelResult | boo
                 raise OutputExists(f"{url} holds an index.json that is not a finished build ({e}); pass overwrite "
                                    "(--overwrite) to replace it, or choose a new folder") from None
             return True
-        lineage = index.get("lineage") or {}
-        same = {"parent_index_sha256": lineage.get("parent_index_sha256"), "autolabel": lineage.get("autolabel")}
-        if same == key and not overwrite:
+        if _lineage_key(index) == key and not overwrite:
             return _result_from_index(url, index)
         if not overwrite:
             raise OutputExists(f"{url} holds another build; pass overwrite (--overwrite) to replace it, or choose a "
@@ -287,12 +283,17 @@ def _check_remote(url: str, key: dict, overwrite: bool) -> AutolabelResult | boo
     return False
 
 
+def _lineage_key(index: dict) -> dict:
+    """The key (parent index sha256, config fingerprint) of the run that wrote a finished index."""
+    lineage = index.get("lineage") or {}
+    return {"parent_index_sha256": lineage.get("parent_index_sha256"), "autolabel": lineage.get("autolabel")}
+
+
 def _staged_key(local: Path) -> dict | None:
     """The key of the run a staging folder holds, finished (index.json) or not (.work/key.json); None if none."""
     try:
         if (local / INDEX).exists():
-            lineage = json.loads((local / INDEX).read_text()).get("lineage") or {}
-            return {"parent_index_sha256": lineage.get("parent_index_sha256"), "autolabel": lineage.get("autolabel")}
+            return _lineage_key(json.loads((local / INDEX).read_text()))
         if (local / WORK / "key.json").exists():
             return json.loads((local / WORK / "key.json").read_text())
     except ValueError:  # a damaged file: not a run to resume
