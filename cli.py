@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -42,7 +43,8 @@ def main(
 
 
 def _fail(message: str) -> None:
-    console.print(f"[bold red]error:[/] {message}", soft_wrap=True, markup=True, highlight=False)
+    # the message is text: brackets in it ("mpi-data[s3]", "[Errno 2]") are not markup
+    console.print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True, markup=True, highlight=False)
     raise typer.Exit(1)
 
 
@@ -122,6 +124,7 @@ def ingest(
     from mpi_data.ingest import IngestError
     from mpi_data.ingest import ingest as run_ingest
     from mpi_data.recipes import load_recipe
+    from mpi_data.storage import StorageError
 
     # past a file-size limit (ulimit -f) a write fails with EFBIG, reported below, instead of killing the process
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
@@ -141,7 +144,7 @@ def ingest(
         with _Bars() as bars:
             result = run_ingest(cfg, out, manifest_only=manifest_only, workers=workers, overwrite=overwrite,
                                 progress=bars.update)
-    except (AnnotationError, FileNotFoundError, IngestError) as e:
+    except (AnnotationError, FileNotFoundError, IngestError, StorageError) as e:
         _fail(str(e))
     except KeyboardInterrupt:
         console.print(f"[bold red]interrupted:[/] the workers are stopped; {out} keeps what was finished: "
@@ -214,7 +217,7 @@ def _print_summary(result) -> None:
 
 
 @app.command()
-def validate(out: Annotated[Path, typer.Argument(metavar="OUT", help="a built output folder")]) -> None:
+def validate(out: Annotated[str, typer.Argument(metavar="OUT", help="a built output folder or URL (s3://bucket/prefix)")]) -> None:
     """Check a build: index vs files (sha256, counts), schema, image sizes, boxes, unique ids, formats agree."""
     from mpi_data.shards.validate import CHECKS, MAX_LISTED
     from mpi_data.shards.validate import validate as run_validate
@@ -233,7 +236,7 @@ def validate(out: Annotated[Path, typer.Argument(metavar="OUT", help="a built ou
     console.print(table)
     for check in CHECKS:
         for msg in report.errors.get(check, [])[:MAX_LISTED]:
-            console.print(f"[red]{check}:[/] {msg}")
+            console.print(f"[red]{check}:[/] {escape(msg)}")
         extra = len(report.errors.get(check, [])) - MAX_LISTED
         if extra > 0:
             console.print(f"[red]{check}:[/] … and {extra} more")
@@ -244,15 +247,18 @@ def validate(out: Annotated[Path, typer.Argument(metavar="OUT", help="a built ou
 
 @app.command()
 def inspect(
-    out: Annotated[Path, typer.Argument(metavar="OUT", help="a built output folder")],
+    out: Annotated[str, typer.Argument(metavar="OUT", help="a built output folder or URL (s3://bucket/prefix)")],
     n: Annotated[int, typer.Option("--n", help="number of samples on the sheet")] = 16,
-    sheet: Annotated[Path | None, typer.Option("--out", help="PNG to write [OUT/inspect.png]")] = None,
+    sheet: Annotated[Path | None, typer.Option("--out", help="PNG to write [OUT/inspect.png; ./inspect.png when OUT "
+                                                         "is a URL]")] = None,
     split: Annotated[str | None, typer.Option(help="only samples of this split")] = None,
 ) -> None:
     """Draw a contact sheet of triplets (init | trans | final) with every box and the caption."""
     from mpi_data.report.inspect import inspect as run_inspect
 
-    target = sheet or out / "inspect.png"
+    from mpi_data.storage import is_url
+
+    target = sheet or (Path("inspect.png") if is_url(out) else Path(out) / "inspect.png")
     try:
         count = run_inspect(out, target, n=n, split=split)
     except (FileNotFoundError, ValueError) as e:
@@ -272,8 +278,9 @@ def _autolabel_help(name: str) -> str:
 
 @app.command()
 def autolabel(
-    src: Annotated[Path, typer.Argument(metavar="SRC", help="a built dataset folder")],
-    out: Annotated[Path, typer.Argument(metavar="OUT", help="new folder for the labelled version (lineage in its index.json)")],
+    src: Annotated[str, typer.Argument(metavar="SRC", help="a built dataset: folder or URL (s3://bucket/prefix)")],
+    out: Annotated[str, typer.Argument(metavar="OUT", help="new folder or URL (s3://bucket/prefix) for the labelled version (lineage in its "
+                                                           "index.json)")],
     model: Annotated[str | None, typer.Option(help=_autolabel_help("model"))] = None,
     backend: Annotated[Literal["transformers", "openai"] | None, typer.Option(help=_autolabel_help("backend"))] = None,
     mode: Annotated[Literal["fill-missing", "replace", "add"] | None, typer.Option(help=_autolabel_help("mode"))] = None,
@@ -301,6 +308,7 @@ def autolabel(
 
     from mpi_data.autolabel import AutolabelConfig, OutputExists
     from mpi_data.autolabel import autolabel as run_autolabel
+    from mpi_data.storage import StorageError
 
     values = {}
     if config is not None:
@@ -318,7 +326,7 @@ def autolabel(
     with _Bars() as bars:
         try:
             result = run_autolabel(cfg, progress=lambda d, t: bars.update("autolabel", d, t))
-        except (OutputExists, ValueError, FileNotFoundError) as e:
+        except (OutputExists, StorageError, ValueError, FileNotFoundError) as e:
             _fail(str(e))
     if result.up_to_date:
         console.print(f"{out} is already labelled with this configuration: nothing to do")
@@ -344,7 +352,7 @@ def _train_help(name: str) -> str:
 
 @app.command()
 def train(
-    shards: Annotated[Path, typer.Option(help="a finished mpi-data build to train on")],
+    shards: Annotated[str, typer.Option(help="a finished mpi-data build to train on: folder or URL (s3://bucket/prefix)")],
     config: Annotated[Path | None, typer.Option(help="TOML training recipe (pipelines/mpi-tiny.toml, "
                                                       "mpi-small.toml, mpi-base.toml); options override it")] = None,
     # not `--run`: torchrun would read that as an abbreviation of its own `--run-path` and stop
@@ -437,7 +445,7 @@ def ablate(
 @app.command()
 def probe(
     checkpoint: Annotated[Path, typer.Option(help="a training checkpoint (RUN/last.pt)")],
-    shards: Annotated[Path, typer.Option(help="the build to probe on")],
+    shards: Annotated[str, typer.Option(help="the build to probe on: folder or URL (s3://bucket/prefix)")],
 ) -> None:
     """Where-to-interact probe: a linear box head on the frozen aggregated feature, scored as mean IoU and AP@0.5."""
     from mpi_data.train.probe import probe as run_probe

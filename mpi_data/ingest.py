@@ -52,8 +52,8 @@ from mpi_data.io import (
 from mpi_data.records import SCHEMA_VERSION, FramesConfig, Recipe, Reject, TripletRecord
 from mpi_data.report.card import write_card
 from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
-from mpi_data.storage import files_under, is_url, location, publish, staging
 from mpi_data.shards.writer import Sample, ShardInfo, parquet_name, wds_name, write_parquet_shard, write_wds_shard
+from mpi_data.storage import StorageError, build_remote, describe, is_url, location, remote_outputs, staging
 
 MANIFEST = "manifest.parquet"
 REJECTS = "rejects.parquet"
@@ -169,52 +169,42 @@ def ingest(
 def _ingest_to_url(recipe: Recipe, url: str, *, manifest_only: bool, workers: int | None, overwrite: bool,
                    progress: Progress) -> IngestResult:
     """A build whose OUT is a URL: made in a local staging folder (`storage.staging`; a killed run resumes there),
-    then uploaded file by file, each whole, `index.json` last. The remote folder is judged as a local OUT is: a
-    finished build of the same key is up to date, one of another key is replaced only with `overwrite`, a folder
-    holding anything that is not ours is never written into. Object stores have no lock: one run per URL at a time
-    is the user's to keep."""
+    then uploaded file by file, each whole, `index.json` last (`storage.build_remote`). The remote prefix is judged
+    as a local OUT is: a finished build of the same key is up to date, one of another key is replaced only with
+    `overwrite`, a prefix holding anything that is not ours is never written into. Object stores have no lock: one
+    run per URL at a time is the user's to keep."""
     remote = location(url)
-    remote.fs.invalidate_cache(remote.path)  # listings cached by an earlier run in this process may be stale
     files, _ = annotation_files(recipe)
     key = build_key(recipe, files, manifest_only)
     index = _remote_index(remote, url)
     if index is not None and index.get("build_key") == key and not overwrite:
-        result = _result_from_index(url, index)
         shutil.rmtree(staging(url), ignore_errors=True)  # what a run stopped after its upload left
-        return result
+        return _result_from_index(url, index)
     if index is not None and not overwrite:
         raise BuildExists(f"{url} holds a build of another recipe or other annotations; "
                           "pass --overwrite to replace it, or choose another OUT")
-    present = _remote_files(remote)
-    foreign = sorted(n for n in present if n.split("/", 1)[0] not in OUTPUTS)
+    present = remote_outputs(url)
+    foreign = [n for n in present if n not in OUTPUTS]
     if foreign:
         raise BuildExists(f"{url} is not empty and holds no mpi-data build ({foreign[0]}, ...): "
                           "choose an empty or new prefix")
-    local = staging(url)
-    local.parent.mkdir(parents=True, exist_ok=True)
-    result = ingest(recipe, local, manifest_only=manifest_only, workers=workers, overwrite=overwrite,
-                    progress=progress)
-    names = [n for n in files_under(local) if n != LOCK]
-    try:
-        if INDEX in present:
-            remote.fs.rm_file(f"{remote.path}/{INDEX}")  # the old build is no longer listed from here on
-        publish(local, url, names, last=INDEX, progress=lambda done, total: progress("upload", done, total),
-                before_last=lambda: _remove_remote(remote, sorted(set(present) - set(names) - {INDEX})))
-    except OSError as e:
-        raise OutputError(f"cannot upload to {url}: {e}; rerun to resume the upload") from None
-    shutil.rmtree(local)
+    # what is there is ours: a replaced build, or an upload that stopped before its index; the new one replaces it
+    result = build_remote(url, lambda local: ingest(recipe, local, manifest_only=manifest_only, workers=workers,
+                                                    overwrite=overwrite, progress=progress),
+                          [n for n in OUTPUTS if n != WORK], clear_first=bool(present))
     result.out = url
     return result
 
 
 def _remote_index(remote, url: str) -> dict | None:
+    """The index at `url`, None when there is none; `BuildExists` when it is not one of ours."""
     path = remote / INDEX
     try:
         data = path.read_bytes()
     except FileNotFoundError:
         return None
-    except OSError as e:
-        raise IngestError(f"cannot read {url}/{INDEX}: {e}") from None
+    except Exception as e:  # noqa: BLE001 - OSError, or the client's own errors (credentials, network)
+        raise StorageError(f"{url}/{INDEX}: cannot be read ({describe(e)})") from None
     try:
         index = json.loads(data)
     except (ValueError, UnicodeDecodeError):
@@ -222,22 +212,6 @@ def _remote_index(remote, url: str) -> dict | None:
     if not isinstance(index, dict) or not isinstance(index.get("build_key"), dict):
         raise BuildExists(f"{url}/{INDEX} is not the index of an mpi-data build; choose an empty or new prefix")
     return index
-
-
-def _remote_files(remote) -> list[str]:
-    """Files under the remote folder, as names relative to it (none when the prefix does not exist)."""
-    base = remote.path.rstrip("/")
-    try:
-        return sorted(p[len(base) + 1:] for p in remote.fs.find(base))
-    except FileNotFoundError:
-        return []
-
-
-def _remove_remote(remote, names: list[str]) -> None:
-    """Files of an earlier, unfinished upload that the new build does not have."""
-    base = remote.path.rstrip("/")
-    if names:
-        remote.fs.rm([f"{base}/{n}" for n in names])
 
 
 def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
@@ -248,8 +222,10 @@ def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
         if not root.is_dir():
             raise IngestError(f"ROOT {root} is not a folder")
         next(iter(root.iterdir()), None)
-    except OSError as e:
-        raise IngestError(f"ROOT {root} cannot be read: {e.strerror}") from None
+    except IngestError:
+        raise
+    except Exception as e:  # noqa: BLE001 - OSError, or an object store client's own (credentials, network)
+        raise IngestError(f"ROOT {root} cannot be read: {describe(e)}") from None
     if out.is_file() or (out.exists() and not out.is_dir()):
         raise IngestError(f"OUT {out} is a file, not a folder")
     if workers is not None and workers < 1:

@@ -8,8 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from mpi_data.ingest import BuildExists, OutputError, ingest
+from mpi_data.ingest import BuildExists, ingest
 from mpi_data.records import IngestConfig, Recipe
+from mpi_data.shards.index import BadIndex, read_index
+from mpi_data.storage import StorageError
 from tests.conftest import VAL_FRACTION
 from tests.s3 import upload_folder
 
@@ -46,7 +48,7 @@ def test_s3_to_s3_is_byte_identical_to_a_local_build(s3, synth, builds, bucket_r
     assert result.out == url and not result.up_to_date
     fs = s3fs.S3FileSystem(skip_instance_cache=True)
     assert _tree(fs, url.removeprefix("s3://")) == _local_tree(builds("clips"))
-    assert not any((tmp_path / "staging").iterdir())  # the staging copy is gone once uploaded
+    assert not [p for p in (tmp_path / "staging").rglob("*") if p.is_file()]  # the staged build is gone once uploaded
 
     again = ingest(_recipe(f"{bucket_root}/ego4d"), url, workers=2)
     assert again.up_to_date and again.accepted == result.accepted
@@ -69,11 +71,13 @@ def test_an_upload_stopped_before_the_index_is_no_build_and_a_rerun_finishes_it(
         return real_put(lpath, rpath, **kw)
 
     monkeypatch.setattr(fs_used, "put_file", put_file)
-    with pytest.raises(OutputError, match="cannot upload to .*connection reset.*rerun to resume"):
+    with pytest.raises(StorageError, match="index.json: upload failed .*connection reset.*rerun to upload again"):
         ingest(_recipe(f"{bucket_root}/ego4d"), url, workers=2)
     fs = s3fs.S3FileSystem(skip_instance_cache=True)
     uploaded = _tree(fs, url.removeprefix("s3://"))
     assert uploaded and "index.json" not in uploaded  # shards are there, but nothing lists them
+    with pytest.raises(BadIndex, match="not a finished mpi-data build"):
+        read_index(url)
     monkeypatch.setattr(fs_used, "put_file", real_put)
     ingest(_recipe(f"{bucket_root}/ego4d"), url, workers=2)
     assert _tree(fs, url.removeprefix("s3://")) == _local_tree(builds("clips"))
@@ -105,3 +109,27 @@ def test_a_missing_video_in_the_bucket_is_a_video_missing_reject(s3, synth, tmp_
     assert result.rejected_by_reason.get("video_missing", 0) > 0
     rejects = json.dumps(result.rejected_by_reason)
     assert result.accepted > 0, rejects
+
+
+def test_unusable_urls_are_one_line_errors(s3, tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    bucket = s3.bucket()
+    runner = CliRunner()
+    cases = [([f"{bucket}/missing", str(tmp_path / "o")], f"ROOT {bucket}/missing does not exist"),
+             (["gs://some-bucket/ego4d", str(tmp_path / "o")], "gs:// needs gcsfs"),
+             (["s3x://a/b", str(tmp_path / "o")], "Unsupported filesystem: 's3x'")]
+    for args, expected in cases:
+        res = runner.invoke(app, ["ingest", *args])
+        assert res.exit_code == 1 and expected in res.output and "Traceback" not in res.output, res.output
+    import s3fs
+
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:1")  # nothing listens there: connection refused
+    s3fs.S3FileSystem.clear_instance_cache()  # an instance keeps the endpoint it was made with
+    try:
+        res = runner.invoke(app, ["ingest", "s3://other-bucket/ego4d", str(tmp_path / "o")])
+    finally:
+        s3fs.S3FileSystem.clear_instance_cache()
+    assert res.exit_code == 1 and "ROOT s3://other-bucket/ego4d cannot be read: EndpointConnectionError" in res.output
