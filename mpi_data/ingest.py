@@ -29,6 +29,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Literal
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -47,6 +48,7 @@ from mpi_data.io import (
     remove_stale_temps,
     sha256_file,
     temp_path,
+    write_bytes_atomic,
     write_json_atomic,
 )
 from mpi_data.records import SCHEMA_VERSION, FramesConfig, Recipe, Reject, TripletRecord
@@ -128,14 +130,26 @@ def ingest(
     workers: int | None = None,
     overwrite: bool = False,
     progress: Progress | None = None,
+    engine: Literal["local", "ray"] = "local",
+    ray_address: str | None = None,
 ) -> IngestResult:
     """Build OUT from the recipe; see the module docstring for the phases and what a rerun does.
 
-    ``workers``: frame-extraction processes, at least 1; None = one per core. Raises ``IngestError`` (bad arguments,
-    OUT in use or holding something else, a failed write under OUT) with a one-line message.
+    ``workers``: frame-extraction processes, at least 1; None = one per core (with ``engine="ray"``: the most frame
+    tasks in flight; None = twice the cluster's CPUs). ``engine``: where the frame stage runs, a local process pool
+    or Ray (``ray_address`` host:port, None = a local Ray started for the run); the output does not depend on it.
+    Raises ``IngestError`` (bad arguments, OUT in use or holding something else, a failed write under OUT) with a
+    one-line message.
     """
     out = Path(out)
     _check_arguments(recipe, out, workers)
+    if engine == "ray":
+        from mpi_data.ray_engine import RayMissing, import_ray
+
+        try:
+            import_ray()
+        except RayMissing as e:
+            raise IngestError(str(e)) from None
     files, notes = annotation_files(recipe)
     key = build_key(recipe, files, manifest_only)
     created = not out.exists()
@@ -143,7 +157,7 @@ def ingest(
         out.mkdir(parents=True, exist_ok=True)
         with exclusive_lock(out / LOCK):
             return _build(recipe, out, files, notes, key, manifest_only, workers, overwrite,
-                          progress or (lambda phase, done, total: None))
+                          progress or (lambda phase, done, total: None), engine, ray_address)
     except LockHeld as e:
         raise IngestError(str(e)) from None
     except OSError as e:
@@ -174,7 +188,8 @@ def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
 
 
 def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: dict, manifest_only: bool,
-           workers: int | None, overwrite: bool, progress: Progress) -> IngestResult:
+           workers: int | None, overwrite: bool, progress: Progress, engine: str = "local",
+           ray_address: str | None = None) -> IngestResult:
     done = _check_out(out, key, overwrite)
     if done is not None:
         return done
@@ -193,7 +208,7 @@ def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: 
         shutil.rmtree(work)
         return IngestResult(out, False, stats, stats.accepted, by_reason, [], notes)
 
-    staged, peak_rss = _phase_frames(recipe, work, workers, progress)
+    staged, peak_rss = _phase_frames(recipe, work, workers, progress, engine, ray_address)
     plan, frame_rejects, rotated = _plan_shards(staged, recipe)
     shards = _phase_shards(out, plan, recipe, progress)
 
@@ -416,7 +431,8 @@ def stage_video(root: str, video_file: str, records_json: list[str], frames: dic
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress) -> tuple[list[Path], int]:
+def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress, engine: str = "local",
+                  ray_address: str | None = None) -> tuple[list[Path], int]:
     by_video: dict[str, list[str]] = defaultdict(list)
     for rec in read_records(work / "candidates.parquet", TripletRecord):
         by_video[rec.source.video_file].append(rec.model_dump_json())
@@ -426,6 +442,13 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
     progress("frames", total - len(todo), total)
     args = [(str(recipe.ingest.root), v, by_video[v], recipe.frames.model_dump(mode="json"), recipe.shards.seed,
              str(staged[v])) for v in todo]
+    if engine == "ray" and todo:
+        from mpi_data.ray_engine import stage_videos
+
+        done = iter(range(total - len(todo) + 1, total + 1))
+        jobs = [(a[:5], staged[a[1]]) for a in args]
+        peak = stage_videos(jobs, ray_address, workers, _commit_staged, lambda: progress("frames", next(done), total))
+        return list(staged.values()), peak
     workers = workers or os.cpu_count() or 1
     peak = 0
     if workers == 1 or len(todo) <= 1:
@@ -447,6 +470,12 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
             _stop(pool)  # an error or Ctrl-C: no worker goes on writing
             raise
     return list(staged.values()), peak
+
+
+def _commit_staged(dest: Path, data: bytes) -> None:
+    """A staging file made on a Ray worker, written here as a pool worker writes its own."""
+    with naming(dest):
+        write_bytes_atomic(dest, data)
 
 
 @contextlib.contextmanager

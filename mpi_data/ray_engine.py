@@ -1,0 +1,111 @@
+"""`--engine ray`: the frame stage of `ingest` and the label phase of `autolabel` on a Ray cluster.
+
+Ray is imported here only, and only when a run asks for it, so everything else works without it installed.
+
+Frames: each video is one Ray task (one CPU, one decoder thread, spread over the nodes) that runs `stage_video` into
+a temporary file on its own node and returns the file's bytes and its worker's peak RSS; the driver commits the
+bytes to `OUT/.work/frames/<key>.parquet` exactly as the process pool's workers do. Workers therefore need ROOT
+(every node reads its videos) but not OUT, which only the driver writes. A task whose worker dies (killed, out of
+memory, its node lost) is run again by Ray; an error in the task itself is not retried and stops the run, naming the
+video. On any error or Ctrl-C the outstanding tasks are cancelled, and a rerun skips the videos already committed.
+
+Labels: Ray Data over the shard groups of the parent: each group is read where it is scheduled (SRC must be
+readable from every node), its targets are captioned by a pool of captioner actors (`map_batches`, one model per GPU
+for a local model, or CPU actors; each server-backend actor keeps `concurrency` requests in flight), and the driver
+stores every answer in the answer cache as it arrives, so caching and resume are those of the local engine.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+RAY_MISSING = "--engine ray needs Ray: pip install 'mpi-data[ray]'"
+TASK_RETRIES = 3  # runs of a frame task after its worker died, before the build stops
+
+
+class RayMissing(RuntimeError):
+    """Ray is not importable; the message is the one line to print."""
+
+
+def import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise RayMissing(RAY_MISSING) from None
+    return ray
+
+
+@contextlib.contextmanager
+def connected(address: str | None) -> Iterator:
+    """Ray, connected to the cluster at `address` (host:port, `auto`), or to a local Ray started now (None) and
+    stopped after. A process already connected (a notebook, a test) keeps its connection."""
+    ray = import_ray()
+    if ray.is_initialized():
+        yield ray
+        return
+    kwargs = {"include_dashboard": False} if address is None else {}
+    ray.init(address=address or "local", logging_level=logging.WARNING, log_to_driver=False, **kwargs)
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+# ---- ingest: one task per video ------------------------------------------------------------------------------------
+
+def stage_video_task(args: tuple) -> tuple[bytes, int]:
+    """Ray task: `stage_video` of one video into a temporary file on this node; its bytes and the peak RSS."""
+    from mpi_data.ingest import stage_video
+
+    with tempfile.TemporaryDirectory(prefix="mpi-data-stage-") as tmp:
+        dest = Path(tmp) / "staged.parquet"
+        rss = stage_video(*args, str(dest), 1)
+        return dest.read_bytes(), rss
+
+
+def stage_videos(jobs: list[tuple[tuple, Path]], address: str | None, in_flight: int | None,
+                 commit_bytes: Callable[[Path, bytes], None], on_done: Callable[[], None]) -> int:
+    """Run `stage_video_task` for every (args, destination) job on Ray and commit each result as it arrives.
+
+    At most `in_flight` tasks are submitted at once (default: twice the cluster's CPUs), so results never pile up in
+    the object store. Returns the largest peak RSS a task reported, in bytes."""
+    from mpi_data.ingest import IngestError
+
+    with connected(address) as ray:
+        from ray.exceptions import RayError, RayTaskError
+
+        remote = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False,
+                            scheduling_strategy="SPREAD")(stage_video_task)
+        limit = in_flight or max(1, 2 * int(ray.cluster_resources().get("CPU", 1)))
+        queue = list(reversed(jobs))
+        pending: dict = {}
+        peak = 0
+        try:
+            while queue or pending:
+                while queue and len(pending) < limit:
+                    args, dest = queue.pop()
+                    pending[remote.remote(args)] = (args[1], dest)
+                [ready], _ = ray.wait(list(pending), num_returns=1)
+                video, dest = pending.pop(ready)
+                try:
+                    data, rss = ray.get(ready)
+                except RayTaskError as e:
+                    raise IngestError(f"frame extraction of {video} failed: {e.cause!r}; rerun to resume the "
+                                      "build") from None
+                except RayError as e:  # its worker died more often than Ray retries, or its node was lost
+                    first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                    raise IngestError(f"frame extraction of {video} failed on the cluster: {first}; rerun to "
+                                      "resume the build") from None
+                commit_bytes(dest, data)
+                peak = max(peak, rss)
+                on_done()
+        except BaseException:
+            for ref in pending:  # an error or Ctrl-C: nothing goes on running for this build
+                ray.cancel(ref, force=True)
+            raise
+        return peak
+
