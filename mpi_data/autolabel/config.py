@@ -1,7 +1,8 @@
 """`AutolabelConfig`: what the auto-labelling stage reads, which model it asks, and what it writes.
 
 Only the fields that decide the output's bytes enter the fingerprint stored in `index.json` (`fingerprint()`): paths,
-the server URL, the key's variable name and the throughput knobs (batch size, concurrency, timeouts, retries) do not.
+the server URL, the key's variable name, the throughput knobs (batch size, concurrency, timeouts, retries) and the
+engine (local or Ray) do not.
 """
 
 from __future__ import annotations
@@ -118,6 +119,19 @@ class AutolabelConfig(BaseModel):
         list(FRAME_SLOTS), min_length=1, description="frames whose boxes may be filled"
     )
     overwrite: bool = Field(False, description="replace what `out` holds (cached model answers are kept)")
+    engine: Literal["local", "ray"] = Field(
+        "local", description="where captions are computed: local (this process) or ray (Ray Data over a cluster's "
+        "captioner actors; src must be readable from every node); the output does not depend on it"
+    )
+    ray_address: str | None = Field(
+        None, min_length=1, max_length=500,
+        description="Ray cluster to run on (host:port, or auto), with engine ray; default: start a local Ray",
+    )
+    ray_actors: int | None = Field(
+        None, ge=1, le=4096,
+        description="captioner actors with engine ray; default: one per GPU of the cluster for a local model on "
+        "GPUs, else one per CPU (openai: each keeps `concurrency` requests in flight)",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> AutolabelConfig:

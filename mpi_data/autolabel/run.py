@@ -18,6 +18,7 @@ The same parent and config give the same bytes, whether the run was interrupted 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import json
@@ -28,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mpi_data import __version__
-from mpi_data.autolabel.backend import CaptionRequest, make_captioner
+from mpi_data.autolabel.backend import Answer, CaptionRequest, make_captioner
 from mpi_data.autolabel.boxes import BoxRequest, box_slots_to_fill, with_auto_box
 from mpi_data.autolabel.cache import AnswerCache
 from mpi_data.autolabel.captions import (
@@ -341,16 +342,13 @@ def _phase_label(cfg: AutolabelConfig, src: Path, groups: list[_Group], plan: _P
     computed = 0
     progress(done, total)
     if todo_caps:
-        captioner = make_captioner(cfg)
-        try:
-            for req, ans in captioner.stream(_caption_requests(src, groups, plan, todo_caps)):
-                captions.put(req.sample_id, text=ans.text, error=ans.error, detail=ans.detail,
+        with contextlib.closing(_caption_answers(cfg, src, groups, plan, todo_caps)) as answers:
+            for sample_id, ans in answers:
+                captions.put(sample_id, text=ans.text, error=ans.error, detail=ans.detail,
                              transient=ans.transient, attempts=ans.attempts)
                 done += 1
                 computed += 1
                 progress(done, total)
-        finally:
-            captioner.close()
         captions.sync()
     if todo_boxes:
         from mpi_data.autolabel.boxes import BoxDetector
@@ -370,6 +368,34 @@ def _phase_label(cfg: AutolabelConfig, src: Path, groups: list[_Group], plan: _P
     return computed, cached
 
 
+def _caption_answers(cfg: AutolabelConfig, src: Path, groups: list[_Group], plan: _Plan,
+                     todo: set[str]) -> Iterator[tuple[str, Answer]]:
+    """(sample_id, answer) for every caption target in `todo`, as answers arrive, from this process's captioner or
+    from captioner actors on Ray (`engine`)."""
+    if cfg.engine == "ray":
+        from mpi_data.ray_engine import caption_on_ray
+
+        prompts = {sid: plan.caption_targets[sid] for sid in todo}
+        left = set(todo)
+        for sample_id, ans in caption_on_ray(cfg, src, [g.read_entry for g in groups], prompts):
+            left.discard(sample_id)
+            yield sample_id, ans
+        if left:
+            raise _no_shard(src, left)
+        return
+    captioner = make_captioner(cfg)
+    try:
+        for req, ans in captioner.stream(_caption_requests(src, groups, plan, todo)):
+            yield req.sample_id, ans
+    finally:
+        captioner.close()
+
+
+def _no_shard(src: Path, left: set[str]) -> ValueError:
+    return ValueError(f"{len(left)} manifest samples are in no shard (e.g. {sorted(left)[0]}); run "
+                      f"`mpi-data validate {src}`")
+
+
 def _caption_requests(src: Path, groups: list[_Group], plan: _Plan, todo: set[str]) -> Iterator[CaptionRequest]:
     left = set(todo)
     for group in groups:
@@ -381,8 +407,7 @@ def _caption_requests(src: Path, groups: list[_Group], plan: _Plan, todo: set[st
                 yield CaptionRequest(rec.sample_id, plan.caption_targets[rec.sample_id], images["init"],
                                      images["final"])
     if left:
-        raise ValueError(f"{len(left)} manifest samples are in no shard (e.g. {sorted(left)[0]}); run "
-                         f"`mpi-data validate {src}`")
+        raise _no_shard(src, left)
 
 
 def _box_requests(src: Path, groups: list[_Group], plan: _Plan, todo: set[tuple[str, str]],
