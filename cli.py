@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -42,7 +43,8 @@ def main(
 
 
 def _fail(message: str) -> None:
-    console.print(f"[bold red]error:[/] {message}", soft_wrap=True, markup=True, highlight=False)
+    # the message is text: brackets in it (`mpi-data[ray]`, a JSON path) are printed, not read as markup
+    console.print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True, markup=True, highlight=False)
     raise typer.Exit(1)
 
 
@@ -102,7 +104,9 @@ def ingest(
     shard_samples: Annotated[int | None, _recipe_option(ShardConfig, "shard_samples")] = None,
     shard_bytes: Annotated[int | None, _recipe_option(ShardConfig, "shard_bytes")] = None,
     seed: Annotated[int | None, _recipe_option(ShardConfig, "seed")] = None,
-    workers: Annotated[int | None, typer.Option(help="video decoding processes, at least 1", show_default="one per core")] = None,
+    workers: Annotated[int | None, typer.Option(help="video decoding processes, at least 1 (--engine ray: most tasks in flight, default twice the cluster's CPUs)", show_default="one per core")] = None,
+    engine: Annotated[Literal["local", "ray"], typer.Option(help="where videos are decoded: local (a process pool) or ray (one Ray task per video on a cluster; ROOT must be readable from every node, OUT only from here); the output is the same")] = "local",
+    ray_address: Annotated[str | None, typer.Option(help="Ray cluster to run on with --engine ray (host:port, or auto)", show_default="start a local Ray")] = None,
     manifest_only: Annotated[bool, typer.Option(help="read annotations only: manifest, rejects and index")] = False,
     overwrite: Annotated[
         bool, typer.Option(help="replace a build of another recipe in OUT (never a folder that holds no build)")
@@ -138,7 +142,7 @@ def ingest(
     try:
         with _Bars() as bars:
             result = run_ingest(cfg, out, manifest_only=manifest_only, workers=workers, overwrite=overwrite,
-                                progress=bars.update)
+                                progress=bars.update, engine=engine, ray_address=ray_address)
     except (AnnotationError, FileNotFoundError, IngestError) as e:
         _fail(str(e))
     except KeyboardInterrupt:
@@ -288,6 +292,9 @@ def autolabel(
     boxes: Annotated[bool, typer.Option(help=_autolabel_help("boxes"))] = False,
     detector: Annotated[str | None, typer.Option(help=_autolabel_help("detector"))] = None,
     box_threshold: Annotated[float | None, typer.Option(help=_autolabel_help("box_threshold"))] = None,
+    engine: Annotated[Literal["local", "ray"] | None, typer.Option(help=_autolabel_help("engine"))] = None,
+    ray_address: Annotated[str | None, typer.Option(help=_autolabel_help("ray_address"))] = None,
+    ray_actors: Annotated[int | None, typer.Option(help=_autolabel_help("ray_actors"))] = None,
     config: Annotated[Path | None, typer.Option(help="TOML file with any other autolabel setting")] = None,
     overwrite: Annotated[bool, typer.Option(help=_autolabel_help("overwrite"))] = False,
 ) -> None:
@@ -298,6 +305,7 @@ def autolabel(
 
     from mpi_data.autolabel import AutolabelConfig, OutputExists
     from mpi_data.autolabel import autolabel as run_autolabel
+    from mpi_data.ray_engine import RayMissing
 
     values = {}
     if config is not None:
@@ -306,7 +314,8 @@ def autolabel(
     given = {"model": model, "backend": backend, "mode": mode, "prompt": prompt, "image_mode": image_mode,
              "batch_size": batch_size, "device": device, "dtype": dtype, "url": url, "api_key_env": api_key_env,
              "concurrency": concurrency, "timeout_s": timeout_s, "max_retries": max_retries, "fraction": fraction,
-             "boxes": boxes or None, "detector": detector, "box_threshold": box_threshold}
+             "boxes": boxes or None, "detector": detector, "box_threshold": box_threshold, "engine": engine,
+             "ray_address": ray_address, "ray_actors": ray_actors}
     values.update({k: v for k, v in given.items() if v is not None})
     try:
         cfg = AutolabelConfig(src=src, out=out, overwrite=overwrite, **values)
@@ -315,7 +324,7 @@ def autolabel(
     with _Bars() as bars:
         try:
             result = run_autolabel(cfg, progress=lambda d, t: bars.update("autolabel", d, t))
-        except (OutputExists, ValueError, FileNotFoundError) as e:
+        except (OutputExists, ValueError, FileNotFoundError, RayMissing) as e:
             _fail(str(e))
     if result.up_to_date:
         console.print(f"{out} is already labelled with this configuration: nothing to do")

@@ -143,6 +143,8 @@ def ingest(
     """
     out = Path(out)
     _check_arguments(recipe, out, workers)
+    if engine == "local" and ray_address:
+        raise IngestError(f"--ray-address {ray_address}: a setting of --engine ray")
     if engine == "ray":
         from mpi_data.ray_engine import RayMissing, import_ray
 

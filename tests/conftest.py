@@ -11,6 +11,8 @@ import pytest
 
 from mpi_data.synth import SynthConfig, generate
 
+pytest_plugins = ["tests.ray_cluster"]  # the `ray_cluster` session fixture: two Ray nodes on this machine
+
 SMALL = {"num_videos": 2, "video_seconds": 40}
 VAL_FRACTION = 0.3  # puts one of the two synthetic videos (seed 0) in val
 

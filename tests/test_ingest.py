@@ -117,10 +117,14 @@ def tree_digest(out: Path) -> dict[str, str]:
             for p in sorted(out.rglob("*")) if p.is_file() and p.name != "inspect.png"}
 
 
-def test_same_bytes_whatever_the_worker_count(synth, builds, tmp_path):
-    ref = builds("clips")
+@pytest.mark.parametrize("engine", ["local", "ray"])
+def test_same_bytes_whatever_the_worker_count_and_engine(synth, builds, tmp_path, request, engine):
+    ref = builds("clips")  # local, 2 workers
     recipe = Recipe(ingest=IngestConfig(root=synth.root, videos="clips", val_fraction=VAL_FRACTION))
-    ingest(recipe, tmp_path / "one", workers=1)
+    if engine == "local":
+        ingest(recipe, tmp_path / "one", workers=1)
+    else:  # a task per video on two Ray nodes
+        ingest(recipe, tmp_path / "one", engine="ray", ray_address=request.getfixturevalue("ray_cluster").address)
     assert tree_digest(tmp_path / "one") == tree_digest(ref)
 
 

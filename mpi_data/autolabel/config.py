@@ -147,6 +147,8 @@ class AutolabelConfig(BaseModel):
                              "boxes=True")
         if "{noun}" not in self.box_prompt:
             raise ValueError(f"box_prompt {self.box_prompt!r} must contain {{noun}}, e.g. 'a photo of a {{noun}}'")
+        if self.engine == "local" and (self.ray_address or self.ray_actors):
+            raise ValueError("ray_address and ray_actors are settings of engine 'ray' (--engine ray)")
         if len(set(self.box_slots)) != len(self.box_slots):
             raise ValueError(f"box_slots lists a slot twice: {self.box_slots}")
         return self

@@ -117,6 +117,10 @@ class AutolabelResult:
 def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> AutolabelResult:
     """Write cfg.out: cfg.src with auto captions (and boxes) and lineage; see the module docstring for the phases."""
     progress = progress or (lambda done, total: None)
+    if cfg.engine == "ray":
+        from mpi_data.ray_engine import import_ray
+
+        import_ray()  # RayMissing, with the line to print, before anything is written
     src, out = Path(cfg.src), Path(cfg.out)
     parent, parent_sha = _read_parent(src)
     _check_paths(src, out)
