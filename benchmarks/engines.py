@@ -1,0 +1,120 @@
+"""The same ingest build with the local process pool and with Ray (`--engine ray`): samples/s, peak RSS per worker.
+
+    python benchmarks/engines.py [--videos 4] [--seconds 20] [--repeat 3] [--cpus 2]
+
+A synthetic root (kept under --work) is built from scratch by each method in a fresh process: `local` is the process
+pool with --cpus workers, `ray` a local Ray started with --cpus CPUs in that process before the build (its start-up
+is timed apart, and is not in the build time). Runs are paired: each repeat runs every method back to back and the
+ratio ray/local of build times is taken within the repeat, then its min and median over the repeats printed. Peak RSS
+is each frame worker's own `ru_maxrss` (a pool process, or a Ray worker process, which imports Ray's runtime as
+well), the largest over the build. Every build's output tree is hashed: the methods must write the same bytes.
+
+The local Ray is kept on the loopback interface (`RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0` makes a single-node Ray
+use 127.0.0.1 instead of the machine's outward address), so the figures do not depend on a network.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _tree_sha(out: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(out.rglob("*")):
+        if p.is_file():
+            h.update(p.relative_to(out).as_posix().encode() + b"\0" + hashlib.sha256(p.read_bytes()).digest())
+    return h.hexdigest()
+
+
+def _child(method: str, root: str, out: str, cpus: int) -> dict:
+    """One build in this (fresh) process."""
+    import shutil
+
+    from mpi_data.ingest import ingest
+    from mpi_data.records import IngestConfig, Recipe
+
+    shutil.rmtree(out, ignore_errors=True)
+    recipe = Recipe(ingest=IngestConfig(root=Path(root)))
+    start_s = 0.0
+    if method == "ray":
+        import ray
+
+        t = time.perf_counter()
+        ray.init(address="local", num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+        start_s = time.perf_counter() - t
+        kwargs = {"engine": "ray"}
+    else:
+        kwargs = {"workers": cpus}
+    t = time.perf_counter()
+    result = ingest(recipe, Path(out), **kwargs)
+    seconds = time.perf_counter() - t
+    return {"seconds": seconds, "start_s": start_s, "samples": result.accepted,
+            "rss_mb": result.peak_worker_rss / 2**20, "sha256": _tree_sha(Path(out))}
+
+
+# The build methods compared. A method is a name `_child` knows; a comparison of where ROOT is read from (an object
+# store against local disk) adds its methods here and a branch in `_child` that points the recipe at that copy.
+METHODS = ("local", "ray")
+
+
+def run(method: str, root: Path, out: Path, cpus: int) -> dict:
+    code = (f"import json, sys; sys.path[:0] = [{str(ROOT)!r}, {str(ROOT / 'benchmarks')!r}]; import engines as b; "
+            f"print(json.dumps(b._child({method!r}, {str(root)!r}, {str(out)!r}, {cpus})))")
+    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0",
+           "PYTHONPATH": str(ROOT)}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT)
+    if res.returncode:
+        raise SystemExit(f"{method} build failed:\n{res.stderr}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--videos", type=int, default=4)
+    ap.add_argument("--seconds", type=float, default=20)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--cpus", type=int, default=2, help="pool workers, and CPUs of the local Ray")
+    ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "mpi-data-bench-engines")
+    args = ap.parse_args()
+    from mpi_data.synth import SynthConfig, generate
+
+    root = args.work / f"root-{args.videos}-{args.seconds:g}"
+    if not (root / "synth_truth.json").exists():
+        t = time.perf_counter()
+        generate(SynthConfig(root=root, num_videos=args.videos, video_seconds=args.seconds))
+        print(f"generated {args.videos} videos in {time.perf_counter() - t:.0f} s", flush=True)
+    runs: dict[str, list[dict]] = {m: [] for m in METHODS}
+    for i in range(args.repeat):
+        for m in METHODS:
+            runs[m].append(run(m, root, args.work / f"out-{m}", args.cpus))
+        r = {m: runs[m][-1] for m in METHODS}
+        print(f"repeat {i + 1}: " + ", ".join(f"{m} {x['seconds']:.2f} s" for m, x in r.items()), flush=True)
+    shas = {x["sha256"] for m in METHODS for x in runs[m]}
+    samples = runs["local"][0]["samples"]
+    print(f"\n{samples} samples from {args.videos} videos, {args.cpus} CPUs, {args.repeat} paired repeats; "
+          f"outputs identical: {'yes' if len(shas) == 1 else 'NO'}")
+    print(f"{'method':>7} {'samples/s (median)':>19} {'peak RSS/worker MB':>19} {'Ray start s':>12}")
+    for m in METHODS:
+        xs = runs[m]
+        sps = statistics.median(x["samples"] / x["seconds"] for x in xs)
+        start = f"{statistics.median(x['start_s'] for x in xs):.2f}" if m == "ray" else "-"
+        print(f"{m:>7} {sps:>19.1f} {max(x['rss_mb'] for x in xs):>19.0f} {start:>12}")
+    ratios = [r["seconds"] / loc["seconds"] for r, loc in zip(runs["ray"], runs["local"], strict=True)]
+    print(f"build time ray / local: min {min(ratios):.2f}, median {statistics.median(ratios):.2f}")
+    if len(shas) != 1:
+        raise SystemExit("the engines wrote different bytes")
+
+
+if __name__ == "__main__":
+    main()
