@@ -63,8 +63,9 @@ def _ray_start(args: list[str], env: dict) -> int:
 
 def start_cluster(temp_dir: Path, nodes: int = 2) -> RayCluster:
     port = _free_port()
-    # workers import the package from this checkout; no usage report, no dashboard
-    env = {**os.environ, "PYTHONPATH": str(REPO), "RAY_USAGE_STATS_ENABLED": "0"}
+    # workers import the package from this checkout; no usage report; no token authentication, which a head node
+    # otherwise turns on when a local `ray.init()` has left a token in ~/.ray (the second node then cannot join)
+    env = {**os.environ, "PYTHONPATH": str(REPO), "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "disabled"}
     cluster = RayCluster(f"{HOST}:{port}", temp_dir)
     try:
         cluster.groups.append(_ray_start(["--head", f"--port={port}", "--include-dashboard=false",

@@ -57,6 +57,8 @@ RULES = [
     Rule(r"vllm serve .*", skip="an external GPU server; the client side runs against a loopback server below"),
     Rule(r"python benchmarks/\S+\.py.*", skip="benchmarks run for minutes; each times our code against its baseline"),
     Rule(r"pip install .*|apt-get install .*", skip="installs packages; `make setup` installs the same"),
+    Rule(r"ray start .*", skip="starts a cluster; tests/ray_cluster.py starts a two-node one the same way, and the "
+                              "--engine ray commands below run on it"),
     Rule(r"mpi-data eval metaworld .*", skip="an hour of CPU at these sizes; tests/eval/test_cli_metaworld.py runs "
                                             "the command at 1 task x 5 demos x 5 episodes"),
     Rule(r"mpi-data (synth|ingest|validate|inspect|probe|schema) .*"),
@@ -150,8 +152,11 @@ RUN = [(i, c) for i, c in enumerate(COMMANDS) if rule_for(c).skip is None]
 
 
 @pytest.mark.parametrize("command", [c for _, c in RUN], ids=[f"{i}:{c[:60]}" for i, c in RUN])
-def test_readme_command_runs_as_written(command, places, hf_cache, tmp_path):
+def test_readme_command_runs_as_written(command, places, hf_cache, tmp_path, request):
     args = _bind(command, places, tmp_path)
+    if "--ray-address" in args:  # the cluster's head: two Ray nodes on this machine
+        head = request.getfixturevalue("ray_cluster").address
+        args = [head if a == "HEAD:6379" else a for a in args]
     env = {"HF_HUB_CACHE": str(hf_cache), "HF_HUB_OFFLINE": "1"}
     if " train " in f" {command} ":
         args += TINY_TRAIN
