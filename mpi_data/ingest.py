@@ -5,7 +5,9 @@ up where it stopped and ends byte-identical to an uninterrupted one:
 
 1. annotations  `.work/candidates.parquet`, `.work/annotation_rejects.parquet`, `.work/annotations.json` (last)
 2. frames       `.work/frames/<video key>.parquet`: one file per video, its samples (one row group each) and, in the
-                file metadata, its rejects; videos already staged are skipped; one video per task in a process pool
+                file metadata, its rejects; videos already staged are skipped; one video per task in a process pool,
+                or per Ray task with `engine="ray"` (`mpi_data.ray_engine`: the task returns the file, this process
+                writes it)
 3. shards       samples in a seeded global order (a hash of seed and sample_id, so videos mix) cut per split into
                 `parquet/` and `wds/` shards; a shard already on disk is kept
 4. finish       `manifest.parquet`, `rejects.parquet`, `README.md` + contact sheet, and `index.json` last

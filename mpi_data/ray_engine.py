@@ -141,18 +141,21 @@ class CaptionActor:
         return out
 
 
+_PROMPTS: dict[str, dict[str, str]] = {}  # per worker process: the run's prompts, fetched once, by object id
+
+
 def _read_targets(src: str, prompts_ref) -> Callable[[dict], list[dict]]:
     """Ray Data `flat_map`: one shard group of the parent -> a row per caption target it holds, with its images."""
-    cache: dict = {}
 
     def read(item: dict) -> list[dict]:
         import ray
 
         from mpi_data.shards.index import ShardEntry, read_samples
 
-        if "prompts" not in cache:
-            cache["prompts"] = ray.get(prompts_ref)
-        prompts = cache["prompts"]
+        key = prompts_ref.hex()
+        if key not in _PROMPTS:
+            _PROMPTS[key] = ray.get(prompts_ref)
+        prompts = _PROMPTS[key]
         entry = ShardEntry.model_validate_json(item["entry"])
         return [{"sample_id": rec.sample_id, "prompt": prompts[rec.sample_id], "init": images["init"],
                  "final": images["final"]}
