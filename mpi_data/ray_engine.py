@@ -170,13 +170,14 @@ def caption_on_ray(cfg, src: Path, entries: list, prompts: dict[str, str]) -> It
     from mpi_data.autolabel.captions import Failure
     from mpi_data.shards.index import CorruptShard
 
+    # the command's own bar shows the progress and an error is raised here as one line, so Ray Data's log (which
+    # prints a task's traceback) stays quiet unless the user sets its level
+    os.environ.setdefault("RAY_DATA_LOG_LEVEL", "CRITICAL")
     with connected(cfg.ray_address) as ray:
-        from ray.exceptions import RayTaskError
-
-        logging.getLogger("ray.data").setLevel(logging.ERROR)  # the command's own bar shows the progress
         ctx = ray.data.DataContext.get_current()
         ctx.enable_progress_bars = False
         ctx.print_on_execution_start = False
+        ctx.raise_original_map_exception = True  # a bad shard surfaces as our CorruptShard, not Ray's wrapper
         resources = ray.cluster_resources()
         gpus = int(resources.get("GPU", 0)) if cfg.backend == "transformers" and cfg.device != "cpu" else 0
         actors = cfg.ray_actors or gpus or max(1, int(resources.get("CPU", 1)))
@@ -196,7 +197,5 @@ def caption_on_ray(cfg, src: Path, entries: list, prompts: dict[str, str]) -> It
                 error = row["error"]
                 yield str(row["sample_id"]), Answer(text=row["text"], error=None if error is None else Failure(error),
                                                     detail=str(row["detail"]), attempts=int(row["attempts"]))
-        except RayTaskError as e:
-            if isinstance(e.cause, CorruptShard):
-                raise CorruptShard(f"{src}: {e.cause}; run `mpi-data validate {src}`") from None
-            raise
+        except CorruptShard as e:
+            raise CorruptShard(f"{src}: {e}; run `mpi-data validate {src}`") from None

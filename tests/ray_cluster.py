@@ -82,7 +82,9 @@ def start_cluster(temp_dir: Path, nodes: int = 2) -> RayCluster:
 def ray_cluster():
     # a short folder of its own: Ray's socket paths must stay under the 107 bytes of a Unix socket name
     temp_dir = Path(tempfile.mkdtemp(prefix="ray-test-"))
-    cluster = start_cluster(temp_dir)
-    yield cluster
-    cluster.stop()
-    shutil.rmtree(temp_dir, ignore_errors=True)
+    try:
+        cluster = start_cluster(temp_dir)
+        yield cluster
+        cluster.stop()
+    finally:
+        shutil.rmtree(temp_dir, ignore_errors=True)
