@@ -111,7 +111,6 @@ def stage_videos(jobs: list[tuple[tuple, Path]], address: str | None, in_flight:
         return peak
 
 
-
 # ---- autolabel: captioner actors over Ray Data ---------------------------------------------------------------------
 
 ANSWER_FIELDS = ("sample_id", "text", "error", "detail", "attempts")
