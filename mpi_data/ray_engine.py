@@ -196,5 +196,5 @@ def caption_on_ray(cfg, src: Path, entries: list, prompts: dict[str, str]) -> It
                 error = row["error"]
                 yield str(row["sample_id"]), Answer(text=row["text"], error=None if error is None else Failure(error),
                                                     detail=str(row["detail"]), attempts=int(row["attempts"]))
-        except CorruptShard as e:
-            raise CorruptShard(f"{src}: {e}; run `mpi-data validate {src}`") from None
+        except CorruptShard as e:  # raised as Ray's RayTaskError(CorruptShard): its own text is a traceback
+            raise CorruptShard(f"{src}: {getattr(e, 'cause', e)}; run `mpi-data validate {src}`") from None

@@ -5,6 +5,7 @@ rerun (only what it lacks is asked), and one line when Ray is missing."""
 from __future__ import annotations
 
 import hashlib
+import shutil
 import sys
 
 import pytest
@@ -53,6 +54,23 @@ def test_ray_engine_gives_the_local_bytes_and_shares_the_cache(source, ray_clust
     assert files(tmp_path / "ray") == files(tmp_path / "local")
     report = validate(tmp_path / "ray")
     assert report.ok, dict(report.errors)
+
+
+def test_a_damaged_parent_shard_is_one_line_naming_it(source, ray_cluster, tmp_path):
+    src = tmp_path / "src"
+    shutil.copytree(source, src)
+    shard = sorted((src / "parquet").glob("train-*.parquet"))[1]
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    with FakeChatServer(answer_from_images) as srv:
+        res = CliRunner().invoke(app, ["autolabel", str(src), str(tmp_path / "out"), "--backend", "openai", "--url",
+                                       srv.url, "--model", "m", "--engine", "ray", "--ray-address",
+                                       ray_cluster.address])
+    assert res.exit_code == 1
+    lines = [line for line in res.output.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and f"parquet/{shard.name}: sha256 differs from index.json" in lines[0], res.output
+    assert "Traceback" not in res.output
 
 
 def test_without_ray_the_engine_is_refused_with_one_line(source, tmp_path, monkeypatch):
