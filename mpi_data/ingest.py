@@ -5,7 +5,9 @@ up where it stopped and ends byte-identical to an uninterrupted one:
 
 1. annotations  `.work/candidates.parquet`, `.work/annotation_rejects.parquet`, `.work/annotations.json` (last)
 2. frames       `.work/frames/<video key>.parquet`: one file per video, its samples (one row group each) and, in the
-                file metadata, its rejects; videos already staged are skipped; one video per task in a process pool
+                file metadata, its rejects; videos already staged are skipped; one video per task in a process pool,
+                or per Ray task with `engine="ray"` (`mpi_data.ray_engine`: the task returns the file, this process
+                writes it)
 3. shards       samples in a seeded global order (a hash of seed and sample_id, so videos mix) cut per split into
                 `parquet/` and `wds/` shards; a shard already on disk is kept
 4. finish       `manifest.parquet`, `rejects.parquet`, `README.md` + contact sheet, and `index.json` last
@@ -29,6 +31,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Literal
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -47,6 +50,7 @@ from mpi_data.io import (
     remove_stale_temps,
     sha256_file,
     temp_path,
+    write_bytes_atomic,
     write_json_atomic,
 )
 from mpi_data.records import SCHEMA_VERSION, FramesConfig, Recipe, Reject, TripletRecord
@@ -133,16 +137,30 @@ def ingest(
     workers: int | None = None,
     overwrite: bool = False,
     progress: Progress | None = None,
+    engine: Literal["local", "ray"] = "local",
+    ray_address: str | None = None,
 ) -> IngestResult:
     """Build OUT from the recipe; see the module docstring for the phases and what a rerun does.
 
     ``out`` is a folder or a URL (see `_ingest_to_url`). ``workers``: frame-extraction processes, at least 1;
-    None = one per core. Raises ``IngestError`` (bad arguments, OUT in use or holding something else, a failed
-    write under OUT) with a one-line message.
+    None = one per core (with ``engine="ray"``: the most frame tasks in flight; None = twice the cluster's CPUs).
+    ``engine``: where the frame stage runs, a local process pool or Ray (``ray_address`` host:port, None = a local
+    Ray started for the run); the output does not depend on it. Raises ``IngestError`` (bad arguments, OUT in use or
+    holding something else, a failed write under OUT) with a one-line message.
     """
+    if engine == "local" and ray_address:
+        raise IngestError(f"--ray-address {ray_address}: a setting of --engine ray")
+    if engine == "ray":
+        from mpi_data.ray_engine import RayMissing, import_ray
+
+        try:
+            import_ray()
+        except RayMissing as e:
+            raise IngestError(str(e)) from None
     if is_url(str(out)):
         return _ingest_to_url(recipe, str(out), manifest_only=manifest_only, workers=workers, overwrite=overwrite,
-                              progress=progress or (lambda phase, done, total: None))
+                              progress=progress or (lambda phase, done, total: None), engine=engine,
+                              ray_address=ray_address)
     out = Path(out)
     _check_arguments(recipe, out, workers)
     files, notes = annotation_files(recipe)
@@ -152,7 +170,7 @@ def ingest(
         out.mkdir(parents=True, exist_ok=True)
         with exclusive_lock(out / LOCK):
             return _build(recipe, out, files, notes, key, manifest_only, workers, overwrite,
-                          progress or (lambda phase, done, total: None))
+                          progress or (lambda phase, done, total: None), engine, ray_address)
     except LockHeld as e:
         raise IngestError(str(e)) from None
     except OSError as e:
@@ -167,7 +185,7 @@ def ingest(
 
 
 def _ingest_to_url(recipe: Recipe, url: str, *, manifest_only: bool, workers: int | None, overwrite: bool,
-                   progress: Progress) -> IngestResult:
+                   progress: Progress, engine: str, ray_address: str | None) -> IngestResult:
     """A build whose OUT is a URL: made in a local staging folder (`storage.staging`; a killed run resumes there),
     then uploaded file by file, each whole, `index.json` last (`storage.build_remote`). The remote prefix is judged
     as a local OUT is: a finished build of the same key is up to date, one of another key is replaced only with
@@ -190,7 +208,8 @@ def _ingest_to_url(recipe: Recipe, url: str, *, manifest_only: bool, workers: in
                           "choose an empty or new prefix")
     # what is there is ours: a replaced build, or an upload that stopped before its index; the new one replaces it
     result = build_remote(url, lambda local: ingest(recipe, local, manifest_only=manifest_only, workers=workers,
-                                                    overwrite=overwrite, progress=progress),
+                                                    overwrite=overwrite, progress=progress, engine=engine,
+                                                    ray_address=ray_address),
                           [n for n in OUTPUTS if n != WORK], clear_first=bool(present))
     result.out = url
     return result
@@ -233,7 +252,8 @@ def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
 
 
 def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: dict, manifest_only: bool,
-           workers: int | None, overwrite: bool, progress: Progress) -> IngestResult:
+           workers: int | None, overwrite: bool, progress: Progress, engine: str = "local",
+           ray_address: str | None = None) -> IngestResult:
     done = _check_out(out, key, overwrite)
     if done is not None:
         return done
@@ -252,7 +272,7 @@ def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: 
         shutil.rmtree(work)
         return IngestResult(out, False, stats, stats.accepted, by_reason, [], notes)
 
-    staged, peak_rss = _phase_frames(recipe, work, workers, progress)
+    staged, peak_rss = _phase_frames(recipe, work, workers, progress, engine, ray_address)
     plan, frame_rejects, rotated = _plan_shards(staged, recipe)
     shards = _phase_shards(out, plan, recipe, progress)
 
@@ -475,7 +495,8 @@ def stage_video(root: str, video_file: str, records_json: list[str], frames: dic
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress) -> tuple[list[Path], int]:
+def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress, engine: str = "local",
+                  ray_address: str | None = None) -> tuple[list[Path], int]:
     by_video: dict[str, list[str]] = defaultdict(list)
     for rec in read_records(work / "candidates.parquet", TripletRecord):
         by_video[rec.source.video_file].append(rec.model_dump_json())
@@ -485,6 +506,13 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
     progress("frames", total - len(todo), total)
     args = [(str(recipe.ingest.root), v, by_video[v], recipe.frames.model_dump(mode="json"), recipe.shards.seed,
              str(staged[v])) for v in todo]
+    if engine == "ray" and todo:
+        from mpi_data.ray_engine import stage_videos
+
+        done = iter(range(total - len(todo) + 1, total + 1))
+        jobs = [(a[:5], staged[a[1]]) for a in args]
+        peak = stage_videos(jobs, ray_address, workers, _commit_staged, lambda: progress("frames", next(done), total))
+        return list(staged.values()), peak
     workers = workers or os.cpu_count() or 1
     peak = 0
     if workers == 1 or len(todo) <= 1:
@@ -494,7 +522,8 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
     else:
         ctx = get_context("forkserver")  # workers fork from a clean server with the modules already imported
         ctx.set_forkserver_preload(["mpi_data.ingest"])
-        pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_worker_init)
+        pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_worker_init,
+                                   initargs=(dict(os.environ),))
         try:
             with _deferred_sigint():  # workers start during the submits: stop only once all are known
                 futures = [pool.submit(_stage_task, a) for a in args]
@@ -506,6 +535,12 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
             _stop(pool)  # an error or Ctrl-C: no worker goes on writing
             raise
     return list(staged.values()), peak
+
+
+def _commit_staged(dest: Path, data: bytes) -> None:
+    """A staging file made on a Ray worker, written here as a pool worker writes its own."""
+    with naming(dest):
+        write_bytes_atomic(dest, data)
 
 
 @contextlib.contextmanager
@@ -534,7 +569,11 @@ def _stop(pool: ProcessPoolExecutor) -> None:
         proc.join(timeout=2)
 
 
-def _worker_init() -> None:
+def _worker_init(environ: dict[str, str]) -> None:
+    """A worker forks from the fork server, which keeps the environment of the moment it started: take the
+    parent's of now (object-store credentials and endpoints set since then, for instance)."""
+    os.environ.clear()
+    os.environ.update(environ)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the pool
 
 

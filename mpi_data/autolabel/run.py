@@ -23,6 +23,7 @@ resumes, and is published with `index.json` last.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import hashlib
@@ -34,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mpi_data import __version__
-from mpi_data.autolabel.backend import CaptionRequest, make_captioner
+from mpi_data.autolabel.backend import Answer, CaptionRequest, make_captioner
 from mpi_data.autolabel.boxes import BoxRequest, box_slots_to_fill, with_auto_box
 from mpi_data.autolabel.cache import AnswerCache
 from mpi_data.autolabel.captions import (
@@ -123,6 +124,10 @@ class AutolabelResult:
 def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> AutolabelResult:
     """Write cfg.out: cfg.src with auto captions (and boxes) and lineage; see the module docstring for the phases."""
     progress = progress or (lambda done, total: None)
+    if cfg.engine == "ray":
+        from mpi_data.ray_engine import import_ray
+
+        import_ray()  # RayMissing, with the line to print, before anything is written
     src, out = normalize(cfg.src), normalize(cfg.out)
     parent, parent_sha = _read_parent(src)
     _check_paths(src, out)
@@ -413,16 +418,13 @@ def _phase_label(cfg: AutolabelConfig, src: Path, groups: list[_Group], plan: _P
     computed = 0
     progress(done, total)
     if todo_caps:
-        captioner = make_captioner(cfg)
-        try:
-            for req, ans in captioner.stream(_caption_requests(src, groups, plan, todo_caps)):
-                captions.put(req.sample_id, text=ans.text, error=ans.error, detail=ans.detail,
+        with contextlib.closing(_caption_answers(cfg, src, groups, plan, todo_caps)) as answers:
+            for sample_id, ans in answers:
+                captions.put(sample_id, text=ans.text, error=ans.error, detail=ans.detail,
                              transient=ans.transient, attempts=ans.attempts)
                 done += 1
                 computed += 1
                 progress(done, total)
-        finally:
-            captioner.close()
         captions.sync()
     if todo_boxes:
         from mpi_data.autolabel.boxes import BoxDetector
@@ -442,6 +444,34 @@ def _phase_label(cfg: AutolabelConfig, src: Path, groups: list[_Group], plan: _P
     return computed, cached
 
 
+def _caption_answers(cfg: AutolabelConfig, src: Path, groups: list[_Group], plan: _Plan,
+                     todo: set[str]) -> Iterator[tuple[str, Answer]]:
+    """(sample_id, answer) for every caption target in `todo`, as answers arrive, from this process's captioner or
+    from captioner actors on Ray (`engine`)."""
+    if cfg.engine == "ray":
+        from mpi_data.ray_engine import caption_on_ray
+
+        prompts = {sid: plan.caption_targets[sid] for sid in todo}
+        left = set(todo)
+        for sample_id, ans in caption_on_ray(cfg, src, [g.read_entry for g in groups], prompts):
+            left.discard(sample_id)
+            yield sample_id, ans
+        if left:
+            raise _no_shard(src, left)
+        return
+    captioner = make_captioner(cfg)
+    try:
+        for req, ans in captioner.stream(_caption_requests(src, groups, plan, todo)):
+            yield req.sample_id, ans
+    finally:
+        captioner.close()
+
+
+def _no_shard(src: Path, left: set[str]) -> ValueError:
+    return ValueError(f"{len(left)} manifest samples are in no shard (e.g. {sorted(left)[0]}); run "
+                      f"`mpi-data validate {src}`")
+
+
 def _caption_requests(src: Path, groups: list[_Group], plan: _Plan, todo: set[str]) -> Iterator[CaptionRequest]:
     left = set(todo)
     for group in groups:
@@ -453,8 +483,7 @@ def _caption_requests(src: Path, groups: list[_Group], plan: _Plan, todo: set[st
                 yield CaptionRequest(rec.sample_id, plan.caption_targets[rec.sample_id], images["init"],
                                      images["final"])
     if left:
-        raise ValueError(f"{len(left)} manifest samples are in no shard (e.g. {sorted(left)[0]}); run "
-                         f"`mpi-data validate {src}`")
+        raise _no_shard(src, left)
 
 
 def _box_requests(src: Path, groups: list[_Group], plan: _Plan, todo: set[tuple[str, str]],
