@@ -79,7 +79,8 @@ def start_cluster(temp_dir: Path, nodes: int = 2) -> RayCluster:
 
 
 @pytest.fixture(scope="session")
-def ray_cluster():
+def ray_cluster(s3):
+    # after the S3 endpoint: the nodes keep the environment they start with, and their workers reach the endpoint
     # a short folder of its own: Ray's socket paths must stay under the 107 bytes of a Unix socket name
     temp_dir = Path(tempfile.mkdtemp(prefix="ray-test-"))
     try:

@@ -51,10 +51,11 @@ def test_s3_root_to_s3_build_on_ray_then_validate_and_train_from_s3(s3, ray_clus
     assert _objects(out) == _files(builds("clips"))
 
     res = _cli("validate", out, env=env)
-    assert "ok" in res.stdout.lower()
+    assert f"{out} is valid" in " ".join((res.stdout + res.stderr).split())
 
     run = tmp_path / "run"
-    _cli("train", "--shards", out, "--config", "pipelines/mpi-tiny.toml", "--run-dir", str(run), "--max-steps", "2",
+    res = _cli("train", "--shards", out, "--config", "pipelines/mpi-tiny.toml", "--run-dir", str(run), "--max-steps", "2",
          "--batch-size", "2", "--effective-batch", "2", "--num-workers", "0", "--device", "cpu", env=env)
     losses = [m["loss"] for m in map(json.loads, (run / "metrics.jsonl").read_text().splitlines()) if "loss" in m]
-    assert len(losses) == 2 and all(x == x and abs(x) < 1e6 for x in losses)  # two steps, finite losses
+    assert "trained 2/2 steps" in " ".join((res.stdout + res.stderr).split())
+    assert losses and all(x == x and abs(x) < 1e6 for x in losses)  # finite losses
