@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -42,7 +43,8 @@ def main(
 
 
 def _fail(message: str) -> None:
-    console.print(f"[bold red]error:[/] {message}", soft_wrap=True, markup=True, highlight=False)
+    # the message is text: brackets in it ("mpi-data[s3]", "[Errno 2]", a JSON path) are printed, not read as markup
+    console.print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True, markup=True, highlight=False)
     raise typer.Exit(1)
 
 
@@ -81,11 +83,13 @@ def synth(
 
 @app.command()
 def ingest(
-    root: Annotated[Path, typer.Argument(metavar="ROOT", help="Ego4D root, as written by the Ego4D CLI")],
-    out: Annotated[Path, typer.Argument(metavar="OUT", help="output folder of the build")],
+    root: Annotated[str, typer.Argument(metavar="ROOT", help="Ego4D root, as written by the Ego4D CLI: a folder or "
+                                        "a URL (s3://bucket/prefix)")],
+    out: Annotated[str, typer.Argument(metavar="OUT", help="output folder of the build, or a URL: built in a local "
+                                       "staging folder, then uploaded with index.json last")],
     recipe: Annotated[Path | None, typer.Option(help="TOML recipe (see pipelines/); options below override it")] = None,
     annotations: Annotated[
-        list[Path] | None,
+        list[str] | None,
         typer.Option("--annotations", help="annotation file to read (repeatable); default: detect under ROOT"),
     ] = None,
     videos: Annotated[Literal["clips", "full_scale"] | None, _recipe_option(IngestConfig, "videos")] = None,
@@ -102,7 +106,9 @@ def ingest(
     shard_samples: Annotated[int | None, _recipe_option(ShardConfig, "shard_samples")] = None,
     shard_bytes: Annotated[int | None, _recipe_option(ShardConfig, "shard_bytes")] = None,
     seed: Annotated[int | None, _recipe_option(ShardConfig, "seed")] = None,
-    workers: Annotated[int | None, typer.Option(help="video decoding processes, at least 1", show_default="one per core")] = None,
+    workers: Annotated[int | None, typer.Option(help="video decoding processes, at least 1 (--engine ray: most tasks in flight, default twice the cluster's CPUs)", show_default="one per core")] = None,
+    engine: Annotated[Literal["local", "ray"], typer.Option(help="where videos are decoded: local (a process pool) or ray (one Ray task per video on a cluster; ROOT must be readable from every node, OUT only from here); the output is the same")] = "local",
+    ray_address: Annotated[str | None, typer.Option(help="Ray cluster to run on with --engine ray (host:port, or auto)", show_default="start a local Ray")] = None,
     manifest_only: Annotated[bool, typer.Option(help="read annotations only: manifest, rejects and index")] = False,
     overwrite: Annotated[
         bool, typer.Option(help="replace a build of another recipe in OUT (never a folder that holds no build)")
@@ -120,6 +126,7 @@ def ingest(
     from mpi_data.ingest import IngestError
     from mpi_data.ingest import ingest as run_ingest
     from mpi_data.recipes import load_recipe
+    from mpi_data.storage import StorageError
 
     # past a file-size limit (ulimit -f) a write fails with EFBIG, reported below, instead of killing the process
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
@@ -138,8 +145,8 @@ def ingest(
     try:
         with _Bars() as bars:
             result = run_ingest(cfg, out, manifest_only=manifest_only, workers=workers, overwrite=overwrite,
-                                progress=bars.update)
-    except (AnnotationError, FileNotFoundError, IngestError) as e:
+                                progress=bars.update, engine=engine, ray_address=ray_address)
+    except (AnnotationError, FileNotFoundError, IngestError, StorageError) as e:
         _fail(str(e))
     except KeyboardInterrupt:
         console.print(f"[bold red]interrupted:[/] the workers are stopped; {out} keeps what was finished: "
@@ -156,7 +163,8 @@ class _Bars:
     """One rich progress bar per phase."""
 
     LABELS = {"videos": "encoding videos", "annotations": "reading annotations", "frames": "decoding videos",
-              "shards": "writing shards", "autolabel": "labelling samples", "train": "training"}
+              "shards": "writing shards", "upload": "uploading", "autolabel": "labelling samples",
+              "train": "training"}
 
     def __init__(self):
         self.progress = Progress(TextColumn("{task.description:<20}"), BarColumn(), MofNCompleteColumn(),
@@ -211,7 +219,7 @@ def _print_summary(result) -> None:
 
 
 @app.command()
-def validate(out: Annotated[Path, typer.Argument(metavar="OUT", help="a built output folder")]) -> None:
+def validate(out: Annotated[str, typer.Argument(metavar="OUT", help="a built output folder or URL (s3://bucket/prefix)")]) -> None:
     """Check a build: index vs files (sha256, counts), schema, image sizes, boxes, unique ids, formats agree."""
     from mpi_data.shards.validate import CHECKS, MAX_LISTED
     from mpi_data.shards.validate import validate as run_validate
@@ -230,7 +238,7 @@ def validate(out: Annotated[Path, typer.Argument(metavar="OUT", help="a built ou
     console.print(table)
     for check in CHECKS:
         for msg in report.errors.get(check, [])[:MAX_LISTED]:
-            console.print(f"[red]{check}:[/] {msg}")
+            console.print(f"[red]{check}:[/] {escape(msg)}")
         extra = len(report.errors.get(check, [])) - MAX_LISTED
         if extra > 0:
             console.print(f"[red]{check}:[/] … and {extra} more")
@@ -241,15 +249,18 @@ def validate(out: Annotated[Path, typer.Argument(metavar="OUT", help="a built ou
 
 @app.command()
 def inspect(
-    out: Annotated[Path, typer.Argument(metavar="OUT", help="a built output folder")],
+    out: Annotated[str, typer.Argument(metavar="OUT", help="a built output folder or URL (s3://bucket/prefix)")],
     n: Annotated[int, typer.Option("--n", help="number of samples on the sheet")] = 16,
-    sheet: Annotated[Path | None, typer.Option("--out", help="PNG to write [OUT/inspect.png]")] = None,
+    sheet: Annotated[Path | None, typer.Option("--out", help="PNG to write [OUT/inspect.png; ./inspect.png when OUT "
+                                                         "is a URL]")] = None,
     split: Annotated[str | None, typer.Option(help="only samples of this split")] = None,
 ) -> None:
     """Draw a contact sheet of triplets (init | trans | final) with every box and the caption."""
     from mpi_data.report.inspect import inspect as run_inspect
 
-    target = sheet or out / "inspect.png"
+    from mpi_data.storage import is_url
+
+    target = sheet or (Path("inspect.png") if is_url(out) else Path(out) / "inspect.png")
     try:
         count = run_inspect(out, target, n=n, split=split)
     except (FileNotFoundError, ValueError) as e:
@@ -269,8 +280,9 @@ def _autolabel_help(name: str) -> str:
 
 @app.command()
 def autolabel(
-    src: Annotated[Path, typer.Argument(metavar="SRC", help="a built dataset folder")],
-    out: Annotated[Path, typer.Argument(metavar="OUT", help="new folder for the labelled version (lineage in its index.json)")],
+    src: Annotated[str, typer.Argument(metavar="SRC", help="a built dataset: folder or URL (s3://bucket/prefix)")],
+    out: Annotated[str, typer.Argument(metavar="OUT", help="new folder or URL (s3://bucket/prefix) for the labelled version (lineage in its "
+                                                           "index.json)")],
     model: Annotated[str | None, typer.Option(help=_autolabel_help("model"))] = None,
     backend: Annotated[Literal["transformers", "openai"] | None, typer.Option(help=_autolabel_help("backend"))] = None,
     mode: Annotated[Literal["fill-missing", "replace", "add"] | None, typer.Option(help=_autolabel_help("mode"))] = None,
@@ -288,6 +300,9 @@ def autolabel(
     boxes: Annotated[bool, typer.Option(help=_autolabel_help("boxes"))] = False,
     detector: Annotated[str | None, typer.Option(help=_autolabel_help("detector"))] = None,
     box_threshold: Annotated[float | None, typer.Option(help=_autolabel_help("box_threshold"))] = None,
+    engine: Annotated[Literal["local", "ray"] | None, typer.Option(help=_autolabel_help("engine"))] = None,
+    ray_address: Annotated[str | None, typer.Option(help=_autolabel_help("ray_address"))] = None,
+    ray_actors: Annotated[int | None, typer.Option(help=_autolabel_help("ray_actors"))] = None,
     config: Annotated[Path | None, typer.Option(help="TOML file with any other autolabel setting")] = None,
     overwrite: Annotated[bool, typer.Option(help=_autolabel_help("overwrite"))] = False,
 ) -> None:
@@ -298,6 +313,8 @@ def autolabel(
 
     from mpi_data.autolabel import AutolabelConfig, OutputExists
     from mpi_data.autolabel import autolabel as run_autolabel
+    from mpi_data.ray_engine import RayMissing
+    from mpi_data.storage import StorageError
 
     values = {}
     if config is not None:
@@ -306,7 +323,8 @@ def autolabel(
     given = {"model": model, "backend": backend, "mode": mode, "prompt": prompt, "image_mode": image_mode,
              "batch_size": batch_size, "device": device, "dtype": dtype, "url": url, "api_key_env": api_key_env,
              "concurrency": concurrency, "timeout_s": timeout_s, "max_retries": max_retries, "fraction": fraction,
-             "boxes": boxes or None, "detector": detector, "box_threshold": box_threshold}
+             "boxes": boxes or None, "detector": detector, "box_threshold": box_threshold, "engine": engine,
+             "ray_address": ray_address, "ray_actors": ray_actors}
     values.update({k: v for k, v in given.items() if v is not None})
     try:
         cfg = AutolabelConfig(src=src, out=out, overwrite=overwrite, **values)
@@ -315,7 +333,7 @@ def autolabel(
     with _Bars() as bars:
         try:
             result = run_autolabel(cfg, progress=lambda d, t: bars.update("autolabel", d, t))
-        except (OutputExists, ValueError, FileNotFoundError) as e:
+        except (OutputExists, StorageError, ValueError, FileNotFoundError, RayMissing) as e:
             _fail(str(e))
     if result.up_to_date:
         console.print(f"{out} is already labelled with this configuration: nothing to do")
@@ -341,7 +359,7 @@ def _train_help(name: str) -> str:
 
 @app.command()
 def train(
-    shards: Annotated[Path, typer.Option(help="a finished mpi-data build to train on")],
+    shards: Annotated[str, typer.Option(help="a finished mpi-data build to train on: folder or URL (s3://bucket/prefix)")],
     config: Annotated[Path | None, typer.Option(help="TOML training recipe (pipelines/mpi-tiny.toml, "
                                                       "mpi-small.toml, mpi-base.toml); options override it")] = None,
     # not `--run`: torchrun would read that as an abbreviation of its own `--run-path` and stop
@@ -434,7 +452,7 @@ def ablate(
 @app.command()
 def probe(
     checkpoint: Annotated[Path, typer.Option(help="a training checkpoint (RUN/last.pt)")],
-    shards: Annotated[Path, typer.Option(help="the build to probe on")],
+    shards: Annotated[str, typer.Option(help="the build to probe on: folder or URL (s3://bucket/prefix)")],
 ) -> None:
     """Where-to-interact probe: a linear box head on the frozen aggregated feature, scored as mean IoU and AP@0.5."""
     from mpi_data.train.probe import probe as run_probe

@@ -5,7 +5,9 @@ up where it stopped and ends byte-identical to an uninterrupted one:
 
 1. annotations  `.work/candidates.parquet`, `.work/annotation_rejects.parquet`, `.work/annotations.json` (last)
 2. frames       `.work/frames/<video key>.parquet`: one file per video, its samples (one row group each) and, in the
-                file metadata, its rejects; videos already staged are skipped; one video per task in a process pool
+                file metadata, its rejects; videos already staged are skipped; one video per task in a process pool,
+                or per Ray task with `engine="ray"` (`mpi_data.ray_engine`: the task returns the file, this process
+                writes it)
 3. shards       samples in a seeded global order (a hash of seed and sample_id, so videos mix) cut per split into
                 `parquet/` and `wds/` shards; a shard already on disk is kept
 4. finish       `manifest.parquet`, `rejects.parquet`, `README.md` + contact sheet, and `index.json` last
@@ -29,6 +31,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Literal
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -47,12 +50,14 @@ from mpi_data.io import (
     remove_stale_temps,
     sha256_file,
     temp_path,
+    write_bytes_atomic,
     write_json_atomic,
 )
 from mpi_data.records import SCHEMA_VERSION, FramesConfig, Recipe, Reject, TripletRecord
 from mpi_data.report.card import write_card
 from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
 from mpi_data.shards.writer import Sample, ShardInfo, parquet_name, wds_name, write_parquet_shard, write_wds_shard
+from mpi_data.storage import StorageError, build_remote, describe, is_url, location, remote_outputs, staging
 
 MANIFEST = "manifest.parquet"
 REJECTS = "rejects.parquet"
@@ -103,18 +108,22 @@ class IngestResult:
 
 
 def annotation_files(recipe: Recipe) -> tuple[list[Path], list[str]]:
+    """The annotation files to read (`Path`s, or `UPath`s for URLs) and a note on the choice, if one was made."""
     cfg = recipe.ingest
     if cfg.annotations:
-        return [Path(p) for p in cfg.annotations], []
-    files, note = find_annotations(Path(cfg.root))
+        return [location(p) for p in cfg.annotations], []
+    files, note = find_annotations(location(cfg.root))
     return files, [note] if note else []
 
 
 def build_key(recipe: Recipe, files: list[Path], manifest_only: bool) -> dict:
-    root = Path(recipe.ingest.root).resolve()
+    root = location(recipe.ingest.root)
+    local = not is_url(recipe.ingest.root)
+    root = root.resolve() if local else root
     names = []
     for p in files:
-        p = Path(p).resolve()
+        p = location(p)
+        p = p.resolve() if local and not is_url(str(p)) else p
         rel = p.relative_to(root).as_posix() if p.is_relative_to(root) else str(p)
         names.append({"file": rel, "bytes": p.stat().st_size if p.exists() else None})
     return {"recipe": recipe.fingerprint(), "annotations": names, "manifest_only": manifest_only}
@@ -128,12 +137,30 @@ def ingest(
     workers: int | None = None,
     overwrite: bool = False,
     progress: Progress | None = None,
+    engine: Literal["local", "ray"] = "local",
+    ray_address: str | None = None,
 ) -> IngestResult:
     """Build OUT from the recipe; see the module docstring for the phases and what a rerun does.
 
-    ``workers``: frame-extraction processes, at least 1; None = one per core. Raises ``IngestError`` (bad arguments,
-    OUT in use or holding something else, a failed write under OUT) with a one-line message.
+    ``out`` is a folder or a URL (see `_ingest_to_url`). ``workers``: frame-extraction processes, at least 1;
+    None = one per core (with ``engine="ray"``: the most frame tasks in flight; None = twice the cluster's CPUs).
+    ``engine``: where the frame stage runs, a local process pool or Ray (``ray_address`` host:port, None = a local
+    Ray started for the run); the output does not depend on it. Raises ``IngestError`` (bad arguments, OUT in use or
+    holding something else, a failed write under OUT) with a one-line message.
     """
+    if engine == "local" and ray_address:
+        raise IngestError(f"--ray-address {ray_address}: a setting of --engine ray")
+    if engine == "ray":
+        from mpi_data.ray_engine import RayMissing, import_ray
+
+        try:
+            import_ray()
+        except RayMissing as e:
+            raise IngestError(str(e)) from None
+    if is_url(str(out)):
+        return _ingest_to_url(recipe, str(out), manifest_only=manifest_only, workers=workers, overwrite=overwrite,
+                              progress=progress or (lambda phase, done, total: None), engine=engine,
+                              ray_address=ray_address)
     out = Path(out)
     _check_arguments(recipe, out, workers)
     files, notes = annotation_files(recipe)
@@ -143,7 +170,7 @@ def ingest(
         out.mkdir(parents=True, exist_ok=True)
         with exclusive_lock(out / LOCK):
             return _build(recipe, out, files, notes, key, manifest_only, workers, overwrite,
-                          progress or (lambda phase, done, total: None))
+                          progress or (lambda phase, done, total: None), engine, ray_address)
     except LockHeld as e:
         raise IngestError(str(e)) from None
     except OSError as e:
@@ -157,16 +184,67 @@ def ingest(
             out.rmdir()  # a run that wrote nothing leaves nothing
 
 
+def _ingest_to_url(recipe: Recipe, url: str, *, manifest_only: bool, workers: int | None, overwrite: bool,
+                   progress: Progress, engine: str, ray_address: str | None) -> IngestResult:
+    """A build whose OUT is a URL: made in a local staging folder (`storage.staging`; a killed run resumes there),
+    then uploaded file by file, each whole, `index.json` last (`storage.build_remote`). The remote prefix is judged
+    as a local OUT is: a finished build of the same key is up to date, one of another key is replaced only with
+    `overwrite`, a prefix holding anything that is not ours is never written into. Object stores have no lock: one
+    run per URL at a time is the user's to keep."""
+    remote = location(url)
+    files, _ = annotation_files(recipe)
+    key = build_key(recipe, files, manifest_only)
+    index = _remote_index(remote, url)
+    if index is not None and index.get("build_key") == key and not overwrite:
+        shutil.rmtree(staging(url), ignore_errors=True)  # what a run stopped after its upload left
+        return _result_from_index(url, index)
+    if index is not None and not overwrite:
+        raise BuildExists(f"{url} holds a build of another recipe or other annotations; "
+                          "pass --overwrite to replace it, or choose another OUT")
+    present = remote_outputs(url)
+    foreign = [n for n in present if n not in OUTPUTS]
+    if foreign:
+        raise BuildExists(f"{url} is not empty and holds no mpi-data build ({foreign[0]}, ...): "
+                          "choose an empty or new prefix")
+    # what is there is ours: a replaced build, or an upload that stopped before its index; the new one replaces it
+    result = build_remote(url, lambda local: ingest(recipe, local, manifest_only=manifest_only, workers=workers,
+                                                    overwrite=overwrite, progress=progress, engine=engine,
+                                                    ray_address=ray_address),
+                          [n for n in OUTPUTS if n != WORK], clear_first=bool(present))
+    result.out = url
+    return result
+
+
+def _remote_index(remote, url: str) -> dict | None:
+    """The index at `url`, None when there is none; `BuildExists` when it is not one of ours."""
+    path = remote / INDEX
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    except Exception as e:  # noqa: BLE001 - OSError, or the client's own errors (credentials, network)
+        raise StorageError(f"{url}/{INDEX}: cannot be read ({describe(e)})") from None
+    try:
+        index = json.loads(data)
+    except (ValueError, UnicodeDecodeError):
+        index = None
+    if not isinstance(index, dict) or not isinstance(index.get("build_key"), dict):
+        raise BuildExists(f"{url}/{INDEX} is not the index of an mpi-data build; choose an empty or new prefix")
+    return index
+
+
 def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
-    root = Path(recipe.ingest.root)
+    root = location(recipe.ingest.root)
     try:
         if not root.exists():
             raise IngestError(f"ROOT {root} does not exist")
         if not root.is_dir():
             raise IngestError(f"ROOT {root} is not a folder")
-        os.listdir(root)
-    except OSError as e:
-        raise IngestError(f"ROOT {root} cannot be read: {e.strerror}") from None
+        next(iter(root.iterdir()), None)
+    except IngestError:
+        raise
+    except Exception as e:  # noqa: BLE001 - OSError, or an object store client's own (credentials, network)
+        raise IngestError(f"ROOT {root} cannot be read: {describe(e)}") from None
     if out.is_file() or (out.exists() and not out.is_dir()):
         raise IngestError(f"OUT {out} is a file, not a folder")
     if workers is not None and workers < 1:
@@ -174,7 +252,8 @@ def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
 
 
 def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: dict, manifest_only: bool,
-           workers: int | None, overwrite: bool, progress: Progress) -> IngestResult:
+           workers: int | None, overwrite: bool, progress: Progress, engine: str = "local",
+           ray_address: str | None = None) -> IngestResult:
     done = _check_out(out, key, overwrite)
     if done is not None:
         return done
@@ -193,7 +272,7 @@ def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: 
         shutil.rmtree(work)
         return IngestResult(out, False, stats, stats.accepted, by_reason, [], notes)
 
-    staged, peak_rss = _phase_frames(recipe, work, workers, progress)
+    staged, peak_rss = _phase_frames(recipe, work, workers, progress, engine, ray_address)
     plan, frame_rejects, rotated = _plan_shards(staged, recipe)
     shards = _phase_shards(out, plan, recipe, progress)
 
@@ -399,7 +478,7 @@ def stage_video(root: str, video_file: str, records_json: list[str], frames: dic
     cfg = FramesConfig.model_validate(frames)
     expanded = [x for r in records_json for x in expand(TripletRecord.model_validate_json(r), cfg)]
     records = [x for x in expanded if isinstance(x, TripletRecord)]
-    result = extract_video(Path(root), video_file, records, cfg, threads) if records else VideoResult(video_file)
+    result = extract_video(root, video_file, records, cfg, threads) if records else VideoResult(video_file)
     result.rejects[:0] = [x for x in expanded if isinstance(x, Reject)]
     rows = []
     for rec, images in result.samples:
@@ -416,7 +495,8 @@ def stage_video(root: str, video_file: str, records_json: list[str], frames: dic
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
-def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress) -> tuple[list[Path], int]:
+def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress, engine: str = "local",
+                  ray_address: str | None = None) -> tuple[list[Path], int]:
     by_video: dict[str, list[str]] = defaultdict(list)
     for rec in read_records(work / "candidates.parquet", TripletRecord):
         by_video[rec.source.video_file].append(rec.model_dump_json())
@@ -426,6 +506,13 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
     progress("frames", total - len(todo), total)
     args = [(str(recipe.ingest.root), v, by_video[v], recipe.frames.model_dump(mode="json"), recipe.shards.seed,
              str(staged[v])) for v in todo]
+    if engine == "ray" and todo:
+        from mpi_data.ray_engine import stage_videos
+
+        done = iter(range(total - len(todo) + 1, total + 1))
+        jobs = [(a[:5], staged[a[1]]) for a in args]
+        peak = stage_videos(jobs, ray_address, workers, _commit_staged, lambda: progress("frames", next(done), total))
+        return list(staged.values()), peak
     workers = workers or os.cpu_count() or 1
     peak = 0
     if workers == 1 or len(todo) <= 1:
@@ -435,7 +522,8 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
     else:
         ctx = get_context("forkserver")  # workers fork from a clean server with the modules already imported
         ctx.set_forkserver_preload(["mpi_data.ingest"])
-        pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_worker_init)
+        pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_worker_init,
+                                   initargs=(dict(os.environ),))
         try:
             with _deferred_sigint():  # workers start during the submits: stop only once all are known
                 futures = [pool.submit(_stage_task, a) for a in args]
@@ -447,6 +535,12 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
             _stop(pool)  # an error or Ctrl-C: no worker goes on writing
             raise
     return list(staged.values()), peak
+
+
+def _commit_staged(dest: Path, data: bytes) -> None:
+    """A staging file made on a Ray worker, written here as a pool worker writes its own."""
+    with naming(dest):
+        write_bytes_atomic(dest, data)
 
 
 @contextlib.contextmanager
@@ -475,7 +569,11 @@ def _stop(pool: ProcessPoolExecutor) -> None:
         proc.join(timeout=2)
 
 
-def _worker_init() -> None:
+def _worker_init(environ: dict[str, str]) -> None:
+    """A worker forks from the fork server, which keeps the environment of the moment it started: take the
+    parent's of now (object-store credentials and endpoints set since then, for instance)."""
+    os.environ.clear()
+    os.environ.update(environ)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the pool
 
 

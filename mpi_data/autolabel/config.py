@@ -1,7 +1,8 @@
 """`AutolabelConfig`: what the auto-labelling stage reads, which model it asks, and what it writes.
 
 Only the fields that decide the output's bytes enter the fingerprint stored in `index.json` (`fingerprint()`): paths,
-the server URL, the key's variable name and the throughput knobs (batch size, concurrency, timeouts, retries) do not.
+the server URL, the key's variable name, the throughput knobs (batch size, concurrency, timeouts, retries) and the
+engine (local or Ray) do not.
 """
 
 from __future__ import annotations
@@ -10,9 +11,10 @@ import re
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from mpi_data.records import FRAME_SLOTS
+from mpi_data.storage import normalize
 
 Slot = Literal["init", "trans", "final"]
 DEFAULT_PROMPT = Path("pipelines/autolabel-prompt.txt")
@@ -24,11 +26,17 @@ class AutolabelConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    src: Path = Field(description="a built dataset folder (holds index.json, manifest.parquet and shards)")
-    out: Path = Field(
-        description="a new folder for the labelled version; an existing non-empty one is refused unless `overwrite`, "
-        "except an unfinished run of the same config, which is resumed"
+    src: str | Path = Field(description="a built dataset folder or URL (holds index.json, manifest.parquet and "
+                            "shards); a URL stays a string, `s3://bucket/prefix`")
+    out: str | Path = Field(
+        description="a new folder or URL for the labelled version; an existing non-empty one is refused unless "
+        "`overwrite`, except an unfinished run of the same config, which is resumed"
     )
+
+    @field_validator("src", "out")
+    @classmethod
+    def _location(cls, v: Path | str) -> Path | str:
+        return normalize(v)  # a URL stays a string (a Path would fold s3://b into s3:/b), a folder is a Path
     backend: Literal["transformers", "openai"] = Field(
         "transformers", description="transformers: a local model folder; openai: an OpenAI-compatible server by `url`"
     )
@@ -118,6 +126,19 @@ class AutolabelConfig(BaseModel):
         list(FRAME_SLOTS), min_length=1, description="frames whose boxes may be filled"
     )
     overwrite: bool = Field(False, description="replace what `out` holds (cached model answers are kept)")
+    engine: Literal["local", "ray"] = Field(
+        "local", description="where captions are computed: local (this process) or ray (Ray Data over a cluster's "
+        "captioner actors; src must be readable from every node); the output does not depend on it"
+    )
+    ray_address: str | None = Field(
+        None, min_length=1, max_length=500,
+        description="Ray cluster to run on (host:port, or auto), with engine ray; default: start a local Ray",
+    )
+    ray_actors: int | None = Field(
+        None, ge=1, le=4096,
+        description="captioner actors with engine ray; default: one per GPU of the cluster for a local model on "
+        "GPUs, else one per CPU (openai: each keeps `concurrency` requests in flight)",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> AutolabelConfig:
@@ -133,6 +154,8 @@ class AutolabelConfig(BaseModel):
                              "boxes=True")
         if "{noun}" not in self.box_prompt:
             raise ValueError(f"box_prompt {self.box_prompt!r} must contain {{noun}}, e.g. 'a photo of a {{noun}}'")
+        if self.engine == "local" and (self.ray_address or self.ray_actors):
+            raise ValueError("ray_address and ray_actors are settings of engine 'ray' (--engine ray)")
         if len(set(self.box_slots)) != len(self.box_slots):
             raise ValueError(f"box_slots lists a slot twice: {self.box_slots}")
         return self
