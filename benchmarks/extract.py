@@ -213,43 +213,65 @@ def run_ours(path: Path, keyframes: list[int], read: Reader, threads: int, skip_
     return Run(clock.wall, clock.cpu, right, stats.frames_decoded, stats.seeks)
 
 
-def run_floor(path: Path, keyframes: list[int], read: Reader, threads: int) -> Run:
-    """Decode exactly the needed frames once. Packet order and keyframes come from a demux pass outside the timing."""
-    with av.open(str(path)) as c:
-        s = c.streams.video[0]
-        tb, start = s.time_base, s.start_time or 0
-        order = [(p.pts, p.is_keyframe) for p in c.demux(s) if p.pts is not None]
+@dataclass
+class FloorPlan:
+    """What the floor decodes: packet positions by pts, the pts of each frame number, and the keyframes to seek to
+    with the target pts that follow each."""
+
+    pos: dict[int, int]
+    pts_of: dict[int, int]
+    groups: dict[int, list[int]]
+
+
+def floor_plan(container, keyframes: list[int]) -> FloorPlan:
+    """A demux pass over the open `container`'s video: the groups of pictures that hold `keyframes`."""
+    s = container.streams.video[0]
+    tb, start = s.time_base, s.start_time or 0
+    order = [(p.pts, p.is_keyframe) for p in container.demux(s) if p.pts is not None]
     pos = {pts: i for i, (pts, _) in enumerate(order)}
     kf = sorted(pts for pts, key in order if key)
     pts_of = {round((pts - start) * tb * FPS): pts for pts, _ in order}
     groups: dict[int, list[int]] = {}
     for n in sorted(set(keyframes)):
-        pts = pts_of[n]
-        groups.setdefault(kf[bisect.bisect_right(kf, pts) - 1], []).append(pts)
+        groups.setdefault(kf[bisect.bisect_right(kf, pts_of[n]) - 1], []).append(pts_of[n])
+    return FloorPlan(pos, pts_of, groups)
 
+
+def floor_decode(container, plan: FloorPlan, read: Reader) -> tuple[dict[int, int], int]:
+    """From each group's keyframe to its last target, each group once; `read` of each target frame by pts, and
+    the number of frames decoded."""
+    s = container.streams.video[0]
+    ctx = s.codec_context
     codes: dict[int, int] = {}
     decoded = 0
+    for k, targets in plan.groups.items():
+        want = set(targets)
+        last = max(plan.pos[p] for p in targets)
+        container.seek(k, stream=s)
+        for packet in container.demux(s):
+            frames = ctx.decode(packet)
+            done = packet.pts is not None and plan.pos[packet.pts] >= last
+            if done:
+                frames += ctx.decode(None)
+            decoded += len(frames)
+            for f in frames:
+                if f.pts in want:
+                    codes[f.pts] = read(f.to_ndarray(format="rgb24"))
+            if done:
+                break
+    return codes, decoded
+
+
+def run_floor(path: Path, keyframes: list[int], read: Reader, threads: int) -> Run:
+    """Decode exactly the needed frames once. Packet order and keyframes come from a demux pass outside the timing."""
+    with av.open(str(path)) as c:
+        plan = floor_plan(c, keyframes)
     with _Clock() as clock, av.open(str(path)) as c:
         s = c.streams.video[0]
         s.thread_type, s.codec_context.thread_count = "AUTO", threads
-        ctx = s.codec_context
-        for k, targets in groups.items():
-            want = set(targets)
-            last = max(pos[p] for p in targets)
-            c.seek(k, stream=s)
-            for packet in c.demux(s):
-                frames = ctx.decode(packet)
-                done = packet.pts is not None and pos[packet.pts] >= last
-                if done:
-                    frames += ctx.decode(None)
-                decoded += len(frames)
-                for f in frames:
-                    if f.pts in want:
-                        codes[f.pts] = read(f.to_ndarray(format="rgb24"))
-                if done:
-                    break
-    right = sum(codes.get(pts_of[n]) == n for n in keyframes)
-    return Run(clock.wall, clock.cpu, right, decoded, len(groups))
+        codes, decoded = floor_decode(c, plan, read)
+    right = sum(codes.get(plan.pts_of[n]) == n for n in keyframes)
+    return Run(clock.wall, clock.cpu, right, decoded, len(plan.groups))
 
 
 def main() -> None:

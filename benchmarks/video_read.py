@@ -21,7 +21,6 @@ GETs cost more there than here, while the download's single GET does not.
 from __future__ import annotations
 
 import argparse
-import bisect
 import statistics
 import sys
 import tempfile
@@ -33,40 +32,17 @@ import av
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.extract import FPS, make_actions, read_barcode, write_video  # noqa: E402
+from benchmarks.extract import FPS, floor_decode, floor_plan, make_actions, read_barcode, write_video  # noqa: E402
 from mpi_data.frames.extract import video_on_disk  # noqa: E402
 from tests.s3 import apply_env, start_s3  # noqa: E402
 
 
 def decode_keyframes(source, keyframes: list[int]) -> int:
-    """Decode the groups holding `keyframes` from `source` (a path or a binary file); returns frames read right."""
+    """Demux `source` (a path or a binary file), then decode the groups holding `keyframes`; frames read right."""
     with av.open(source) as c:
-        s = c.streams.video[0]
-        tb, start = s.time_base, s.start_time or 0
-        order = [(p.pts, p.is_keyframe) for p in c.demux(s) if p.pts is not None]
-        pos = {pts: i for i, (pts, _) in enumerate(order)}
-        kf = sorted(pts for pts, key in order if key)
-        pts_of = {round((pts - start) * tb * FPS): pts for pts, _ in order}
-        groups: dict[int, list[int]] = {}
-        for n in sorted(set(keyframes)):
-            groups.setdefault(kf[bisect.bisect_right(kf, pts_of[n]) - 1], []).append(pts_of[n])
-        codes: dict[int, int] = {}
-        ctx = s.codec_context
-        for k, targets in groups.items():
-            want, last = set(targets), max(pos[p] for p in targets)
-            c.seek(k, stream=s)
-            ctx.flush_buffers()
-            for packet in c.demux(s):
-                frames = ctx.decode(packet)
-                done = packet.pts is not None and pos[packet.pts] >= last
-                if done:
-                    frames += ctx.decode(None)
-                for f in frames:
-                    if f.pts in want:
-                        codes[f.pts] = read_barcode(f.to_ndarray(format="rgb24"))
-                if done:
-                    break
-    return sum(codes.get(pts_of[n]) == n for n in keyframes)
+        plan = floor_plan(c, keyframes)
+        codes, _ = floor_decode(c, plan, read_barcode)
+    return sum(codes.get(plan.pts_of[n]) == n for n in keyframes)
 
 
 class _Counting:
