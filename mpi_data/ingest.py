@@ -354,9 +354,9 @@ def _phase_annotations(recipe: Recipe, files: list[Path], work: Path, progress: 
     try:
         for path in files:
             cb = (lambda n, base=offset: progress("annotations", base + n, total))
-            for item in reader.read(path, progress=cb):
+            for accepted, row in reader.read_rows(path, progress=cb):
                 with naming(work):
-                    (candidates if isinstance(item, TripletRecord) else rejects).write(item)
+                    (candidates if accepted else rejects).write_row(row)
             offset += path.stat().st_size
         reader.stats.check()
     except BaseException:

@@ -6,6 +6,7 @@ import hashlib
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Iterator
 from typing import BinaryIO, Literal
 
 import ijson
@@ -139,6 +140,110 @@ class HashingReader(BoundedReader):
         b = super().read(n)
         self.sha256.update(b)
         return b
+
+
+class Irregular(Exception):
+    """The file is not of the plain shape `split_rows` cuts (it may still be valid JSON): read it with the parser."""
+
+
+_WS = b" \t\n\r"
+_BLANK_ESCAPE = re.compile(rb"\\.", re.DOTALL)
+
+
+def split_rows(reader: BoundedReader, list_key: str, chunk: int = 1 << 16) -> Iterator[bytes]:
+    """The raw bytes of each object in the top-level list `list_key`, cut out by bracket depth without parsing.
+
+    Only the plain shape is cut: a top-level object whose `list_key` key (written without escapes, after a head
+    without backslashes) holds the first top-level list, whose items are objects separated by commas, followed by
+    nothing but the closing brace. Anything else raises `Irregular` (before the row it concerns is yielded), and so
+    does a read error: the caller then reads the file with the parser, which names the fault. What lies between the
+    rows is checked here; each row still has to be checked as JSON by its decoder.
+    """
+    key = re.compile(rb'[{,][ \t\n\r]*"' + re.escape(list_key.encode()) + rb'"[ \t\n\r]*:[ \t\n\r]*$')
+    depth, in_string, escape = 0, False, False
+    phase = "head"  # head -> list -> tail -> done
+    head_end = b""  # the last bytes before the current position, while in the head
+    row: list[bytes] = []  # pieces of the row being cut
+    commas, rows = 0, 0  # commas since the last row; rows cut
+    while True:
+        try:
+            raw = reader.read(chunk)
+        except InputBoundError:
+            raise Irregular from None
+        if not raw:
+            break
+        clean = raw
+        if escape:
+            clean, escape = b" " + clean[1:], False
+        if b"\\" in clean:
+            clean = _BLANK_ESCAPE.sub(b"  ", clean)
+            if clean.endswith(b"\\"):
+                clean, escape = clean[:-1] + b" ", True
+        m = np.frombuffer(clean.translate(None, _NOT_STRUCTURAL), np.uint8)
+        quotes = np.cumsum(m == 34, dtype=np.int32)
+        outside = (quotes & 1) == (1 if in_string else 0)
+        opens, closes = ((m == 91) | (m == 123)) & outside, ((m == 93) | (m == 125)) & outside
+        after = depth + np.cumsum(opens.view(np.int8) - closes.view(np.int8), dtype=np.int32)
+        if len(m):
+            in_string ^= bool(quotes[-1] & 1)
+        # brackets that open or close a row, the list or the top-level object (nothing deeper is looked at)
+        edges = np.flatnonzero((opens & (after <= ROW_DEPTH + 1)) | (closes & (after <= ROW_DEPTH)))
+        if len(edges):  # byte offsets of the marks, only for the chunks that hold an edge
+            a = np.frombuffer(clean, np.uint8)
+            pos = np.flatnonzero((a == 34) | (a == 91) | (a == 93) | (a == 123) | (a == 125))
+        start = 0  # where the unhandled part of `raw` begins
+        for e in edges.tolist():
+            p, d, opening = int(pos[e]), int(after[e]), bool(opens[e])
+            gap = raw[start:p]
+            if phase == "head":
+                if b"\\" in gap:
+                    raise Irregular
+                head_end = (head_end + gap)[-64:]
+                if opening and d == ROW_DEPTH and key.search(head_end):
+                    if raw[p] != ord("["):
+                        raise Irregular
+                    phase = "list"
+                elif d == 0 or (d == 1 and opening and (head_end.strip(_WS) or raw[p] != ord("{"))):
+                    raise Irregular
+                head_end = (head_end + raw[p:p + 1])[-64:]
+            elif phase == "list":
+                if opening:  # a row starts: only blanks before the first, one comma between two
+                    if raw[p] != ord("{") or gap.translate(None, _WS + b",") or commas + gap.count(b",") != (rows > 0):
+                        raise Irregular
+                    row, commas = [raw[p:p + 1]], 0
+                elif d == ROW_DEPTH:  # the row ends
+                    row.append(gap)
+                    row.append(raw[p:p + 1])
+                    rows += 1
+                    yield b"".join(row)
+                    row = []
+                else:  # the list ends
+                    if raw[p] != ord("]") or gap.strip(_WS) or commas:
+                        raise Irregular
+                    phase = "tail"
+            elif phase == "tail":
+                if opening or d != 0 or raw[p] != ord("}") or gap.strip(_WS):
+                    raise Irregular
+                phase = "done"
+            else:
+                raise Irregular
+            start = p + 1
+        rest = raw[start:]
+        if phase == "list" and row:
+            row.append(rest)
+        elif phase == "list":
+            if rest.translate(None, _WS + b","):
+                raise Irregular
+            commas += rest.count(b",")
+        elif phase == "head":
+            if b"\\" in rest:
+                raise Irregular
+            head_end = (head_end + rest)[-64:]
+        elif rest.strip(_WS):
+            raise Irregular
+        depth = int(after[-1]) if len(after) else depth
+    if phase != "done" or in_string or escape:
+        raise Irregular
 
 
 @dataclass

@@ -1,6 +1,11 @@
 """Ego4D FHO annotation reader: every action read ends as a `TripletRecord` candidate or a `Reject` with a reason.
 
-Files are streamed (`ijson`, one `videos[]` / `clips[]` row in memory at a time) and hashed while they are read.
+Files are streamed (one `videos[]` / `clips[]` row in memory at a time) and hashed while they are read. A file of
+the plain shape is cut into rows by bracket depth (`layout.split_rows`) and each row is decoded into typed structs
+(`structs.py`, msgspec) in one call; a row that does not decode is read again with `ijson` and the pydantic models,
+which name the item and the reason; a file that is not of the plain shape, or a row that is not valid JSON, is read
+with `ijson` from the row where cutting stopped, so its error is the parser's. Both ways give the same items.
+Records and rejects are produced as plain rows, the `model_dump(mode="json")` of `TripletRecord` / `Reject`.
 Decision order for one action, first failing rule wins:
 unsafe_id, schema_error (with keep_going), rejected, invalid_annotation, no_frames, missing_keyframe,
 inconsistent_frame_numbers, keyframes_out_of_order, frame_out_of_range, missing_metadata, no_target_box,
@@ -12,6 +17,7 @@ not Unicode (a lone surrogate escape) stops the read with an `AnnotationError`, 
 from __future__ import annotations
 
 import hashlib
+import io
 import re
 from collections import Counter
 from collections.abc import Iterator
@@ -19,23 +25,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import ijson
+import msgspec
 from pydantic import ValidationError
 
-from mpi_data.ego4d import layout
+from mpi_data.ego4d import layout, structs
 from mpi_data.ego4d.layout import AnnotationError, VideoInfo
 from mpi_data.ego4d.models import InBox, Interval, NarratedAction, V1Clip, Video
 from mpi_data.ego4d.text import clean_narration, readable
-from mpi_data.records import (
-    Box,
-    Frame,
-    Geometry,
-    IngestConfig,
-    Reject,
-    RejectReason,
-    Source,
-    Text,
-    TripletRecord,
-)
+from mpi_data.records import SCHEMA_VERSION, IngestConfig, Reject, RejectReason, TripletRecord
 
 KEYFRAME_TYPES = {"init": "pre_frame", "trans": "pnr_frame", "final": "post_frame"}
 OBJECT_TYPES = ("left_hand", "right_hand", "object_of_change", "tool")
@@ -43,6 +40,13 @@ DEFAULT_FPS = 30.0  # Ego4D canonical videos and clips are constant 30 fps
 SLUG_MAX = 48  # characters of a uid kept in a hashed sample id
 PLAIN_MAX = SLUG_MAX + 11  # a plain uid longer than this is slugged and hashed too (real uids are 36-char UUIDs)
 R = RejectReason
+# Numbers yajl (ijson) refuses, an integer outside int64 or a double that overflows, are read or skipped by msgspec:
+# a row that may hold one is read with ijson. Found on the row with every digit written as 0: a run of 19 digits, or
+# an exponent of 3 digits that ends a token after a number (`: 1.5e308,`; hex uids run on to `-` or `"`).
+_ZEROS = bytes.maketrans(b"123456789E", b"000000000e")
+_LONG_DIGITS = b"0" * 19
+_EXPONENT = re.compile(rb"e\+?000+[,\]} \t\n\r]")
+_NUMBER_BEFORE = re.compile(rb"[:,\[ \t\n\r]-?0+(?:\.0+)?$")
 
 
 @dataclass(frozen=True)
@@ -76,7 +80,7 @@ class ReadStats:
 class _KeyFrame:
     frame_number: int
     clip_frame_number: int
-    boxes: list[InBox]
+    boxes: list[InBox] | list[structs.InBox]
 
 
 @dataclass
@@ -152,6 +156,12 @@ class Ego4DReader:
     # ---- files -------------------------------------------------------------------------------------------------
     def read(self, path: Path, progress=None) -> Iterator[TripletRecord | Reject]:
         """Yield a record or a reject for every item of one annotation file. `progress(bytes_read)` is optional."""
+        for accepted, row in self.read_rows(path, progress):
+            yield TripletRecord.model_validate(row) if accepted else Reject.model_validate(row)
+
+    def read_rows(self, path: Path, progress=None) -> Iterator[tuple[bool, dict]]:
+        """`(True, record row)` or `(False, reject row)` for every item of one annotation file, each row what
+        `model_dump(mode="json")` of its `TripletRecord` / `Reject` gives."""
         path = Path(path)
         if not path.is_file():
             raise AnnotationError(path, "", "file not found")
@@ -168,13 +178,63 @@ class Ego4DReader:
                 if guess is None:
                     raise AnnotationError(path, "split", f"v1 file without a train/val split (got {_describe(split)})")
                 split = guess
+        done = 0  # rows read by cutting
         with open(path, "rb") as f:
             reader = layout.HashingReader(f)
-            rows = ijson.items(reader, f"{head.list_key}.item", use_float=True)
+            try:
+                for raw in layout.split_rows(reader, head.list_key):
+                    jp = f"{head.list_key}[{done}]"
+                    yield from self._row(rel, jp, raw, fmt, split)
+                    done += 1
+                    if progress is not None:
+                        progress(reader.bytes_read)
+            except layout.Irregular:
+                reader = None
+        if reader is None:
+            reader = yield from self._parse_file(path, rel, head.list_key, fmt, split, done, progress)
+        dataset = "ego4d-fho-v2" if fmt == "v2" else "ego4d-fho-v1"
+        self.sources.append(
+            SourceFile(rel, fmt, dataset, reader.sha256.hexdigest(), reader.bytes_read,
+                       _str(head.scalars.get("version")), _str(head.scalars.get("date")), split)
+        )
+
+    def _row(self, rel: str, jp: str, raw: bytes, fmt: str, split: str | None) -> Iterator[tuple[bool, dict]]:
+        """The items of one row cut from the file: typed in one call when it decodes, else through the models."""
+        if not raw.isascii():
+            try:
+                raw.decode()  # msgspec does not check the text of keys it skips
+            except UnicodeDecodeError:
+                raise layout.Irregular from None
+        row = None
+        if not _risky_number(raw):
+            try:
+                row = (structs.V2_ROW if fmt == "v2" else structs.V1_ROW).decode(raw)
+            except msgspec.ValidationError:
+                pass
+            except msgspec.DecodeError:
+                raise layout.Irregular from None
+        if row is None:
+            try:
+                row = next(ijson.items(io.BytesIO(raw), "", use_float=True))
+            except layout.PARSE_ERRORS:
+                raise layout.Irregular from None
+        if fmt == "v2":
+            yield from self._v2_video(rel, jp, row)
+        else:
+            yield from self._v1_clip(rel, jp, row, split)
+
+    def _parse_file(self, path: Path, rel: str, list_key: str, fmt: str, split: str | None, skip: int, progress):
+        """Read the file with ijson, from row `skip` on (the rows before it were read by cutting); returns the
+        hashing reader once the whole file is read."""
+        with open(path, "rb") as f:
+            reader = layout.HashingReader(f)
+            rows = ijson.items(reader, f"{list_key}.item", use_float=True)
             index = -1
             try:
                 for index, row in enumerate(rows):
-                    jp = f"{head.list_key}[{index}]"
+                    if index < skip:
+                        continue
+                    jp = f"{list_key}[{index}]"
                     if fmt == "v2":
                         yield from self._v2_video(rel, jp, row)
                     else:
@@ -184,14 +244,10 @@ class Ego4DReader:
                 while reader.read(1 << 20):  # hash any bytes past the array
                     pass
             except layout.PARSE_ERRORS as e:
-                where = f"{head.list_key}[{index + 1}]"
-                last = f"after {head.list_key}[{index}], " if index >= 0 else ""
+                where = f"{list_key}[{index + 1}]"
+                last = f"after {list_key}[{index}], " if index >= 0 else ""
                 raise AnnotationError(path, where, layout.parse_failure(e, last)) from None
-        dataset = "ego4d-fho-v2" if fmt == "v2" else "ego4d-fho-v1"
-        self.sources.append(
-            SourceFile(rel, fmt, dataset, reader.sha256.hexdigest(), reader.bytes_read,
-                       _str(head.scalars.get("version")), _str(head.scalars.get("date")), split)
-        )
+        return reader
 
     def _rel(self, path: Path) -> str:
         try:
@@ -200,13 +256,17 @@ class Ego4DReader:
             return str(path.resolve())
 
     # ---- v2 ------------------------------------------------------------------------------------------------------
-    def _v2_video(self, rel: str, jp: str, row: object) -> Iterator[TripletRecord | Reject]:
+    def _v2_video(self, rel: str, jp: str, row: object) -> Iterator[tuple[bool, dict]]:
+        """One `videos[]` row: a `structs.Video` (typed, valid) or the parsed JSON, validated level by level."""
         base = {"dataset": "ego4d-fho-v2", "annotation_file": rel}
-        try:
-            video = Video.model_validate(row)
-        except ValidationError as e:
-            yield from self._schema_error(rel, jp, e, base, _count_actions(row))
-            return
+        if isinstance(row, structs.Video):
+            video = row
+        else:
+            try:
+                video = Video.model_validate(row)
+            except ValidationError as e:
+                yield from self._schema_error(rel, jp, e, base, _count_actions(row))
+                return
         md = video.video_metadata
         info = VideoInfo(md.fps, md.width, md.height, md.num_frames) if md else VideoInfo(None, None, None, None)
         if None in (info.fps, info.width, info.height, info.num_frames):
@@ -214,11 +274,15 @@ class Ego4DReader:
         split = v2_split(video.video_uid, self.cfg.val_fraction)
         for i, irow in enumerate(video.annotated_intervals):
             ijp = f"{jp}.annotated_intervals[{i}]"
-            try:
-                interval = Interval.model_validate(irow)
-            except ValidationError as e:
-                yield from self._schema_error(rel, ijp, e, {**base, "video_uid": video.video_uid}, _count_actions(irow, "narrated_actions"))
-                continue
+            if isinstance(irow, structs.Interval):
+                interval = irow
+            else:
+                try:
+                    interval = Interval.model_validate(irow)
+                except ValidationError as e:
+                    yield from self._schema_error(rel, ijp, e, {**base, "video_uid": video.video_uid},
+                                                  _count_actions(irow, "narrated_actions"))
+                    continue
             ibase = {**base, "video_uid": video.video_uid, "clip_uid": interval.clip_uid}
             if interval.redacted or not interval.narrated_actions:
                 if interval.redacted:
@@ -227,25 +291,30 @@ class Ego4DReader:
                         yield self._reject(R.redacted_interval, "interval is redacted (test split): actions withheld",
                                            json_path=ijp, **ibase)
                 continue
+            unsafe = next((f"{name} {_describe(value)} {problem}"
+                           for name, value in (("video_uid", video.video_uid), ("clip_uid", interval.clip_uid))
+                           if (problem := layout.uid_problem(value))), None)
             for k, arow in enumerate(interval.narrated_actions):
                 ajp = f"{ijp}.narrated_actions[{k}]"
-                yield self._v2_action(rel, ajp, video.video_uid, interval, info, split, arow, ibase)
+                yield self._v2_action(rel, ajp, video.video_uid, interval, info, split, arow, ibase, unsafe)
 
-    def _v2_action(self, rel, ajp, video_uid, interval: Interval, info, split, arow, ibase) -> TripletRecord | Reject:
-        uid = arow.get("uid") if isinstance(arow, dict) else None
+    def _v2_action(self, rel, ajp, video_uid, interval, info, split, arow, ibase, unsafe) -> tuple[bool, dict]:
+        """One action; `unsafe` says why its video or clip uid cannot name a file (checked once per interval)."""
+        typed = isinstance(arow, structs.NarratedAction)
+        uid = arow.uid if typed else arow.get("uid") if isinstance(arow, dict) else None
         uid = uid if isinstance(uid, str) else None
-        for name, value in (("video_uid", video_uid), ("clip_uid", interval.clip_uid)):
-            problem = layout.uid_problem(value)
-            if problem:
-                return self._reject(R.unsafe_id, f"{name} {_describe(value)} {problem}", json_path=ajp,
-                                    action_uid=uid, **ibase)
-        try:
-            a = NarratedAction.model_validate(arow)
-        except ValidationError as e:
-            where, msg = _first_error(e)
-            if not self.cfg.keep_going:
-                raise AnnotationError(rel, ajp + where, msg) from None
-            return self._reject(R.schema_error, f"{ajp + where}: {msg}", json_path=ajp, action_uid=uid, **ibase)
+        if unsafe:
+            return self._reject(R.unsafe_id, unsafe, json_path=ajp, action_uid=uid, **ibase)
+        if typed:
+            a = arow
+        else:
+            try:
+                a = NarratedAction.model_validate(arow)
+            except ValidationError as e:
+                where, msg = _first_error(e)
+                if not self.cfg.keep_going:
+                    raise AnnotationError(rel, ajp + where, msg) from None
+                return self._reject(R.schema_error, f"{ajp + where}: {msg}", json_path=ajp, action_uid=uid, **ibase)
         ibase = {**ibase, "action_uid": a.uid}
         if a.is_rejected:
             return self._reject(R.rejected, f"rejected by annotators: {a.reject_reason or 'no reason given'}",
@@ -263,29 +332,36 @@ class Ego4DReader:
             clip_end=interval.clip_parent_end_frame, info=info, split=split,
             narration=a.narration_text, verb=a.structured_verb, freeform_verb=a.freeform_verb,
         )
+        first = {}  # frame type -> its first entry
         for fr in a.frames:
             act.offsets.append((fr.frame_type, fr.frame_number - fr.clip_frame_number))
+            first.setdefault(fr.frame_type, fr)
         for slot, ftype in KEYFRAME_TYPES.items():
-            fr = next((f for f in a.frames if f.frame_type == ftype), None)
+            fr = first.get(ftype)
             if fr is not None:
-                act.keyframes[slot] = _KeyFrame(fr.frame_number, fr.clip_frame_number, list(fr.boxes or []))
+                act.keyframes[slot] = _KeyFrame(fr.frame_number, fr.clip_frame_number, fr.boxes or [])
         return self._decide(act, "v2", rel)
 
     # ---- v1 ------------------------------------------------------------------------------------------------------
-    def _v1_clip(self, rel: str, jp: str, row: object, split: str) -> Iterator[TripletRecord | Reject]:
+    def _v1_clip(self, rel: str, jp: str, row: object, split: str) -> Iterator[tuple[bool, dict]]:
+        """One `clips[]` row: a `structs.V1Clip` (typed, valid) or the parsed JSON."""
         base = {"dataset": "ego4d-fho-v1", "annotation_file": rel}
-        if isinstance(row, dict):
+        typed = isinstance(row, structs.V1Clip)
+        if typed or isinstance(row, dict):
             for key in ("video_uid", "clip_uid"):
-                v = row.get(key)
+                v = getattr(row, key) if typed else row.get(key)
                 problem = layout.uid_problem(v) if isinstance(v, str) else None
                 if problem:
                     yield self._reject(R.unsafe_id, f"{key} {_describe(v)} {problem}", json_path=jp, **base)
                     return
-        try:
-            c = V1Clip.model_validate(row)
-        except ValidationError as e:
-            yield from self._schema_error(rel, jp, e, base, 1)
-            return
+        if typed:
+            c = row
+        else:
+            try:
+                c = V1Clip.model_validate(row)
+            except ValidationError as e:
+                yield from self._schema_error(rel, jp, e, base, 1)
+                return
         pnr = c.pnr_frame.clip_frame_number if c.pnr_frame else "none"
         md = self._meta().get(c.video_uid) or VideoInfo(None, None, None, None)
         sized = next((f for f in (c.pnr_frame, c.post_frame, c.pre_frame) if f and f.width and f.height), None)
@@ -304,7 +380,7 @@ class Ego4DReader:
         yield self._decide(act, "v1", rel)
 
     # ---- shared rules ----------------------------------------------------------------------------------------------
-    def _decide(self, a: _Action, version: str, rel: str) -> TripletRecord | Reject:
+    def _decide(self, a: _Action, version: str, rel: str) -> tuple[bool, dict]:
         dataset = f"ego4d-fho-{version}"
         base = {"dataset": dataset, "annotation_file": rel, "json_path": a.json_path, "video_uid": a.video_uid,
                 "clip_uid": a.clip_uid, "action_uid": a.action_uid}
@@ -351,7 +427,7 @@ class Ego4DReader:
             notes.append(f"no fps in the metadata: assumed {DEFAULT_FPS:g} (Ego4D videos are constant 30 fps)")
             self.stats.warnings["fps_assumed"] += 1
         w, h = a.info.width, a.info.height
-        frames: dict[str, Frame] = {}
+        frames: dict[str, dict] = {}
         for slot, kf in a.keyframes.items():
             name = KEYFRAME_TYPES[slot]
             boxes = []
@@ -368,13 +444,13 @@ class Ego4DReader:
             if slot in ("trans", "final"):
                 if targets_seen == 0:
                     return self._reject(R.no_target_box, f"{name} has no object_of_change box", **base)
-                if not any(bx.object_type == "object_of_change" for bx in boxes):
+                if not any(bx["object_type"] == "object_of_change" for bx in boxes):
                     return self._reject(R.degenerate_box, f"{name} object_of_change box has no area inside the "
                                         f"{w}x{h} frame", **base)
-            frames[slot] = Frame(video_frame=kf.frame_number, clip_frame=kf.clip_frame_number, boxes=boxes)
+            frames[slot] = {"video_frame": kf.frame_number, "clip_frame": kf.clip_frame_number, "boxes": boxes}
         tag = version
         sample_id = sample_id_for(tag, a.action_uid)
-        signature = _hash64(a.clip_uid, *(frames[s].video_frame for s in KEYFRAME_TYPES))
+        signature = _hash64(a.clip_uid, *(frames[s]["video_frame"] for s in KEYFRAME_TYPES))
         seen = self._seen.setdefault(_hash64(dataset, a.action_uid), [])
         if signature in seen:
             k = seen.index(signature)
@@ -387,38 +463,41 @@ class Ego4DReader:
             self.stats.warnings["duplicate_uid_different_frames"] += 1
         seen.append(signature)
         caption, actor = clean_narration(a.narration)
-        target = frames["trans"].target_boxes()[0]
+        target = next(b for b in frames["trans"]["boxes"] if b["object_type"] == "object_of_change")
         kind = self.cfg.videos
         uid_for_file = a.clip_uid if kind == "clips" else a.video_uid
-        record = TripletRecord(
-            sample_id=sample_id,
-            split=a.split,
-            source=Source(
-                dataset=dataset, annotation_file=rel, video_uid=a.video_uid, clip_uid=a.clip_uid, clip_id=a.clip_id,
-                action_uid=a.action_uid, videos=kind, video_file=self._video_file(version, kind, uid_for_file),
-                clip_offset=offset, fps=fps, width=w, height=h,
-            ),
+        record = {
+            "schema_version": SCHEMA_VERSION,
+            "sample_id": sample_id,
+            "split": a.split,
+            "source": {
+                "dataset": dataset, "annotation_file": rel, "video_uid": a.video_uid, "clip_uid": a.clip_uid,
+                "clip_id": a.clip_id, "action_uid": a.action_uid, "videos": kind,
+                "video_file": self._video_file(version, kind, uid_for_file), "clip_offset": offset,
+                "fps": float(fps), "width": w, "height": h,
+            },
             **frames,
-            text=Text(
-                narration=a.narration, caption=caption, caption_source="human" if caption else None,
-                human_caption=caption, actor=actor,
-                verb=a.verb or a.freeform_verb, verb_readable=readable(a.verb) or readable(a.freeform_verb),
-                noun=target.noun, noun_readable=target.noun_readable,
-            ),
-            geometry=Geometry(crop=(0, 0, w, h), size=(w, h)),
-            notes=notes,
-        )
+            "text": {
+                "narration": a.narration, "caption": caption, "caption_source": "human" if caption else None,
+                "human_caption": caption, "auto_caption": None, "auto_caption_source": None, "actor": actor,
+                "verb": a.verb or a.freeform_verb, "verb_readable": readable(a.verb) or readable(a.freeform_verb),
+                "noun": target["noun"], "noun_readable": target["noun_readable"],
+            },
+            "geometry": {"crop": [0, 0, w, h], "size": [w, h], "rotation": 0},
+            "notes": notes,
+        }
         self.stats.items_read += 1
         self.stats.accepted += 1
-        return record
+        return True, record
 
     # ---- helpers -------------------------------------------------------------------------------------------------
-    def _reject(self, reason: RejectReason, detail: str, **fields) -> Reject:
+    def _reject(self, reason: RejectReason, detail: str, **fields) -> tuple[bool, dict]:
         self.stats.items_read += 1
         self.stats.rejected[reason.value] += 1
-        return Reject(reason=reason, detail=detail, **fields)
+        row = {"reason": reason.value, "detail": detail, **_REJECT_DEFAULTS, **fields}
+        return False, row
 
-    def _schema_error(self, rel, jp, e: ValidationError, base: dict, count: int) -> Iterator[Reject]:
+    def _schema_error(self, rel, jp, e: ValidationError, base: dict, count: int) -> Iterator[tuple[bool, dict]]:
         where, msg = _first_error(e)
         if not self.cfg.keep_going:
             raise AnnotationError(rel, jp + where, msg)
@@ -437,19 +516,39 @@ class Ego4DReader:
         return self._metadata
 
 
-def _clamp(b: InBox, w: int, h: int) -> Box | None:
+_REJECT_DEFAULTS = {"video_uid": None, "clip_uid": None, "action_uid": None, "sample_id": None}
+
+
+def _clamp(b: InBox | structs.InBox, w: int, h: int) -> dict | None:
+    """The box as a record row (`Box` fields), clamped to the frame; None when it has no area or no known type."""
     if b.object_type not in OBJECT_TYPES:
         return None
-    x0, x1 = sorted((min(max(b.bbox.x, 0.0), w), min(max(b.bbox.x + b.bbox.width, 0.0), w)))
-    y0, y1 = sorted((min(max(b.bbox.y, 0.0), h), min(max(b.bbox.y + b.bbox.height, 0.0), h)))
-    if b.bbox.width <= 0 or b.bbox.height <= 0 or x1 <= x0 or y1 <= y0:
+    bb = b.bbox
+    if bb.width <= 0 or bb.height <= 0:
+        return None
+    # min(max(v, 0.0), size), written out (the same value and type); ordered, as width and height are positive
+    x0, x1, y0, y1 = bb.x, bb.x + bb.width, bb.y, bb.y + bb.height
+    x0 = 0.0 if 0.0 > x0 else x0
+    x0 = w if w < x0 else x0
+    x1 = 0.0 if 0.0 > x1 else x1
+    x1 = w if w < x1 else x1
+    y0 = 0.0 if 0.0 > y0 else y0
+    y0 = h if h < y0 else y0
+    y1 = 0.0 if 0.0 > y1 else y1
+    y1 = h if h < y1 else y1
+    if x1 <= x0 or y1 <= y0:
         return None
     noun = b.structured_noun
-    # fields checked above (known type, positive area, floats inside the frame): skip a second validation
-    return Box.model_construct(object_type=b.object_type, noun=noun,
-                               noun_readable=readable(noun) or readable(b.freeform_noun),
-                               instance_number=b.instance_number, x0=x0, y0=y0, x1=x1, y1=y1, visible=1.0,
-                               source="human", score=None)
+    return {"object_type": b.object_type, "noun": noun, "noun_readable": readable(noun) or readable(b.freeform_noun),
+            "instance_number": b.instance_number, "x0": x0, "y0": y0, "x1": x1, "y1": y1, "visible": 1.0,
+            "source": "human", "score": None}
+
+
+def _risky_number(raw: bytes) -> bool:
+    digits = raw.translate(_ZEROS)
+    if _LONG_DIGITS in digits:
+        return True
+    return any(_NUMBER_BEFORE.search(digits, max(0, m.start() - 40), m.start()) for m in _EXPONENT.finditer(digits))
 
 
 def _hash64(*parts: object) -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import re
 
 _TAG = re.compile(r"^#\s*([CcOo])(?![A-Za-z])\s*")
@@ -33,6 +34,7 @@ def clean_narration(text: str | None) -> tuple[str | None, str | None]:
     return (t or None), actor
 
 
+@functools.lru_cache(maxsize=1 << 12)  # a taxonomy has a few hundred names, read on every box
 def readable(taxonomy: str | None) -> str | None:
     """`take_(pick,_grab,_get)` -> `take`; `paper_bag` -> `paper bag`."""
     if not taxonomy:

@@ -58,7 +58,13 @@ def arrow_schema(model: type[BaseModel]) -> pa.Schema:
 
 
 class ParquetRecordWriter:
-    """Writes pydantic records to one Parquet file in bounded row groups; the file appears only when closed."""
+    """Writes pydantic records to one Parquet file in bounded row groups; the file appears only when closed.
+
+    Rows are turned into Arrow batches a few hundred at a time (while they are fresh in the CPU caches, and before
+    millions of dicts make each garbage collection pass long), and a row group is written from its batches.
+    """
+
+    BATCH = 256
 
     def __init__(self, path: Path, model: type[BaseModel], rows_per_group: int = 10_000):
         self.path, self.model, self.rows_per_group = Path(path), model, rows_per_group
@@ -66,18 +72,34 @@ class ParquetRecordWriter:
         self._tmp = temp_path(self.path)
         self._writer = pq.ParquetWriter(self._tmp, self.schema, compression="zstd")
         self._rows: list[dict] = []
+        self._batches: list[pa.RecordBatch] = []
+        self._grouped = 0  # rows in `_batches`
         self.count = 0
 
     def write(self, record: BaseModel) -> None:
-        self._rows.append(record.model_dump(mode="json"))
+        self.write_row(record.model_dump(mode="json"))
+
+    def write_row(self, row: dict) -> None:
+        """Append a row that is what `model_dump(mode="json")` of a record gives."""
+        self._rows.append(row)
         self.count += 1
-        if len(self._rows) >= self.rows_per_group:
-            self._flush()
+        if len(self._rows) >= min(self.BATCH, self.rows_per_group - self._grouped):
+            self._batch()
+            if self._grouped >= self.rows_per_group:
+                self._flush()
+
+    def _batch(self) -> None:
+        if self._rows:
+            self._batches.append(pa.RecordBatch.from_pylist(self._rows, schema=self.schema))
+            self._grouped += len(self._rows)
+            self._rows = []
 
     def _flush(self) -> None:
-        if self._rows:
-            self._writer.write_table(pa.Table.from_pylist(self._rows, schema=self.schema))
-            self._rows = []
+        self._batch()
+        if self._batches:
+            # one contiguous table per row group: the file is the same whatever the batch size
+            self._writer.write_table(pa.Table.from_batches(self._batches, schema=self.schema).combine_chunks())
+            self._batches, self._grouped = [], 0
 
     def close(self) -> None:
         self._flush()
