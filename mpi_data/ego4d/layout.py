@@ -41,9 +41,6 @@ class InputBoundError(ValueError):
 
 _ESCAPE = re.compile(rb"\\.", re.DOTALL)
 _NOT_STRUCTURAL = bytes(range(256)).translate(None, b'"[]{}')
-_DEPTH_STEP = np.zeros(256, np.int8)
-_DEPTH_STEP[[ord("["), ord("{")]] = 1
-_DEPTH_STEP[[ord("]"), ord("}")]] = -1
 
 
 class BoundedReader:
@@ -66,6 +63,9 @@ class BoundedReader:
         self._escape = False  # the last chunk ended inside an escape pair (a backslash)
         self._row_bytes = 0
         self._refused: InputBoundError | None = None  # raised at the next read
+        # what the last read found, for `split_rows`: the state before it (depth, in a string, in an escape) and,
+        # per quote or bracket of the chunk, whether it opens or closes outside strings and the depth after it
+        self.scan: tuple[tuple[int, bool, bool], np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def read(self, n: int = -1) -> bytes:
         if self._refused is not None:
@@ -85,12 +85,15 @@ class BoundedReader:
                 chunk, self._escape = chunk[:-1], True
         size = len(chunk)
         marks = chunk.translate(None, _NOT_STRUCTURAL)
+        self.scan = None
         if marks:
             a = np.frombuffer(marks, np.uint8)
-            quotes = np.cumsum(a == ord('"'), dtype=np.int64)
-            step = _DEPTH_STEP[a]
-            step[(quotes & 1) == (0 if self._in_string else 1)] = 0  # brackets inside strings
-            depth = self.depth + np.cumsum(step, dtype=np.int64)
+            quotes = np.cumsum(a == ord('"'), dtype=np.int32)
+            outside = (quotes & 1) == (1 if self._in_string else 0)  # brackets inside strings do not count
+            opens = ((a == ord("[")) | (a == ord("{"))) & outside
+            closes = ((a == ord("]")) | (a == ord("}"))) & outside
+            depth = self.depth + np.cumsum(opens.view(np.int8) - closes.view(np.int8), dtype=np.int32)
+            self.scan = (state, opens, closes, depth)
             deepest, shallowest = int(depth.max()), int(depth.min())
             if deepest > MAX_DEPTH:
                 at = _too_deep_at(raw, *state)
@@ -160,7 +163,6 @@ def split_rows(reader: BoundedReader, list_key: str, chunk: int = 1 << 16) -> It
     rows is checked here; each row still has to be checked as JSON by its decoder.
     """
     key = re.compile(rb'[{,][ \t\n\r]*"' + re.escape(list_key.encode()) + rb'"[ \t\n\r]*:[ \t\n\r]*$')
-    depth, in_string, escape = 0, False, False
     phase = "head"  # head -> list -> tail -> done
     head_end = b""  # the last bytes before the current position, while in the head
     row: list[bytes] = []  # pieces of the row being cut
@@ -172,27 +174,21 @@ def split_rows(reader: BoundedReader, list_key: str, chunk: int = 1 << 16) -> It
             raise Irregular from None
         if not raw:
             break
-        clean = raw
-        if escape:
-            clean, escape = b" " + clean[1:], False
-        if b"\\" in clean:
-            clean = _BLANK_ESCAPE.sub(b"  ", clean)
-            if clean.endswith(b"\\"):
-                clean, escape = clean[:-1] + b" ", True
-        m = np.frombuffer(clean.translate(None, _NOT_STRUCTURAL), np.uint8)
-        quotes = np.cumsum(m == 34, dtype=np.int32)
-        outside = (quotes & 1) == (1 if in_string else 0)
-        opens, closes = ((m == 91) | (m == 123)) & outside, ((m == 93) | (m == 125)) & outside
-        after = depth + np.cumsum(opens.view(np.int8) - closes.view(np.int8), dtype=np.int32)
-        if len(m):
-            in_string ^= bool(quotes[-1] & 1)
-        # brackets that open or close a row, the list or the top-level object (nothing deeper is looked at)
-        edges = np.flatnonzero((opens & (after <= ROW_DEPTH + 1)) | (closes & (after <= ROW_DEPTH)))
-        if len(edges):  # byte offsets of the marks, only for the chunks that hold an edge
+        if reader._refused is not None:  # cut short before a bracket too deep
+            raise Irregular
+        edges: list[int] = []
+        if reader.scan is not None:  # the reader's scan of this chunk: no second pass over the bytes
+            (_, _, escape), opens, closes, after = reader.scan
+            # brackets that open or close a row, the list or the top-level object (nothing deeper is looked at)
+            edges = np.flatnonzero((opens & (after <= ROW_DEPTH + 1)) | (closes & (after <= ROW_DEPTH))).tolist()
+        if edges:  # byte offsets of the marks, only for the chunks that hold an edge
+            clean = b" " + raw[1:] if escape else raw
+            if b"\\" in clean:
+                clean = _BLANK_ESCAPE.sub(b"  ", clean)  # same length: offsets stay those of `raw`
             a = np.frombuffer(clean, np.uint8)
             pos = np.flatnonzero((a == 34) | (a == 91) | (a == 93) | (a == 123) | (a == 125))
         start = 0  # where the unhandled part of `raw` begins
-        for e in edges.tolist():
+        for e in edges:
             p, d, opening = int(pos[e]), int(after[e]), bool(opens[e])
             gap = raw[start:p]
             if phase == "head":
@@ -241,8 +237,7 @@ def split_rows(reader: BoundedReader, list_key: str, chunk: int = 1 << 16) -> It
             head_end = (head_end + rest)[-64:]
         elif rest.strip(_WS):
             raise Irregular
-        depth = int(after[-1]) if len(after) else depth
-    if phase != "done" or in_string or escape:
+    if phase != "done" or reader.depth or reader._in_string or reader._escape:
         raise Irregular
 
 

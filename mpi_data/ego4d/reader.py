@@ -41,12 +41,12 @@ SLUG_MAX = 48  # characters of a uid kept in a hashed sample id
 PLAIN_MAX = SLUG_MAX + 11  # a plain uid longer than this is slugged and hashed too (real uids are 36-char UUIDs)
 R = RejectReason
 # Numbers yajl (ijson) refuses, an integer outside int64 or a double that overflows, are read or skipped by msgspec:
-# a row that may hold one is read with ijson. Found on the row with every digit written as 0: a run of 19 digits, or
-# an exponent of 3 digits that ends a token after a number (`: 1.5e308,`; hex uids run on to `-` or `"`).
+# a row that may hold one is read with ijson. Found on the row with every digit written as 0 and every `E` as `e`:
+# a run of 19 digits, or a number token with an exponent of 3 digits or more (`: 1.5e308,`; an `e000` inside a hex
+# uid is not one: it runs on to a letter, `-` or `"`).
 _ZEROS = bytes.maketrans(b"123456789E", b"000000000e")
 _LONG_DIGITS = b"0" * 19
-_EXPONENT = re.compile(rb"e\+?000+[,\]} \t\n\r]")
-_NUMBER_BEFORE = re.compile(rb"[:,\[ \t\n\r]-?0+(?:\.0+)?$")
+_EXPONENT_TOKEN = re.compile(rb"[:,\[ \t\n\r]-?0+(?:\.0+)?e\+?0{3,}[,\]} \t\n\r]")
 
 
 @dataclass(frozen=True)
@@ -428,25 +428,32 @@ class Ego4DReader:
             self.stats.warnings["fps_assumed"] += 1
         w, h = a.info.width, a.info.height
         frames: dict[str, dict] = {}
+        target = None  # the first object_of_change box kept in the trans frame
         for slot, kf in a.keyframes.items():
             name = KEYFRAME_TYPES[slot]
             boxes = []
             targets_seen = 0
+            first_target = None
             for j, b in enumerate(kf.boxes):
-                targets_seen += b.object_type == "object_of_change"
+                is_target = b.object_type == "object_of_change"
+                targets_seen += is_target
                 box = _clamp(b, w, h)
                 if box is None:
                     why = "unknown object_type" if b.object_type not in OBJECT_TYPES else "no area inside the frame"
                     notes.append(f"dropped {b.object_type} box {j} of {name}: {why} ({_fmt_bbox(b)})")
                     self.stats.warnings["box_dropped"] += 1
                     continue
+                if is_target and first_target is None:
+                    first_target = box
                 boxes.append(box)
             if slot in ("trans", "final"):
                 if targets_seen == 0:
                     return self._reject(R.no_target_box, f"{name} has no object_of_change box", **base)
-                if not any(bx["object_type"] == "object_of_change" for bx in boxes):
+                if first_target is None:
                     return self._reject(R.degenerate_box, f"{name} object_of_change box has no area inside the "
                                         f"{w}x{h} frame", **base)
+                if slot == "trans":
+                    target = first_target
             frames[slot] = {"video_frame": kf.frame_number, "clip_frame": kf.clip_frame_number, "boxes": boxes}
         tag = version
         sample_id = sample_id_for(tag, a.action_uid)
@@ -463,7 +470,6 @@ class Ego4DReader:
             self.stats.warnings["duplicate_uid_different_frames"] += 1
         seen.append(signature)
         caption, actor = clean_narration(a.narration)
-        target = next(b for b in frames["trans"]["boxes"] if b["object_type"] == "object_of_change")
         kind = self.cfg.videos
         uid_for_file = a.clip_uid if kind == "clips" else a.video_uid
         record = {
@@ -548,7 +554,13 @@ def _risky_number(raw: bytes) -> bool:
     digits = raw.translate(_ZEROS)
     if _LONG_DIGITS in digits:
         return True
-    return any(_NUMBER_BEFORE.search(digits, max(0, m.start() - 40), m.start()) for m in _EXPONENT.finditer(digits))
+    for exponent in (b"e000", b"e+000"):  # found by a fast substring search, then looked at in a window
+        at = digits.find(exponent)
+        while at >= 0:
+            if _EXPONENT_TOKEN.search(digits, max(0, at - 40), at + 64):
+                return True
+            at = digits.find(exponent, at + 1)
+    return False
 
 
 def _hash64(*parts: object) -> int:
