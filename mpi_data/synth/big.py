@@ -1,4 +1,9 @@
-"""A large, schema-exact v2 `fho_main.json` without videos, streamed to disk (for parse benchmarks)."""
+"""A large, schema-exact v2 `fho_main.json` without videos, streamed to disk (for parse benchmarks).
+
+Its rows have the shapes `annotations.py` writes, at its rates: keys present with `null` (`contact_frame`,
+`critical_frames`, `structured_verb`, `state_transition`, `freeform_verb`, box nouns, `instance_number`, `rotation`),
+`_pre_boxes` / `_post_boxes` that hold boxes, and `bbox` values that mix integers and floats.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +13,16 @@ import uuid
 from pathlib import Path
 
 from mpi_data.synth import text as T
+from mpi_data.synth.annotations import (
+    P_CONTACT_NULL,
+    P_CRITICAL_NULL,
+    P_FLOAT_BOX,
+    P_FREEFORM_NULL,
+    P_INSTANCE_NULL,
+    P_NOUN_NULL,
+    P_SIDE_BOXES,
+    P_VERB_NULL,
+)
 
 _W, _H, _FPS = 1920, 1080, 30
 _TYPES = ("pre_45", "pre_30", "pre_15", "pre_frame", "contact_frame", "pnr_frame", "post_frame")
@@ -21,7 +36,9 @@ def _uid(rng: random.Random) -> str:
     return str(uuid.UUID(int=rng.getrandbits(128), version=4))
 
 
-def _box(rng: random.Random, object_type: str, noun: str | None, freeform: str | None, instance: int) -> str:
+def _box(rng: random.Random, object_type: str, noun: str | None, freeform: str | None, instance: int,
+         ) -> tuple[str, str]:
+    """One box as real rows hold it, and the same box 7 px to the right (for `_pre_boxes` / `_post_boxes`)."""
     w = rng.randint(60, 420)
     h = rng.randint(60, 420)
     x = rng.randint(0, _W - w)
@@ -31,21 +48,31 @@ def _box(rng: random.Random, object_type: str, noun: str | None, freeform: str |
         x = -rng.randint(1, 6)
     elif r < 0.02:
         x = _W - w + rng.randint(1, 6)
-    bx: dict[str, float] = {"x": float(x), "y": float(y), "width": float(w), "height": float(h)}
+    bx: dict[str, float] = {"x": x, "y": y, "width": w, "height": h}
     if rng.random() < 0.1:
         bx = {k: round(v + rng.random(), 2) for k, v in bx.items()}
-    return json.dumps(
-        {
-            "object_type": object_type,
-            "structured_noun": noun,
-            "freeform_noun": freeform,
-            "instance_number": instance,
-            "unsure_noun": False,
-            "_structured_noun": noun,
-            "_freeform_noun": freeform,
-            "bbox": bx,
-        }
-    )
+    as_float = rng.random() < P_FLOAT_BOX
+    written_noun, written_freeform = noun, freeform
+    if noun is not None:  # objects and tools: one of the nouns is null now and then (hands: both, always)
+        if rng.random() < P_NOUN_NULL:
+            written_noun = None
+        elif rng.random() < P_FREEFORM_NULL:
+            written_freeform = None
+    row = {
+        "object_type": object_type,
+        "structured_noun": written_noun,
+        "freeform_noun": written_freeform,
+        "instance_number": None if instance == 1 and rng.random() < P_INSTANCE_NULL else instance,
+        "unsure_noun": False,
+        "_structured_noun": noun,
+        "_freeform_noun": freeform,
+    }
+
+    def dump(dx: float) -> str:
+        values = {**bx, "x": bx["x"] + dx}
+        return json.dumps({**row, "bbox": {k: float(v) if as_float or v % 1 else int(v) for k, v in values.items()}})
+
+    return dump(0), dump(7)
 
 
 def write_big_fho_main(path: Path, num_actions: int, seed: int = 0) -> None:
@@ -82,10 +109,10 @@ def write_big_fho_main(path: Path, num_actions: int, seed: int = 0) -> None:
                 boxes.append(rng.choice(tools))
             if k >= 5:
                 boxes.append(rng.choice(second))
-            sets.append("[" + ", ".join(boxes) + "]")
+            sets.append(tuple("[" + ", ".join(b[i] for b in boxes) + "]" for i in (0, 1)))
         box_sets.append(sets)
-    nar_json = [(json.dumps(n.text), json.dumps(n.verb), json.dumps(n.freeform_verb),
-                 json.dumps(f"{n.freeform_noun}: before -> after")) for n in nars]
+    nar_json = [(json.dumps(n.text), json.dumps(n.verb),
+                 json.dumps(f"{n.freeform_noun}: before {n.freeform_verb} -> after {n.freeform_verb}")) for n in nars]
     reasons = [json.dumps(r) for r in T.REJECT_REASONS]
 
     path = Path(path)
@@ -134,7 +161,7 @@ def write_big_fho_main(path: Path, num_actions: int, seed: int = 0) -> None:
             meta = (
                 '{"video_start_pts": 0, "video_base_numerator": 1, "video_base_denominator": 30000, '
                 f'"duration_sec": {num_frames / _FPS}, "num_frames": {num_frames}, "fps": 30.0, "width": {_W}, '
-                f'"height": {_H}, "rotation": 0}}'
+                f'"height": {_H}, "rotation": {"null" if video_i % 2 else 0}}}'
             )
             if video_i:
                 out.write(", ")
@@ -144,6 +171,10 @@ def write_big_fho_main(path: Path, num_actions: int, seed: int = 0) -> None:
             video_i += 1
         out.write("]}\n")
     tmp.replace(path)
+
+
+def _num(v: int | None, off: int = 0) -> str:
+    return "null" if v is None else str(v - off)
 
 
 def _interval(rng: random.Random, clip_uid: str, off: int, s: int, e: int, redacted: bool, acts: list[str]) -> str:
@@ -157,7 +188,7 @@ def _interval(rng: random.Random, clip_uid: str, off: int, s: int, e: int, redac
 
 
 def _action(
-    rng: random.Random, pre: int, off: int, box_sets: list[list[str]], nar_json: list[tuple[str, str, str, str]],
+    rng: random.Random, pre: int, off: int, box_sets: list[list[tuple[str, str]]], nar_json: list[tuple[str, str, str]],
     reasons: list[str], force: int | None = None,
 ) -> str:
     bits = rng.getrandbits(64)
@@ -165,7 +196,7 @@ def _action(
     d2 = 10 + ((bits >> 5) & 31) % 31
     kind = (bits >> 10) & 1023 if force is None else force
     ni = ((bits >> 20) & 255) % len(nar_json)
-    text, verb, fverb, state = nar_json[ni]
+    text, verb, state = nar_json[ni]
     pnr = pre + d1
     post = pnr + d2
     s = pnr - 120
@@ -178,13 +209,21 @@ def _action(
             "contact_frame": pre + max(1, d1 // 2), "pnr_frame": pnr, "post_frame": post}
     if 30 <= kind < 80:
         del crit["contact_frame"]
+    nulls = rng.random()  # which of the nullable fields are null
+    if rejected or nulls < P_VERB_NULL:
+        verb = state = "null"
     if rejected:
         cf = ccf = fr = "null"
         reason = reasons[kind % len(reasons)]
         stage = '"loc"'
     else:
-        cf = "{" + ", ".join([f'"{k}": {v}' for k, v in crit.items()]) + "}"
-        ccf = "{" + ", ".join([f'"{k}": {v - off}' for k, v in crit.items()]) + "}"
+        written = dict(crit)
+        if "contact_frame" in written and rng.random() < P_CONTACT_NULL:
+            written["contact_frame"] = None
+        cf = "{" + ", ".join([f'"{k}": {_num(v)}' for k, v in written.items()]) + "}"
+        ccf = "{" + ", ".join([f'"{k}": {_num(v, off)}' for k, v in written.items()]) + "}"
+        if not no_frames and 1 - nulls < P_CRITICAL_NULL:
+            cf = ccf = "null"
         reason = "null"
         stage = '"post_period"'
         if no_frames:
@@ -195,9 +234,12 @@ def _action(
             fb = rng.getrandbits(64)
             parts = []
             for k, v in crit.items():
+                boxes, shifted = sets[fb & 255]
+                pre_boxes = shifted if rng.random() < P_SIDE_BOXES else "[]"
+                post_boxes = shifted if rng.random() < P_SIDE_BOXES else "[]"
                 parts.append(
                     f'{{"frame_number": {v}, "clip_frame_number": {v - off}, "frame_type": "{k}", '
-                    f'"boxes": {sets[fb & 255]}, "_pre_boxes": [], "_post_boxes": []}}'
+                    f'"boxes": {boxes}, "_pre_boxes": {pre_boxes}, "_post_boxes": {post_boxes}}}'
                 )
                 fb >>= 8
             fr = "[" + ", ".join(parts) + "]"
@@ -207,7 +249,7 @@ def _action(
         f'"clip_end_sec": {(e - off) / _FPS}, "clip_start_frame": {s - off}, "clip_end_frame": {e - off}, '
         f'"narration_timestamp_sec": {pnr / _FPS}, "clip_narration_timestamp_sec": {(pnr - off) / _FPS}, '
         f'"narration_text": {text}, "narration_annotation_uid": "{nuid}", "structured_verb": {verb}, '
-        f'"freeform_verb": {fverb}, "state_transition": {state}, "critical_frames": {cf}, '
+        f'"freeform_verb": null, "state_transition": {state}, "critical_frames": {cf}, '
         f'"clip_critical_frames": {ccf}, "frames": {fr}, "is_rejected": {"true" if rejected else "false"}, '
         f'"is_invalid_annotation": false, "reject_reason": {reason}, "stage": {stage}}}'
     )

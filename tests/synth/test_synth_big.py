@@ -33,10 +33,20 @@ def test_big_file_schema_counts_and_edge_cases(tmp_path: Path) -> None:
                     assert set(b) == BOX
     kinds = Counter(
         ("rejected" if a["is_rejected"] else "no_frames" if a["frames"] is None else
-         "no_contact" if "contact_frame" not in a["critical_frames"] else "full")
+         "no_critical" if a["critical_frames"] is None else
+         "no_contact" if "contact_frame" not in a["critical_frames"] else
+         "contact_null" if a["critical_frames"]["contact_frame"] is None else "full")
         for a in actions
     )
-    assert kinds["rejected"] and kinds["no_frames"] and kinds["no_contact"] and kinds["full"] > 1200
+    assert kinds["rejected"] and kinds["no_frames"] and kinds["no_contact"] and kinds["no_critical"]
+    assert kinds["full"] > 500 and kinds["contact_null"] > 500
+    boxes = [b for a in actions for f in a["frames"] or () for b in f["boxes"]]
+    assert any(b["structured_noun"] is None and b["_structured_noun"] for b in boxes)
+    assert any(b["instance_number"] is None for b in boxes)
+    assert any(isinstance(b["bbox"]["x"], int) for b in boxes) and any(isinstance(b["bbox"]["y"], float) for b in boxes)
+    assert any(f["_pre_boxes"] for a in actions for f in a["frames"] or ())
+    assert any(a["structured_verb"] is None and not a["is_rejected"] for a in actions)
+    assert all(a["freeform_verb"] is None for a in actions)
     rejected = [a for a in actions if a["is_rejected"]]
     assert all(a["critical_frames"] is None and a["clip_critical_frames"] is None for a in rejected)
     assert max(Counter(a["uid"] for a in actions).values()) == 2
