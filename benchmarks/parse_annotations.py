@@ -1,18 +1,28 @@
-"""Time and peak memory of reading a large v2 `fho_main.json`: our streaming reader against `json.load`.
+"""Actions per CPU-second and peak RSS of the annotation phase (`ingest --manifest-only`) on a large v2
+`fho_main.json`, against a bare ijson walk and `json.load` of the same file.
 
-    python benchmarks/parse_annotations.py --actions 1000000 --baseline-actions 200000
+    python benchmarks/parse_annotations.py [--actions 100000 1000000] [--baseline-actions 100000] [--repeats 3]
 
-Writes synthetic annotation files (no videos) of the given sizes under --work (kept between runs), then runs, each in
-a fresh process so peak RSS is its own:
-  ours      `mpi_data.ingest.ingest(..., manifest only)`: stream, validate, decide, write manifest/rejects Parquet
-  baseline  `json.load` of the whole file, then a walk over every action (the ad-hoc script's first line)
-and prints seconds, actions/s, peak RSS and the ratios at the size both ran on.
+Writes synthetic annotation files (`mpi_data.synth.write_big_fho_main`: the shapes of real rows, no videos) of the
+given sizes under --work (kept between runs). Each repeat runs every method back to back on the same file, each in a
+fresh process, so its CPU time (user + system, from the start of its work) and its peak RSS are its own:
+  ours       `mpi_data.ingest.ingest(..., manifest_only=True)`: stream and hash the file, cut and decode its rows,
+             decide every action, write manifest.parquet, rejects.parquet and index.json (its actions are the
+             items it reads: a redacted interval counts as one)
+  ijson      `ijson.items(f, "videos.item")` (yajl2_c): every row built as Python objects, the actions counted; no
+             validation, no decision, nothing written: what streaming alone costs
+  json.load  the whole file as Python objects, then the same count; only at --baseline-actions (its memory grows
+             with the file: about 4 GB at 100,000 actions)
+Ratios of actions per CPU-second (ours / ijson, ours / json.load) are taken within each repeat, where the machine's
+load is about the same for all methods; their min and median over the repeats are printed, with each method's
+median actions per CPU-second and its largest peak RSS.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -20,47 +30,66 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+MAIN = "v2/annotations/fho_main.json"
+
+
+def _cpu() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _peak_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _child_ours(root: str, out: str) -> dict:
-    import resource
     import shutil
 
     from mpi_data.ingest import ingest
     from mpi_data.records import IngestConfig, Recipe
 
     shutil.rmtree(out, ignore_errors=True)
-    t = time.perf_counter()
+    t = _cpu()
     result = ingest(Recipe(ingest=IngestConfig(root=Path(root))), Path(out), manifest_only=True)
-    dt = time.perf_counter() - t
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"seconds": dt, "actions": result.annotations.items_read, "accepted": result.accepted, "rss_mb": rss}
+    return {"cpu": _cpu() - t, "actions": result.annotations.items_read, "rss_mb": _peak_mb()}
 
 
-def _child_baseline(root: str, out: str) -> dict:
-    import resource
-
-    t = time.perf_counter()
-    with open(Path(root) / "v2/annotations/fho_main.json") as f:
-        data = json.load(f)
-    n = 0
-    for v in data["videos"]:
-        for iv in v["annotated_intervals"]:
-            for a in iv["narrated_actions"]:
-                n += 1
-    dt = time.perf_counter() - t
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"seconds": dt, "actions": n, "rss_mb": rss}
+def _count(videos) -> int:
+    return sum(len(iv["narrated_actions"]) for v in videos for iv in v["annotated_intervals"])
 
 
-def run_child(kind: str, root: Path, out: Path) -> dict:
+def _child_ijson(root: str, out: str) -> dict:
+    import ijson
+
+    t = _cpu()
+    with open(Path(root) / MAIN, "rb") as f:
+        n = _count(ijson.items(f, "videos.item", use_float=True))
+    return {"cpu": _cpu() - t, "actions": n, "rss_mb": _peak_mb()}
+
+
+def _child_json_load(root: str, out: str) -> dict:
+    t = _cpu()
+    with open(Path(root) / MAIN, "rb") as f:
+        n = _count(json.load(f)["videos"])
+    return {"cpu": _cpu() - t, "actions": n, "rss_mb": _peak_mb()}
+
+
+METHODS = {"ours": _child_ours, "ijson": _child_ijson, "json.load": _child_json_load}
+
+
+def run_child(method: str, root: Path, out: Path) -> dict:
     code = (
         f"import json, sys; sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!r});"
-        f"import parse_annotations as b; print(json.dumps(b._child_{kind}({str(root)!r}, {str(out)!r})))"
+        f"import parse_annotations as b; print(json.dumps(b.METHODS[{method!r}]({str(root)!r}, {str(out)!r})))"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if res.returncode != 0:
-        raise SystemExit(f"{kind} run failed:\n{res.stderr}")
+        raise SystemExit(f"{method} run failed:\n{res.stderr}")
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
@@ -68,45 +97,44 @@ def make_root(work: Path, n: int) -> Path:
     from mpi_data.synth import write_big_fho_main
 
     root = work / f"fho-{n}"
-    path = root / "v2/annotations/fho_main.json"
+    path = root / MAIN
     if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
         t = time.perf_counter()
-        tmp = path.with_suffix(".tmp")
-        write_big_fho_main(tmp, n)
-        tmp.rename(path)
+        write_big_fho_main(path, n)
         print(f"wrote {path} ({path.stat().st_size / 1e9:.2f} GB) in {time.perf_counter() - t:.0f} s", flush=True)
     return root
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--actions", type=int, default=1_000_000, help="actions in the large file (ours only)")
-    ap.add_argument("--baseline-actions", type=int, default=200_000, help="actions in the file both methods read")
+    ap.add_argument("--actions", type=int, nargs="+", default=[100_000, 1_000_000], help="actions per file")
+    ap.add_argument("--baseline-actions", type=int, default=100_000, help="the size json.load also reads")
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "mpi-data-bench-parse")
     args = ap.parse_args()
-    sizes = sorted({args.baseline_actions, args.actions})
-    rows = []
-    for n in sizes:
+    for n in sorted(set(args.actions) | {args.baseline_actions}):
         root = make_root(args.work, n)
-        size_gb = (root / "v2/annotations/fho_main.json").stat().st_size / 1e9
-        ours = run_child("ours", root, args.work / f"out-{n}")
-        rows.append(("ours", n, size_gb, ours))
-        if n == args.baseline_actions:
-            base = run_child("baseline", root, args.work / f"out-{n}")
-            rows.append(("json.load", n, size_gb, base))
-    print(f"\n{'method':<10} {'actions':>9} {'file GB':>8} {'seconds':>8} {'actions/s':>10} {'peak RSS MB':>12}")
-    for name, n, gb, r in rows:
-        print(f"{name:<10} {n:>9} {gb:>8.2f} {r['seconds']:>8.1f} {r['actions'] / r['seconds']:>10.0f} {r['rss_mb']:>12.0f}")
-    by = {(name, n): r for name, n, _, r in rows}
-    n = args.baseline_actions
-    o, b = by[("ours", n)], by[("json.load", n)]
-    print(f"\nat {n} actions: time ours/json.load = {o['seconds'] / b['seconds']:.2f}, "
-          f"peak RSS json.load/ours = {b['rss_mb'] / o['rss_mb']:.1f}x")
-    if args.actions != n:
-        big = by[("ours", args.actions)]
-        print(f"ours at {args.actions} actions: {big['seconds']:.0f} s, peak RSS {big['rss_mb']:.0f} MB "
-              f"(at {n}: {o['rss_mb']:.0f} MB)")
+        gb = (root / MAIN).stat().st_size / 1e9
+        methods = [m for m in METHODS if m != "json.load" or n == args.baseline_actions]
+        repeats = []
+        for r in range(args.repeats):
+            runs = {m: run_child(m, root, args.work / f"out-{n}") for m in methods}
+            repeats.append(runs)
+            print(f"{n} actions, repeat {r + 1}: " + ", ".join(
+                f"{m} {run['actions'] / run['cpu']:.0f}/cpu-s" for m, run in runs.items()), flush=True)
+        print(f"\n{n} actions ({gb:.2f} GB), {len(repeats)} paired repeat(s)")
+        print(f"{'method':<10}{'cpu s':>8}{'actions/cpu-s':>15}{'peak RSS MB':>13}")
+        for m in methods:
+            runs = [rep[m] for rep in repeats]
+            cpu = statistics.median(run["cpu"] for run in runs)
+            rate = statistics.median(run["actions"] / run["cpu"] for run in runs)
+            print(f"{m:<10}{cpu:>8.1f}{rate:>15.0f}{max(run['rss_mb'] for run in runs):>13.0f}")
+        for base in methods[1:]:
+            ratios = [(rep["ours"]["actions"] / rep["ours"]["cpu"]) / (rep[base]["actions"] / rep[base]["cpu"])
+                      for rep in repeats]
+            print(f"ours / {base:<9} actions per cpu-second: min {min(ratios):.2f}, "
+                  f"median {statistics.median(ratios):.2f}")
+        print()
 
 
 if __name__ == "__main__":
