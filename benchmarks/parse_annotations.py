@@ -108,11 +108,11 @@ def make_root(work: Path, n: int) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--actions", type=int, nargs="+", default=[100_000, 1_000_000], help="actions per file")
-    ap.add_argument("--baseline-actions", type=int, default=100_000, help="the size json.load also reads")
+    ap.add_argument("--baseline-actions", type=int, default=100_000, help="the size json.load also reads (0: none)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "mpi-data-bench-parse")
     args = ap.parse_args()
-    for n in sorted(set(args.actions) | {args.baseline_actions}):
+    for n in sorted(set(args.actions) | ({args.baseline_actions} - {0})):
         root = make_root(args.work, n)
         gb = (root / MAIN).stat().st_size / 1e9
         methods = [m for m in METHODS if m != "json.load" or n == args.baseline_actions]

@@ -3,7 +3,7 @@
 A row that decodes into these is valid under the pydantic models (same fields, same strictness: no coercion, `bool`
 is not an `int`, an `int` is a valid `float`); a row that does not is read again through the pydantic models, which
 name the item and the reason. The two must declare the same fields with the same types and defaults
-(tests/ego4d/test_structs.py compares them). Here every level is typed at once (an interval's actions, a video's
+(tests/ego4d/test_reader_fast.py compares them). Here every level is typed at once (an interval's actions, a video's
 intervals), where the pydantic models validate one action at a time so that one bad action rejects only itself.
 """
 

@@ -15,9 +15,11 @@ import pytest
 
 from mpi_data.ego4d import layout, models, structs
 from mpi_data.ego4d.layout import AnnotationError
+from mpi_data.ego4d.reader import Ego4DReader
 from mpi_data.ingest import ingest
 from mpi_data.records import IngestConfig, Recipe
 from tests.ego4d import factory as F
+from tests.ego4d.test_models import CORPORA, MODELS
 
 MAIN = "v2/annotations/fho_main.json"
 OUTPUTS = ("manifest.parquet", "rejects.parquet", "index.json")
@@ -220,3 +222,41 @@ def test_structs_mirror_the_models():
             assert fields[name].required == f.is_required(), (model, name)
             if not f.is_required():
                 assert fields[name].default == f.default, (model, name)
+
+
+def _items(path: Path, cut: bool, keep_going: bool, monkeypatch) -> tuple:
+    """What the reader makes of a file: every (accepted, row), or the error."""
+    with monkeypatch.context() as m:
+        if not cut:
+            def parse_only(*_a, **_k):
+                raise layout.Irregular
+                yield
+
+            m.setattr(layout, "split_rows", parse_only)
+        reader = Ego4DReader(IngestConfig(root=path.parents[2], keep_going=keep_going))
+        try:
+            return "ok", list(reader.read_rows(path)), reader.sources
+        except AnnotationError as e:
+            return "error", str(e)
+
+
+WRONG = [True, 1.5, -1, "1", {"x": []}, [1], None]
+
+
+@pytest.mark.parametrize("keep_going", [False, True])
+@pytest.mark.parametrize("model, name", [(m, n) for m in MODELS for n in m.model_fields],
+                         ids=[f"{m.__name__}.{n}" for m in MODELS for n in m.model_fields])
+def test_a_wrong_value_in_any_field_reads_as_the_models_read_it(tmp_path, monkeypatch, model, name, keep_going):
+    """Structs are exactly as strict as the models: a value of each JSON type in each field gives what the models
+    give (the same record, reject or error)."""
+    for version, (make, nodes) in CORPORA.items():
+        rel = MAIN if version == "v2" else "v1/annotations/fho_scod_train.json"
+        for k, value in enumerate(WRONG):
+            doc = make()
+            targets = [node for m, node in nodes(doc) if m is model]
+            if not targets:
+                continue
+            targets[len(targets) // 2][name] = value
+            path = F.write(tmp_path / f"{version}-{k}" / rel, doc)
+            fast = _items(path, True, keep_going, monkeypatch)
+            assert fast == _items(path, False, keep_going, monkeypatch), (version, value)
