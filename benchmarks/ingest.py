@@ -9,11 +9,15 @@ file that keeps the first --actions actions the reader accepts (the root's edge 
 full-scale video. Each repeat runs, back to back, each in a fresh process:
   ingest   `mpi_data.ingest.ingest(..., videos=full_scale, workers=1)` from scratch: annotations, the frame stage
            (index, decode, crop, resize, JPEG, boxes), Parquet and WebDataset shards, manifest, card, index
-  floor    extract.py's decode floor (`extract.run_floor`) of exactly the keyframes the build decodes: PyAV
-           decode-only from each needed keyframe to the last target after it, RGB conversion of the kept frames
-Times are process CPU seconds (all threads, the steadier measure on a shared machine) and wall seconds. The ratio
-ingest / floor is taken within each repeat, min and median over the repeats; ratio - 1 is the overhead of everything
-but decoding. The estimate for 100,000 actions (one sample each) is the median CPU time per sample times 100,000.
+  decode   extract.py's (b), `extract.run_ours`: `decode_frames` of exactly the keyframes the build decodes (index
+           pass, one seek per group of pictures, non-reference frames skipped, RGB of the kept frames): the decoding
+           the build does, alone
+  floor    extract.py's (c), `extract.run_floor`: PyAV decode-only of every frame from each needed keyframe to the
+           last target after it, RGB of the kept frames
+Times are process CPU seconds (all threads, the steadier measure on a shared machine) and wall seconds. The ratios
+ingest / decode and ingest / floor are taken within each repeat, min and median over the repeats; ingest / decode - 1
+is the overhead of everything but decoding. The estimate for 100,000 actions (one sample each) is the median CPU time
+per sample times 100,000.
 """
 
 from __future__ import annotations
@@ -58,9 +62,14 @@ def _child_ingest(root: str, annotations: str, out: str) -> dict:
             "candidates": result.candidates, "rss_mb": result.peak_worker_rss / 2**20}
 
 
+def _child_decode(video: str, keyframes: list[int]) -> dict:
+    run = extract.run_ours(Path(video), keyframes, lambda rgb: -1, threads=0, skip_nonref=True)
+    return {"wall": run.wall, "cpu": run.cpu}
+
+
 def _child_floor(video: str, keyframes: list[int]) -> dict:
     run = extract.run_floor(Path(video), keyframes, lambda rgb: -1, threads=0)
-    return {"wall": run.wall, "cpu": run.cpu, "decoded": run.decoded}
+    return {"wall": run.wall, "cpu": run.cpu}
 
 
 def run_child(call: str) -> dict:
@@ -82,7 +91,10 @@ def keep_accepted(root: Path, n: int) -> tuple[Path, list[int]]:
         reader = Ego4DReader(IngestConfig(root=root, videos="full_scale"))
         return [r for r in reader.read(path) if isinstance(r, TripletRecord)]
 
-    uids = {r.source.action_uid for r in accepted(root / MAIN)[:n]}
+    uids: set[str] = set()
+    for r in accepted(root / MAIN):
+        if len(uids) < n:
+            uids.add(r.source.action_uid)  # the first occurrence of each is kept
     doc = json.loads((root / MAIN).read_text())
     for video in doc["videos"]:
         for iv in video["annotated_intervals"]:
@@ -115,31 +127,36 @@ def main() -> None:
     print(f"video: {video.name}, {args.width}x{args.height}, GOP {args.gop}, {args.seconds} s; {args.actions} actions, "
           f"{len(keyframes)} distinct keyframes; {os.cpu_count()} cpus, load {os.getloadavg()[0]:.1f}", flush=True)
 
+    calls = {"ingest": f"_child_ingest({str(root)!r}, {str(annotations)!r}, {str(out)!r})",
+             "decode": f"_child_decode({str(video)!r}, {keyframes!r})",
+             "floor": f"_child_floor({str(video)!r}, {keyframes!r})"}
     repeats = []
     for r in range(args.repeats):
-        ours = run_child(f"_child_ingest({str(root)!r}, {str(annotations)!r}, {str(out)!r})")
-        floor = run_child(f"_child_floor({str(video)!r}, {keyframes!r})")
-        repeats.append((ours, floor))
-        print(f"repeat {r + 1}: ingest {ours['cpu']:.2f} cpu-s ({ours['samples']} samples), "
-              f"floor {floor['cpu']:.2f} cpu-s", flush=True)
-    samples = repeats[0][0]["samples"]
+        repeats.append({name: run_child(call) for name, call in calls.items()})
+        print(f"repeat {r + 1}: " + ", ".join(f"{name} {run['cpu']:.2f} cpu-s" for name, run in repeats[-1].items()),
+              flush=True)
+    samples = repeats[0]["ingest"]["samples"]
     if samples == 0:
         raise SystemExit("the build accepted no sample")
 
-    def med(kind: int, clock: str) -> float:
-        return statistics.median(rep[kind][clock] for rep in repeats)
+    def med(name: str, clock: str) -> float:
+        return statistics.median(rep[name][clock] for rep in repeats)
 
-    print(f"\n{len(repeats)} paired repeat(s), medians; {samples} samples of {repeats[0][0]['candidates']} candidates")
+    print(f"\n{len(repeats)} paired repeat(s), medians; the build: {samples} samples of "
+          f"{repeats[0]['ingest']['candidates']} candidates")
     print(f"{'method':<8}{'wall s':>8}{'cpu s':>8}{'samples/s wall':>16}{'samples/s cpu':>15}")
-    for name, kind in (("ingest", 0), ("floor", 1)):
-        wall, cpu = med(kind, "wall"), med(kind, "cpu")
+    for name in calls:
+        wall, cpu = med(name, "wall"), med(name, "cpu")
         print(f"{name:<8}{wall:>8.2f}{cpu:>8.2f}{samples / wall:>16.1f}{samples / cpu:>15.1f}")
-    for clock in ("cpu", "wall"):
-        ratios = [ours[clock] / floor[clock] for ours, floor in repeats]
-        print(f"ingest / floor ({clock}): min {min(ratios):.2f}, median {statistics.median(ratios):.2f} "
-              f"(crop, resize, JPEG, boxes, shards: +{statistics.median(ratios) - 1:.0%} over decoding)")
-    per_sample = med(0, "cpu") / samples
-    print(f"peak RSS of the frame stage: {max(rep[0]['rss_mb'] for rep in repeats):.0f} MB")
+    for base in ("decode", "floor"):
+        for clock in ("cpu", "wall"):
+            ratios = [rep["ingest"][clock] / rep[base][clock] for rep in repeats]
+            print(f"ingest / {base:<6} ({clock}): min {min(ratios):.2f}, median {statistics.median(ratios):.2f}")
+    ratios = [rep["ingest"]["cpu"] / rep["decode"]["cpu"] for rep in repeats]
+    print(f"crop, resize, JPEG, boxes, shards and the rest of the build: "
+          f"+{statistics.median(ratios) - 1:.0%} of the decoding's CPU time (median)")
+    per_sample = med("ingest", "cpu") / samples
+    print(f"peak RSS of the frame stage: {max(rep['ingest']['rss_mb'] for rep in repeats):.0f} MB")
     print(f"Ego4D scale: {EGO4D_ACTIONS:,} actions at {1000 * per_sample:.0f} cpu-ms per sample = "
           f"{per_sample * EGO4D_ACTIONS / 3600:.1f} core-hours (this clip's resolution, GOP and action density)")
 
