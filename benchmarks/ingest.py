@@ -106,7 +106,8 @@ def keep_accepted(root: Path, n: int) -> tuple[Path, list[int]]:
     path.write_text(json.dumps(doc))
     records = accepted(path)
     if len(records) < n:
-        raise SystemExit(f"the root holds {len(records)} accepted actions, fewer than --actions {n}: use more --seconds")
+        raise SystemExit(f"the root holds {len(records)} accepted actions, fewer than --actions {n}: "
+                         "use more --seconds")
     return path, sorted({f.video_frame for r in records for f in r.frames().values()})
 
 

@@ -212,8 +212,7 @@ def test_structs_mirror_the_models():
     """Same classes, fields, required fields and defaults as the pydantic models (the strictness rule)."""
     pairs = [(getattr(models, n), s) for n, s in vars(structs).items()
              if inspect.isclass(s) and issubclass(s, msgspec.Struct) and s is not structs._In]
-    assert {m.__name__ for m, _ in pairs} == {m.__name__ for m in vars(models).values()
-                                              if inspect.isclass(m) and issubclass(m, models._In) and m is not models._In}
+    assert {m.__name__ for m, _ in pairs} == {m.__name__ for m in MODELS}
     for model, struct in pairs:
         info = msgspec.inspect.type_info(struct)
         fields = {f.name: f for f in info.fields}
