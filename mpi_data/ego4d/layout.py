@@ -6,6 +6,7 @@ import hashlib
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Iterator
 from typing import BinaryIO, Literal
 
 import ijson
@@ -40,9 +41,6 @@ class InputBoundError(ValueError):
 
 _ESCAPE = re.compile(rb"\\.", re.DOTALL)
 _NOT_STRUCTURAL = bytes(range(256)).translate(None, b'"[]{}')
-_DEPTH_STEP = np.zeros(256, np.int8)
-_DEPTH_STEP[[ord("["), ord("{")]] = 1
-_DEPTH_STEP[[ord("]"), ord("}")]] = -1
 
 
 class BoundedReader:
@@ -65,6 +63,9 @@ class BoundedReader:
         self._escape = False  # the last chunk ended inside an escape pair (a backslash)
         self._row_bytes = 0
         self._refused: InputBoundError | None = None  # raised at the next read
+        # what the last read found, for `split_rows`: the state before it (depth, in a string, in an escape) and,
+        # per quote or bracket of the chunk, whether it opens or closes outside strings and the depth after it
+        self.scan: tuple[tuple[int, bool, bool], np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def read(self, n: int = -1) -> bytes:
         if self._refused is not None:
@@ -84,12 +85,15 @@ class BoundedReader:
                 chunk, self._escape = chunk[:-1], True
         size = len(chunk)
         marks = chunk.translate(None, _NOT_STRUCTURAL)
+        self.scan = None
         if marks:
             a = np.frombuffer(marks, np.uint8)
-            quotes = np.cumsum(a == ord('"'), dtype=np.int64)
-            step = _DEPTH_STEP[a]
-            step[(quotes & 1) == (0 if self._in_string else 1)] = 0  # brackets inside strings
-            depth = self.depth + np.cumsum(step, dtype=np.int64)
+            quotes = np.cumsum(a == ord('"'), dtype=np.int32)
+            outside = (quotes & 1) == (1 if self._in_string else 0)  # brackets inside strings do not count
+            opens = ((a == ord("[")) | (a == ord("{"))) & outside
+            closes = ((a == ord("]")) | (a == ord("}"))) & outside
+            depth = self.depth + np.cumsum(opens.view(np.int8) - closes.view(np.int8), dtype=np.int32)
+            self.scan = (state, opens, closes, depth)
             deepest, shallowest = int(depth.max()), int(depth.min())
             if deepest > MAX_DEPTH:
                 at = _too_deep_at(raw, *state)
@@ -139,6 +143,102 @@ class HashingReader(BoundedReader):
         b = super().read(n)
         self.sha256.update(b)
         return b
+
+
+class Irregular(Exception):
+    """The file is not of the plain shape `split_rows` cuts (it may still be valid JSON): read it with the parser."""
+
+
+_WS = b" \t\n\r"
+_BLANK_ESCAPE = re.compile(rb"\\.", re.DOTALL)
+
+
+def split_rows(reader: BoundedReader, list_key: str, chunk: int = 1 << 16) -> Iterator[bytes]:
+    """The raw bytes of each object in the top-level list `list_key`, cut out by bracket depth without parsing.
+
+    Only the plain shape is cut: a top-level object whose `list_key` key (written without escapes, after a head
+    without backslashes) holds the first top-level list, whose items are objects separated by commas, followed by
+    nothing but the closing brace. Anything else raises `Irregular` (before the row it concerns is yielded), and so
+    does a read error: the caller then reads the file with the parser, which names the fault. What lies between the
+    rows is checked here; each row still has to be checked as JSON by its decoder.
+    """
+    key = re.compile(rb'[{,][ \t\n\r]*"' + re.escape(list_key.encode()) + rb'"[ \t\n\r]*:[ \t\n\r]*$')
+    phase = "head"  # head -> list -> tail -> done
+    head_end = b""  # the last bytes before the current position, while in the head
+    row: list[bytes] = []  # pieces of the row being cut
+    commas, rows = 0, 0  # commas since the last row; rows cut
+    while True:
+        try:
+            raw = reader.read(chunk)
+        except InputBoundError:
+            raise Irregular from None
+        if not raw:
+            break
+        if reader._refused is not None:  # cut short before a bracket too deep
+            raise Irregular
+        edges: list[int] = []
+        if reader.scan is not None:  # the reader's scan of this chunk: no second pass over the bytes
+            (_, _, escape), opens, closes, after = reader.scan
+            # brackets that open or close a row, the list or the top-level object (nothing deeper is looked at)
+            edges = np.flatnonzero((opens & (after <= ROW_DEPTH + 1)) | (closes & (after <= ROW_DEPTH))).tolist()
+        if edges:  # byte offsets of the marks, only for the chunks that hold an edge
+            clean = b" " + raw[1:] if escape else raw
+            if b"\\" in clean:
+                clean = _BLANK_ESCAPE.sub(b"  ", clean)  # same length: offsets stay those of `raw`
+            a = np.frombuffer(clean, np.uint8)
+            pos = np.flatnonzero((a == 34) | (a == 91) | (a == 93) | (a == 123) | (a == 125))
+        start = 0  # where the unhandled part of `raw` begins
+        for e in edges:
+            p, d, opening = int(pos[e]), int(after[e]), bool(opens[e])
+            gap = raw[start:p]
+            if phase == "head":
+                if b"\\" in gap:
+                    raise Irregular
+                head_end = (head_end + gap)[-64:]
+                if opening and d == ROW_DEPTH and key.search(head_end):
+                    if raw[p] != ord("["):
+                        raise Irregular
+                    phase = "list"
+                elif d == 0 or (d == 1 and opening and (head_end.strip(_WS) or raw[p] != ord("{"))):
+                    raise Irregular
+                head_end = (head_end + raw[p:p + 1])[-64:]
+            elif phase == "list":
+                if opening:  # a row starts: only blanks before the first, one comma between two
+                    if raw[p] != ord("{") or gap.translate(None, _WS + b",") or commas + gap.count(b",") != (rows > 0):
+                        raise Irregular
+                    row, commas = [raw[p:p + 1]], 0
+                elif d == ROW_DEPTH:  # the row ends
+                    row.append(gap)
+                    row.append(raw[p:p + 1])
+                    rows += 1
+                    yield b"".join(row)
+                    row = []
+                else:  # the list ends
+                    if raw[p] != ord("]") or gap.strip(_WS) or commas:
+                        raise Irregular
+                    phase = "tail"
+            elif phase == "tail":
+                if opening or d != 0 or raw[p] != ord("}") or gap.strip(_WS):
+                    raise Irregular
+                phase = "done"
+            else:
+                raise Irregular
+            start = p + 1
+        rest = raw[start:]
+        if phase == "list" and row:
+            row.append(rest)
+        elif phase == "list":
+            if rest.translate(None, _WS + b","):
+                raise Irregular
+            commas += rest.count(b",")
+        elif phase == "head":
+            if b"\\" in rest:
+                raise Irregular
+            head_end = (head_end + rest)[-64:]
+        elif rest.strip(_WS):
+            raise Irregular
+    if phase != "done" or reader.depth or reader._in_string or reader._escape:
+        raise Irregular
 
 
 @dataclass
