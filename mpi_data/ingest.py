@@ -57,7 +57,16 @@ from mpi_data.records import SCHEMA_VERSION, FramesConfig, Recipe, Reject, Tripl
 from mpi_data.report.card import write_card
 from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
 from mpi_data.shards.writer import Sample, ShardInfo, parquet_name, wds_name, write_parquet_shard, write_wds_shard
-from mpi_data.storage import StorageError, build_remote, describe, is_url, location, remote_outputs, staging
+from mpi_data.storage import (
+    StorageError,
+    build_remote,
+    describe,
+    is_url,
+    location,
+    remote_outputs,
+    resolved,
+    staging,
+)
 
 MANIFEST = "manifest.parquet"
 REJECTS = "rejects.parquet"
@@ -117,13 +126,10 @@ def annotation_files(recipe: Recipe) -> tuple[list[Path], list[str]]:
 
 
 def build_key(recipe: Recipe, files: list[Path], manifest_only: bool) -> dict:
-    root = location(recipe.ingest.root)
-    local = not is_url(recipe.ingest.root)
-    root = root.resolve() if local else root
+    root = resolved(location(recipe.ingest.root))
     names = []
     for p in files:
-        p = location(p)
-        p = p.resolve() if local and not is_url(str(p)) else p
+        p = resolved(location(p))
         rel = p.relative_to(root).as_posix() if p.is_relative_to(root) else str(p)
         names.append({"file": rel, "bytes": p.stat().st_size if p.exists() else None})
     return {"recipe": recipe.fingerprint(), "annotations": names, "manifest_only": manifest_only}
@@ -217,20 +223,13 @@ def _ingest_to_url(recipe: Recipe, url: str, *, manifest_only: bool, workers: in
 
 def _remote_index(remote, url: str) -> dict | None:
     """The index at `url`, None when there is none; `BuildExists` when it is not one of ours."""
-    path = remote / INDEX
     try:
-        data = path.read_bytes()
+        data = (remote / INDEX).read_bytes()
     except FileNotFoundError:
         return None
     except Exception as e:  # noqa: BLE001 - OSError, or the client's own errors (credentials, network)
         raise StorageError(f"{url}/{INDEX}: cannot be read ({describe(e)})") from None
-    try:
-        index = json.loads(data)
-    except (ValueError, UnicodeDecodeError):
-        index = None
-    if not isinstance(index, dict) or not isinstance(index.get("build_key"), dict):
-        raise BuildExists(f"{url}/{INDEX} is not the index of an mpi-data build; choose an empty or new prefix")
-    return index
+    return _parse_index(data, f"{url}/{INDEX}", "prefix")
 
 
 def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
@@ -344,12 +343,17 @@ def _check_out(out: Path, key: dict, overwrite: bool) -> IngestResult | None:
 
 
 def _read_index(path: Path) -> dict:
+    return _parse_index(path.read_bytes(), str(path), "folder")
+
+
+def _parse_index(data: bytes, where: str, place: str) -> dict:
+    """The index's JSON, with its build key; `BuildExists` naming `where` when it is not an index of ours."""
     try:
-        index = json.loads(path.read_text())
+        index = json.loads(data)
     except (ValueError, UnicodeDecodeError):
         index = None
     if not isinstance(index, dict) or not isinstance(index.get("build_key"), dict):
-        raise BuildExists(f"{path} is not the index of an mpi-data build; choose an empty or new folder")
+        raise BuildExists(f"{where} is not the index of an mpi-data build; choose an empty or new {place}")
     return index
 
 

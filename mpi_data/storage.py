@@ -83,6 +83,11 @@ def location(loc: str | os.PathLike):
     return path
 
 
+def resolved(path):
+    """A local path made absolute with its links followed; a URL's `UPath` as it is (a URL has no links)."""
+    return path if _upath_url(path) is not None else path.resolve()
+
+
 def arrow(path) -> tuple[str, object | None]:
     """`(path, filesystem)` for pyarrow (`pq.read_table(*arrow(p))`): an fsspec file system for a URL's `UPath`,
     None (pyarrow's own local one) for a `Path`."""

@@ -33,7 +33,7 @@ from mpi_data.ego4d.layout import AnnotationError, VideoInfo
 from mpi_data.ego4d.models import InBox, Interval, NarratedAction, V1Clip, Video
 from mpi_data.ego4d.text import clean_narration, readable
 from mpi_data.records import SCHEMA_VERSION, IngestConfig, Reject, RejectReason, TripletRecord
-from mpi_data.storage import is_url, location
+from mpi_data.storage import location, resolved
 
 KEYFRAME_TYPES = {"init": "pre_frame", "trans": "pnr_frame", "final": "post_frame"}
 OBJECT_TYPES = ("left_hand", "right_hand", "object_of_change", "tool")
@@ -251,11 +251,11 @@ class Ego4DReader:
         return reader
 
     def _rel(self, path: Path) -> str:
-        local = not is_url(str(path))
+        path = resolved(path)
         try:
-            return (path.resolve().relative_to(self.root.resolve()) if local else path.relative_to(self.root)).as_posix()
+            return path.relative_to(resolved(self.root)).as_posix()
         except ValueError:
-            return str(path.resolve() if local else path)
+            return str(path)
 
     # ---- v2 ------------------------------------------------------------------------------------------------------
     def _v2_video(self, rel: str, jp: str, row: object) -> Iterator[tuple[bool, dict]]:
