@@ -24,7 +24,6 @@ from mpi_data.frames.geometry import (
     rotate_image,
     transform_record_box,
 )
-from mpi_data.storage import is_url, location
 from mpi_data.records import (
     FRAME_SLOTS,
     FramesConfig,
@@ -33,6 +32,7 @@ from mpi_data.records import (
     RejectReason,
     TripletRecord,
 )
+from mpi_data.storage import is_url, location
 
 
 @dataclass
