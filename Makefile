@@ -1,25 +1,42 @@
-# Two entry points for a fresh machine: `make demo` and `make test`. Both set up .venv first.
+# Two entry points for a fresh machine: `make demo` and `make test`. Both set up .venv first, exactly as uv.lock says.
 PY ?= python3
+UV_VERSION := 0.13.15
+UV_DIR := .uv
+UV := UV_PYTHON_DOWNLOADS=never $(UV_DIR)/bin/uv
 VENV := .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed
+LATEST := .venv-latest
 DEMO ?= demo
 DEMO_STEPS ?= 2000
 
-.PHONY: setup demo test clean-demo
+.PHONY: setup lock lock-check test-latest demo test clean-demo
 
-$(STAMP): pyproject.toml
+# uv itself, pinned, in a folder of its own (pip installs it; nothing else comes from pip)
+$(UV_DIR)/bin/uv:
+	$(PY) -m pip install --quiet --disable-pip-version-check --target $(UV_DIR) uv==$(UV_VERSION)
+
+setup: $(UV_DIR)/bin/uv
 	# headless rendering for the Meta-World evaluation (libOSMesa), where this user may install Debian packages
 	if ! ldconfig -p | grep -q libOSMesa && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6; fi
-	$(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	# the CPU build of PyTorch first, so no dependency pulls a CUDA build
-	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[test]'
-	touch $(STAMP)
+	# the project (editable), every extra and the test tools, at the locked versions; anything else is removed
+	$(UV) sync --frozen --all-extras --python $(PY)
 
-setup: $(STAMP)
+# re-resolve every dependency to the newest release pyproject.toml allows and write uv.lock
+lock: $(UV_DIR)/bin/uv
+	$(UV) lock --upgrade --python $(PY)
+
+# fails when pyproject.toml and uv.lock disagree
+lock-check: $(UV_DIR)/bin/uv
+	$(UV) lock --check --python $(PY)
+
+# drift check, not part of CI: the newest releases pyproject.toml allows, without the lock, and the whole suite
+test-latest: $(UV_DIR)/bin/uv
+	rm -rf $(LATEST)
+	$(UV) venv --quiet --python $(PY) $(LATEST)
+	$(UV) pip install --quiet --python $(LATEST)/bin/python --upgrade -e '.[test]'
+	$(UV) pip list --python $(LATEST)/bin/python > $(LATEST)/versions.txt
+	$(LATEST)/bin/python -m pytest -q
 
 demo: setup
 	rm -rf $(DEMO)
