@@ -108,7 +108,7 @@ def ingest(
     seed: Annotated[int | None, _recipe_option(ShardConfig, "seed")] = None,
     workers: Annotated[int | None, typer.Option(help="video decoding processes, at least 1 (--engine ray: most tasks in flight, default twice the cluster's CPUs)", show_default="one per core")] = None,
     engine: Annotated[Literal["local", "ray"], typer.Option(help="where videos are decoded: local (a process pool) or ray (one Ray task per video on a cluster; ROOT must be readable from every node, OUT only from here); the output is the same")] = "local",
-    ray_address: Annotated[str | None, typer.Option(help="Ray cluster to run on with --engine ray (host:port, or auto)", show_default="start a local Ray")] = None,
+    ray_address: Annotated[str | None, typer.Option(help="Ray cluster to run on with --engine ray (host:port, or auto). Its token is Ray's own (~/.ray/auth_token, RAY_AUTH_TOKEN_PATH or RAY_AUTH_TOKEN); a cluster started with RAY_AUTH_MODE=disabled needs RAY_AUTH_MODE=disabled here too", show_default="start a local Ray")] = None,
     manifest_only: Annotated[bool, typer.Option(help="read annotations only: manifest, rejects and index")] = False,
     overwrite: Annotated[
         bool, typer.Option(help="replace a build of another recipe in OUT (never a folder that holds no build)")
@@ -313,7 +313,7 @@ def autolabel(
 
     from mpi_data.autolabel import AutolabelConfig, OutputExists
     from mpi_data.autolabel import autolabel as run_autolabel
-    from mpi_data.ray_engine import RayMissing
+    from mpi_data.ray_engine import RayUnavailable
     from mpi_data.storage import StorageError
 
     values = {}
@@ -333,7 +333,7 @@ def autolabel(
     with _Bars() as bars:
         try:
             result = run_autolabel(cfg, progress=lambda d, t: bars.update("autolabel", d, t))
-        except (OutputExists, StorageError, ValueError, FileNotFoundError, RayMissing) as e:
+        except (OutputExists, StorageError, ValueError, FileNotFoundError, RayUnavailable) as e:
             _fail(str(e))
     if result.up_to_date:
         console.print(f"{out} is already labelled with this configuration: nothing to do")

@@ -157,11 +157,11 @@ def ingest(
     if engine == "local" and ray_address:
         raise IngestError(f"--ray-address {ray_address}: a setting of --engine ray")
     if engine == "ray":
-        from mpi_data.ray_engine import RayMissing, import_ray
+        from mpi_data.ray_engine import RayUnavailable, import_ray
 
         try:
             import_ray()
-        except RayMissing as e:
+        except RayUnavailable as e:
             raise IngestError(str(e)) from None
     if is_url(str(out)):
         return _ingest_to_url(recipe, str(out), manifest_only=manifest_only, workers=workers, overwrite=overwrite,

@@ -26,30 +26,73 @@ from pathlib import Path
 
 RAY_MISSING = "--engine ray needs Ray: pip install 'mpi-data[ray]'"
 TASK_RETRIES = 3  # runs of a frame task after its worker died, before the build stops
+TOKEN_HOWTO = ("the head node's token (`ray get-auth-token` there) in ~/.ray/auth_token, in a file RAY_AUTH_TOKEN_PATH "
+               "names, or in RAY_AUTH_TOKEN")
 
 
-class RayMissing(RuntimeError):
-    """Ray is not importable; the message is the one line to print."""
+class RayUnavailable(RuntimeError):
+    """Ray cannot run this command: it is not importable, or the cluster refused this client. The message is the
+    one line to print."""
 
 
 def import_ray():
     try:
         import ray
     except ImportError:
-        raise RayMissing(RAY_MISSING) from None
+        raise RayUnavailable(RAY_MISSING) from None
     return ray
+
+
+def _has_token() -> bool:
+    """Whether Ray finds a token for this process where it looks (the token itself is never read into our code)."""
+    if os.environ.get("RAY_AUTH_TOKEN", "").strip():
+        return True
+    named = os.environ.get("RAY_AUTH_TOKEN_PATH")
+    path = Path(named).expanduser() if named else Path.home() / ".ray" / "auth_token"
+    return path.is_file() and path.stat().st_size > 0
+
+
+def refusal(address: str | None, ray_message: str) -> str:
+    """One line for a Ray `AuthenticationError`: which side of token authentication disagrees, and the fix.
+
+    Ray (2.61 and later) turns token authentication on unless RAY_AUTH_MODE=disabled is set, on a cluster and on a
+    client alike, and takes the token from RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH or ~/.ray/auth_token. Its message
+    names every possible fix at once; this one names the fix for the case at hand, found from this process's
+    settings. The token is Ray's business: nothing here reads, stores or prints it."""
+    where = f"the Ray cluster at {address}" if address else "the local Ray"
+    if os.environ.get("RAY_AUTH_MODE", "").strip().lower() == "disabled":
+        fix = (f"it uses token authentication and RAY_AUTH_MODE=disabled is set here: unset it and give this "
+               f"machine {TOKEN_HOWTO}")
+    elif "InvalidAuthToken" in ray_message or "incorrect" in ray_message:
+        fix = f"it rejected this machine's token: use {TOKEN_HOWTO}"
+    elif _has_token():
+        fix = ("it has token authentication disabled (started with RAY_AUTH_MODE=disabled): set RAY_AUTH_MODE=disabled "
+               "here too")
+    else:
+        fix = (f"this machine has no Ray token: put {TOKEN_HOWTO}; if the cluster was started with "
+               "RAY_AUTH_MODE=disabled, set RAY_AUTH_MODE=disabled here too")
+    return f"{where} refused this client: {fix}"
 
 
 @contextlib.contextmanager
 def connected(address: str | None) -> Iterator:
     """Ray, connected to the cluster at `address` (host:port, `auto`), or to a local Ray started now (None) and
-    stopped after. A process already connected (a notebook, a test) keeps its connection."""
+    stopped after. A process already connected (a notebook, a test) keeps its connection.
+
+    Authentication is Ray's own: a local Ray makes its token (in ~/.ray/auth_token) when there is none; a cluster
+    needs the token it was started with, or RAY_AUTH_MODE=disabled on both sides. A refusal raises
+    `RayUnavailable` with the line of `refusal`."""
     ray = import_ray()
     if ray.is_initialized():
         yield ray
         return
+    from ray.exceptions import AuthenticationError
+
     kwargs = {"include_dashboard": False} if address is None else {}
-    ray.init(address=address or "local", logging_level=logging.WARNING, log_to_driver=False, **kwargs)
+    try:
+        ray.init(address=address or "local", logging_level=logging.WARNING, log_to_driver=False, **kwargs)
+    except AuthenticationError as e:
+        raise RayUnavailable(refusal(address, str(e))) from None
     try:
         yield ray
     finally:
@@ -76,39 +119,42 @@ def stage_videos(jobs: list[tuple[tuple, Path]], address: str | None, in_flight:
     the object store. Returns the largest peak RSS a task reported, in bytes."""
     from mpi_data.ingest import IngestError
 
-    with connected(address) as ray:
-        from ray.exceptions import RayError, RayTaskError
+    try:
+        with connected(address) as ray:
+            from ray.exceptions import RayError, RayTaskError
 
-        remote = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False,
-                            scheduling_strategy="SPREAD")(stage_video_task)
-        limit = in_flight or max(1, 2 * int(ray.cluster_resources().get("CPU", 1)))
-        queue = list(reversed(jobs))
-        pending: dict = {}
-        peak = 0
-        try:
-            while queue or pending:
-                while queue and len(pending) < limit:
-                    args, dest = queue.pop()
-                    pending[remote.remote(args)] = (args[1], dest)
-                [ready], _ = ray.wait(list(pending), num_returns=1)
-                video, dest = pending.pop(ready)
-                try:
-                    data, rss = ray.get(ready)
-                except RayTaskError as e:
-                    raise IngestError(f"frame extraction of {video} failed: {e.cause!r}; rerun to resume the "
-                                      "build") from None
-                except RayError as e:  # its worker died more often than Ray retries, or its node was lost
-                    first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                    raise IngestError(f"frame extraction of {video} failed on the cluster: {first}; rerun to "
-                                      "resume the build") from None
-                commit_bytes(dest, data)
-                peak = max(peak, rss)
-                on_done()
-        except BaseException:
-            for ref in pending:  # an error or Ctrl-C: nothing goes on running for this build
-                ray.cancel(ref, force=True)
-            raise
-        return peak
+            remote = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False,
+                                scheduling_strategy="SPREAD")(stage_video_task)
+            limit = in_flight or max(1, 2 * int(ray.cluster_resources().get("CPU", 1)))
+            queue = list(reversed(jobs))
+            pending: dict = {}
+            peak = 0
+            try:
+                while queue or pending:
+                    while queue and len(pending) < limit:
+                        args, dest = queue.pop()
+                        pending[remote.remote(args)] = (args[1], dest)
+                    [ready], _ = ray.wait(list(pending), num_returns=1)
+                    video, dest = pending.pop(ready)
+                    try:
+                        data, rss = ray.get(ready)
+                    except RayTaskError as e:
+                        raise IngestError(f"frame extraction of {video} failed: {e.cause!r}; rerun to resume the "
+                                          "build") from None
+                    except RayError as e:  # its worker died more often than Ray retries, or its node was lost
+                        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                        raise IngestError(f"frame extraction of {video} failed on the cluster: {first}; rerun to "
+                                          "resume the build") from None
+                    commit_bytes(dest, data)
+                    peak = max(peak, rss)
+                    on_done()
+            except BaseException:
+                for ref in pending:  # an error or Ctrl-C: nothing goes on running for this build
+                    ray.cancel(ref, force=True)
+                raise
+            return peak
+    except RayUnavailable as e:  # the cluster refused this client
+        raise IngestError(str(e)) from None
 
 
 # ---- autolabel: captioner actors over Ray Data ---------------------------------------------------------------------

@@ -1,6 +1,11 @@
 """A real two-node Ray cluster on this machine for the `--engine ray` tests: `ray start --head` and a second
 `ray start --address`, one CPU each, started on first use and stopped at the end of the session.
 
+The cluster uses Ray's token authentication, as Ray (2.61 and later) does unless told otherwise: at configure time
+the session makes a token file and points RAY_AUTH_TOKEN_PATH at it, so the nodes, this process (its in-process
+`ray.init`) and every command a test runs share one token, and nothing is written to ~/.ray. `start_cluster(...,
+auth="disabled")` starts one with RAY_AUTH_MODE=disabled instead.
+
 Every address is on the loopback interface. Ray turns `127.0.0.1` into the machine's outward address (its
 `resolve_ip_for_localhost`), so the nodes use `127.0.0.2`, which is loopback as well but not rewritten. Each
 `ray start` runs in a session of its own, and its daemons (GCS, raylet, workers) stay in that process group:
@@ -10,6 +15,7 @@ stopping kills those groups, and no other Ray on the machine.
 from __future__ import annotations
 
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -61,11 +67,46 @@ def _ray_start(args: list[str], env: dict) -> int:
     return proc.pid  # the process group its daemons stay in
 
 
-def start_cluster(temp_dir: Path, nodes: int = 2) -> RayCluster:
+_TOKEN_DIR: Path | None = None
+_SAVED: dict[str, str | None] = {}
+
+
+def pytest_configure(config):
+    """One token for the session, before anything imports Ray (Ray caches a process's token on first use)."""
+    global _TOKEN_DIR
+    _TOKEN_DIR = Path(tempfile.mkdtemp(prefix="ray-token-"))
+    token = _TOKEN_DIR / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    for name, value in (("RAY_AUTH_TOKEN_PATH", str(token)), ("RAY_AUTH_TOKEN", None), ("RAY_AUTH_MODE", None)):
+        _SAVED[name] = os.environ.get(name)
+        if value is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = value
+
+
+def pytest_unconfigure(config):
+    for name, value in _SAVED.items():
+        if value is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = value
+    if _TOKEN_DIR is not None:
+        shutil.rmtree(_TOKEN_DIR, ignore_errors=True)
+
+
+def session_token() -> str:
+    return Path(os.environ["RAY_AUTH_TOKEN_PATH"]).read_text()
+
+
+def start_cluster(temp_dir: Path, nodes: int = 2, auth: str = "token") -> RayCluster:
+    """`nodes` Ray nodes; `auth="token"` with the session's token, `auth="disabled"` with RAY_AUTH_MODE=disabled."""
     port = _free_port()
-    # workers import the package from this checkout; no usage report; no token authentication, which a head node
-    # otherwise turns on when a local `ray.init()` has left a token in ~/.ray (the second node then cannot join)
-    env = {**os.environ, "PYTHONPATH": str(REPO), "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "disabled"}
+    # workers import the package from this checkout; no usage report
+    env = {**os.environ, "PYTHONPATH": str(REPO), "RAY_USAGE_STATS_ENABLED": "0"}
+    if auth == "disabled":
+        env["RAY_AUTH_MODE"] = "disabled"
     cluster = RayCluster(f"{HOST}:{port}", temp_dir)
     try:
         cluster.groups.append(_ray_start(["--head", f"--port={port}", "--include-dashboard=false",

@@ -57,6 +57,8 @@ RULES = [
     Rule(r"vllm serve .*", skip="an external GPU server; the client side runs against a loopback server below"),
     Rule(r"python benchmarks/\S+\.py.*", skip="benchmarks run for minutes; each times our code against its baseline"),
     Rule(r"pip install .*|apt-get install .*", skip="installs packages; `make setup` installs the same"),
+    Rule(r"ray get-auth-token .*", skip="writes ~/.ray/auth_token; tests/ray_cluster.py makes the session's token "
+                                        "in a file of its own and names it in RAY_AUTH_TOKEN_PATH"),
     Rule(r"ray start .*", skip="starts a cluster; tests/ray_cluster.py starts a two-node one the same way, and the "
                               "--engine ray commands below run on it"),
     Rule(r"mpi-data eval metaworld .*", skip="an hour of CPU at these sizes; tests/eval/test_cli_metaworld.py runs "

@@ -132,7 +132,9 @@ class AutolabelConfig(BaseModel):
     )
     ray_address: str | None = Field(
         None, min_length=1, max_length=500,
-        description="Ray cluster to run on (host:port, or auto), with engine ray; default: start a local Ray",
+        description="Ray cluster to run on (host:port, or auto), with engine ray; default: start a local Ray. Its "
+        "token is Ray's own (~/.ray/auth_token, RAY_AUTH_TOKEN_PATH or RAY_AUTH_TOKEN); a cluster started with "
+        "RAY_AUTH_MODE=disabled needs RAY_AUTH_MODE=disabled here too",
     )
     ray_actors: int | None = Field(
         None, ge=1, le=4096,

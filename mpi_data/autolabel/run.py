@@ -127,7 +127,7 @@ def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> Autolab
     if cfg.engine == "ray":
         from mpi_data.ray_engine import import_ray
 
-        import_ray()  # RayMissing, with the line to print, before anything is written
+        import_ray()  # RayUnavailable, with the line to print, before anything is written
     src, out = normalize(cfg.src), normalize(cfg.out)
     parent, parent_sha = _read_parent(src)
     _check_paths(src, out)
