@@ -68,8 +68,18 @@ def write_bytes_atomic(path: Path, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
+def write_text_atomic(path: Path, text: str) -> None:
+    write_bytes_atomic(path, text.encode())
+
+
 def write_json_atomic(path: Path, obj: object) -> None:
     write_bytes_atomic(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
+
+
+def copy_atomic(src, dst: Path) -> None:
+    """Copy `src` (a `Path`, or a `UPath` in an object store) to the local `dst`, which appears whole or not at all."""
+    with atomic_path(Path(dst)) as tmp, src.open("rb") as f, open(tmp, "wb") as g:
+        shutil.copyfileobj(f, g, 1 << 20)
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:

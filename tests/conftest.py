@@ -102,3 +102,20 @@ def s3():
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+@pytest.fixture(scope="session")
+def hf_cache(tmp_path_factory) -> Path:
+    """A local Hugging Face cache holding a tiny random DistilBERT under the id the big recipes name (offline); a
+    process started with HF_HUB_CACHE pointing at it and HF_HUB_OFFLINE=1 loads it by that id."""
+    from transformers import AutoTokenizer, DistilBertConfig, DistilBertModel
+
+    src = Path(__file__).parent / "model/data/official_mpi/distilbert"
+    cache = tmp_path_factory.mktemp("hf_cache")
+    repo, revision = cache / "models--distilbert-base-uncased", "0" * 40
+    snapshot = repo / "snapshots" / revision
+    DistilBertModel(DistilBertConfig.from_pretrained(src)).save_pretrained(snapshot)
+    AutoTokenizer.from_pretrained(src).save_pretrained(snapshot)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(revision)
+    return cache

@@ -110,22 +110,6 @@ def places(synth, builds, s3, tmp_path_factory):
             "llava": build_tiny_llava(models / "tiny-llava"), "s3://bucket": bucket}
 
 
-@pytest.fixture(scope="module")
-def hf_cache(tmp_path_factory) -> Path:
-    """A local Hugging Face cache holding a tiny random DistilBERT under the id the big recipes name (offline)."""
-    from transformers import AutoTokenizer, DistilBertConfig, DistilBertModel
-
-    src = ROOT / "tests/model/data/official_mpi/distilbert"
-    cache = tmp_path_factory.mktemp("hf_cache")
-    repo, revision = cache / "models--distilbert-base-uncased", "0" * 40
-    snapshot = repo / "snapshots" / revision
-    DistilBertModel(DistilBertConfig.from_pretrained(src)).save_pretrained(snapshot)
-    AutoTokenizer.from_pretrained(src).save_pretrained(snapshot)
-    (repo / "refs").mkdir()
-    (repo / "refs" / "main").write_text(revision)
-    return cache
-
-
 def _bind(command: str, places: dict, work: Path) -> list[str]:
     args = shlex.split(command)
     ingest = args[:2] == ["mpi-data", "ingest"]

@@ -56,7 +56,7 @@ def frozen_encoder(checkpoint: str | Path, device: str = "cpu") -> Encode:
 
 def random_checkpoint(recipe: Path, folder: Path) -> Path:
     """A checkpoint of the recipe's model at its random initialisation (torch seeded with the recipe's seed)."""
-    from mpi_data.model import MPI, save_checkpoint
+    from mpi_data.model import build_model, save_checkpoint
     from mpi_data.train.config import load_train_config
 
     cfg = load_train_config(recipe)
@@ -64,7 +64,7 @@ def random_checkpoint(recipe: Path, folder: Path) -> Path:
     if not path.exists():
         with torch.random.fork_rng():
             torch.manual_seed(cfg.seed)
-            model = MPI(cfg.model)
+            model = build_model(cfg.model)  # either arch the recipe names
         save_checkpoint(path, model, step=0)
     return path
 

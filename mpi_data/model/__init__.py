@@ -1,25 +1,30 @@
 """MPI model ("Learning Manipulation by Predicting Interaction", RSS 2024), one module per component.
 
-config      ModelConfig (arch "paper" or "official") and the mpi_tiny / mpi_small / mpi_base presets
-
-arch "paper", the paper's text:
+Leaves (import only each other's leaves, never anything above):
+config      ModelConfig (arch "paper" or "official"), the mpi_tiny / mpi_small / mpi_base presets, frozen-text prefixes
+preprocess  images and text into model inputs (the training path and the official evaluation resize and crop)
+checkpoint  one reader for every checkpoint (ours, released official folders, --init-from), and our writer
+optim       AdamW with the decay groups both architectures use
 encoder     ViT over the two input frames (sin-cos positions + slot embeddings)
 text        frozen transformers text encoder + projection; `tokenize`
 causality   deformable-attention fusion v = Norm(v0 + DeformAttn(v0, v1)), or dual-frame
 aggregator  MAP token aggregator (shared weights, one latent per modality)
 decoders    prediction/detection transformer, pixel and box heads, MLP decoder ablation
 losses      patch-normalised MSE, L1 + GIoU, InfoNCE
-build       MPI: forward(batch) -> losses and predictions; configure_optimizer; build_model for either arch
 
-arch "official", the official code's network (the released weights' state_dict keys):
-official       OfficialMPI, module for module, with its features, pre-training forward and losses
-official_ckpt  released checkpoint folders, told apart from ours by content; --init-from weights
+The two architectures, on the leaves:
+paper       arch "paper", the paper's text: Encoder (what downstream keeps) and PaperMPI
+official    arch "official", the official code's network (the released weights' state_dict keys): OfficialMPI
 
-features    the feature API (any image form, official evaluation preprocessing), Encoder, load_encoder, checkpoints
+On top:
+api         build_model (either arch), load_model, load_encoder (the frozen encoder of any checkpoint)
 """
 
-from .build import MPI, build_model
+from .api import build_model, load_encoder, load_model
+from .checkpoint import save_checkpoint
 from .config import ModelConfig, mpi_base, mpi_small, mpi_tiny
-from .features import Encoder, load_encoder, save_checkpoint
+from .official import OfficialMPI
+from .paper import Encoder, PaperMPI
 
-__all__ = ["MPI", "Encoder", "build_model", "ModelConfig", "load_encoder", "mpi_base", "mpi_small", "mpi_tiny", "save_checkpoint"]
+__all__ = ["Encoder", "ModelConfig", "OfficialMPI", "PaperMPI", "build_model", "load_encoder", "load_model",
+           "mpi_base", "mpi_small", "mpi_tiny", "save_checkpoint"]

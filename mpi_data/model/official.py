@@ -3,7 +3,7 @@
 This is the network that produced the paper's numbers and the released MPI-Small / MPI-Base weights. Its
 `state_dict` keys are the official ones (`patch2embed.proj.weight`, `encoder_blocks.3.attn.qkv.weight`,
 `MotionFormer.0.attn_cross.sampling_offsets.bias`, `lm.transformer.layer.0...`), so a released state_dict loads
-with `strict=True` after its `module.` prefix is stripped (see `official_ckpt`).
+with `strict=True` after its `module.` prefix is stripped (see `checkpoint`).
 
 Where it differs from the paper's text (`arch = "paper"`, `build.MPI`):
 
@@ -40,11 +40,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .config import ModelConfig
+from .config import FROZEN_LM_PREFIX, ModelConfig
 from .layers import init_weights_mae, sincos_2d_position_embedding
 from .losses import box_cxcywh_to_xyxy, patchify
+from .optim import adamw
+from .preprocess import prepare_images, preprocess, text_inputs
 
-FROZEN_LM_PREFIX = "lm."
 AGGREGATOR_MLP_RATIO = 4.0
 BIDIRECTIONAL_DROPOUT = 0.1
 BIDIRECTIONAL_LAYER_SCALE = 1e-4
@@ -414,11 +415,9 @@ class OfficialMPI(nn.Module):
 
     @torch.no_grad()
     def encode(self, images: Any, text: Any = None, prepared: bool = False) -> tuple[Tensor, Tensor]:
-        """Frozen features, as `features.Encoder.encode` (images in any form its docstring lists; the official
+        """Frozen features, as `paper.Encoder.encode` (images in any form its docstring lists; the official
         evaluation preprocessing unless `prepared`): (ṽ [B, D], patch tokens [B, N, D]); with `text`
         ([ṽ, l̃] [B, 2D], [v, l] [B, N + L, D])."""
-        from .features import prepare_images, text_inputs
-
         device = self.reference_boxes.device
         frames = prepare_images(images, self.cfg.image_size, prepared).to(device)
         if text is None:
@@ -489,8 +488,6 @@ class OfficialMPI(nn.Module):
 
     def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """One pre-training step on a loader batch (`build` module docstring): losses and predictions."""
-        from .features import preprocess
-
         frames = preprocess(batch["inputs"], self.cfg.image_size)
         target = preprocess(batch["target"], self.cfg.image_size)
         flag = batch["seen_slot"].to(frames.device) == 1
@@ -504,8 +501,6 @@ class OfficialMPI(nn.Module):
 
     def configure_optimizer(self, lr: float, weight_decay: float = 0.05, betas: tuple[float, float] = (0.9, 0.95)
                             ) -> torch.optim.AdamW:
-        from .build import adamw
-
         return adamw(self, lr, weight_decay, betas)
 
 

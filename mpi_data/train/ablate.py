@@ -39,6 +39,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from mpi_data.eval.runner import MetaWorldConfig
+from mpi_data.io import write_text_atomic
 from mpi_data.train.config import ABLATIONS, TrainConfig, apply_ablation, load_train_config
 from mpi_data.train.loop import LAST, LOSS_TERMS, METRICS, OnStep, read_metrics, train
 from mpi_data.train.probe import ProbeConfig, ProbeResult, probe
@@ -118,12 +119,6 @@ def load_grid(path: Path) -> AblationGrid:
         return AblationGrid.model_validate(data)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from err
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def final_losses(records: list[dict]) -> dict[str, float]:
@@ -218,7 +213,7 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
             if evaluate and master and recorded.get("metaworld", {}).get("config") != eval_settings:
                 _notify(on_run, run.name, index, len(configs), "evaluating")
                 recorded["metaworld"] = _metaworld(run_dir, spec.metaworld, run_root)
-                _atomic_text(done, json.dumps(recorded, indent=2) + "\n")
+                write_text_atomic(done, json.dumps(recorded, indent=2) + "\n")
             rows.append(recorded)
             _notify(on_run, run.name, index, len(configs), "skipped")
             continue
@@ -243,12 +238,12 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
         if evaluate:
             _notify(on_run, run.name, index, len(configs), "evaluating")
             row["metaworld"] = _metaworld(run_dir, spec.metaworld, run_root)
-        _atomic_text(done, json.dumps(row, indent=2) + "\n")
+        write_text_atomic(done, json.dumps(row, indent=2) + "\n")
         rows.append(row)
-        _atomic_text(table, render_table(rows))
+        write_text_atomic(table, render_table(rows))
         _notify(on_run, run.name, index, len(configs), "done")
     if master:
-        _atomic_text(table, render_table(rows))
+        write_text_atomic(table, render_table(rows))
     return table
 
 

@@ -20,10 +20,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
-from mpi_data.model.build import MPI
 from mpi_data.model.losses import detection_loss, normalize_patches, patch_mse, patchify
 
 
@@ -64,14 +63,14 @@ def best_constant_box(targets: Tensor, steps: int = 400) -> tuple[Tensor, float]
     return best
 
 
-def seen_frame_loss(model: MPI, batch: dict[str, Tensor]) -> Tensor:
+def seen_frame_loss(model: nn.Module, batch: dict[str, Tensor]) -> Tensor:
     """L_pred of predicting the target frame by the seen input frame (both in the model's normalised-patch space)."""
     p = model.cfg.patch_size
     seen = normalize_patches(patchify(model.preprocess(batch["inputs"][:, 1]), p))
     return patch_mse(seen, patchify(model.preprocess(batch["target"]), p))
 
 
-def held_out_losses(model: MPI, shards: Path, split: str, loader: LoaderConfig, tokenizer: Callable | None = None
+def held_out_losses(model: nn.Module, shards: Path, split: str, loader: LoaderConfig, tokenizer: Callable | None = None
                     ) -> HeldOut:
     """Mean losses of `model` on `split` of the build `shards` and their baselines; see the module docstring."""
     cfg = loader.model_copy(update={"shuffle_buffer": 1, "drop_last": True})

@@ -23,7 +23,7 @@ What a run writes under `run_dir` (rank 0 only):
     last.pt               a copy of the newest checkpoint: what `resume=True` continues from, and what
                           `mpi_data.model.load_encoder` reads
 
-A checkpoint is `mpi_data.model.features.checkpoint_dict(model, ...)` plus `optimizer`, `step`, `loader` (the
+A checkpoint is `mpi_data.model.checkpoint.checkpoint_dict(model, ...)` plus `optimizer`, `step`, `loader` (the
 TripletLoader position), `rng` (per rank: torch CPU/CUDA, python, numpy), `config`, `world_size` and `schedule`;
 all of it loads with `torch.load(weights_only=True)`. Resuming rebuilds everything from it and continues exactly:
 the learning rate is a pure function of the step (`lr_at`) and the loader resumes mid-epoch at the same batch.
@@ -43,7 +43,6 @@ import logging
 import math
 import os
 import random
-import shutil
 import time
 from collections.abc import Callable, Iterator
 from contextlib import nullcontext
@@ -57,15 +56,13 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
+from mpi_data.io import atomic_path, copy_atomic, write_text_atomic
 from mpi_data.loader.dataset import TripletLoader, TripletStream
-from mpi_data.model import MPI
-from mpi_data.model.build import build_model
-from mpi_data.model.features import checkpoint_dict, load_into
-from mpi_data.model.official_ckpt import read_init_weights
+from mpi_data.model.api import build_model
+from mpi_data.model.checkpoint import checkpoint_dict, load_checkpoint, load_into, read_init_weights
 from mpi_data.model.text import load_tokenizer
 from mpi_data.shards.index import read_index
 from mpi_data.storage import normalize
-from mpi_data.train.checkpoint import load_checkpoint
 from mpi_data.train.config import TrainConfig
 from mpi_data.train.plot import draw_loss_curve
 
@@ -234,29 +231,6 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state(state["cuda"])
 
 
-def _atomic_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _atomic_copy(src: Path, dst: Path) -> None:
-    tmp = dst.with_name(dst.name + ".tmp")
-    shutil.copyfile(src, tmp)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, dst)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def read_run_checkpoint(path: Path) -> dict:
     """A training checkpoint, loaded with weights_only=True onto the CPU."""
     ckpt = load_checkpoint(path)
@@ -305,7 +279,7 @@ class TrainResult:
     metrics: Path | None = None
     plot: Path | None = None
     corrupt: list[str] = field(default_factory=list)  # samples skipped by loader.on_corrupt="skip", one line each
-    model: MPI | None = field(default=None, repr=False, compare=False)
+    model: torch.nn.Module | None = field(default=None, repr=False, compare=False)
 
 
 # ---- the loop -------------------------------------------------------------------------------------------------------
@@ -395,9 +369,9 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
     history: list[dict] = []
     if procs.master:
         run_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_text(run_dir / CONFIG, json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
+        write_text_atomic(run_dir / CONFIG, json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
         history = [r for r in read_metrics(run_dir / METRICS) if r["step"] <= step] if resume else []
-        _atomic_text(run_dir / METRICS, "".join(json.dumps(r) + "\n" for r in history))
+        write_text_atomic(run_dir / METRICS, "".join(json.dumps(r) + "\n" for r in history))
         logger.info("%d process(es) x %d micro-batches x %d samples = %d samples per step; %d steps per epoch, "
                     "%d steps, peak lr %.3g%s", world, accumulation, cfg.loader.batch_size,
                     world * accumulation * cfg.loader.batch_size, spe, schedule.total_steps, schedule.peak_lr,
@@ -509,7 +483,7 @@ def _reduce_losses(sums: dict[str, torch.Tensor], procs: Processes) -> dict[str,
     return dict(zip(names, values.tolist()))  # .tolist() waits for the device: done on logged steps only
 
 
-def _checkpoint(raw: MPI, optimizer: torch.optim.Optimizer, loader: TripletLoader, cfg: TrainConfig,
+def _checkpoint(raw: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: TripletLoader, cfg: TrainConfig,
                 schedule: Schedule, step: int, procs: Processes, run_dir: Path) -> Path | None:
     """Write `ckpt-{step:07d}.pt` and `last.pt` on rank 0 (every rank takes part in gathering the RNG states)."""
     states = [rng_state()]
@@ -522,7 +496,8 @@ def _checkpoint(raw: MPI, optimizer: torch.optim.Optimizer, loader: TripletLoade
                            config=cfg.model_dump(mode="json"), world_size=procs.world_size,
                            schedule=asdict(schedule))
     path = run_dir / f"ckpt-{step:07d}.pt"
-    _atomic_save(ckpt, path)
-    _atomic_copy(path, run_dir / LAST)
+    with atomic_path(path) as tmp:
+        torch.save(ckpt, tmp)
+    copy_atomic(path, run_dir / LAST)
     logger.info("checkpoint %s", path)
     return path

@@ -7,12 +7,13 @@ y axis, one colour per term with a legend, and writes the PNG atomically.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from mpi_data.io import write_bytes_atomic
 
 TERMS = ("loss", "loss_pred", "loss_det", "loss_con")
 COLOURS = {"loss": (30, 30, 30), "loss_pred": (200, 90, 20), "loss_det": (40, 150, 40), "loss_con": (40, 40, 210)}
@@ -92,7 +93,5 @@ def draw_loss_curve(records: Sequence[dict], path: Path, title: str = "training 
     if not ok:
         raise RuntimeError("PNG encoding of the loss curve failed")
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data.tobytes())
-    os.replace(tmp, path)
+    write_bytes_atomic(path, data.tobytes())
     return path

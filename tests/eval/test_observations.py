@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from mpi_data.eval.observations import PIXELS_SIZE, make_observer
-from mpi_data.model import MPI, load_encoder, mpi_tiny, save_checkpoint
+from mpi_data.model import PaperMPI, load_encoder, mpi_tiny, save_checkpoint
+from mpi_data.train.config import load_train_config
 
 
 @pytest.fixture
@@ -24,7 +30,7 @@ def states() -> np.ndarray:
 @pytest.fixture
 def checkpoint(tmp_path, tiny_text_encoder):
     torch.manual_seed(0)
-    model = MPI(mpi_tiny(image_size=32, patch_size=8, text_encoder=tiny_text_encoder))
+    model = PaperMPI(mpi_tiny(image_size=32, patch_size=8, text_encoder=tiny_text_encoder))
     return save_checkpoint(tmp_path / "ckpt.pt", model)
 
 
@@ -67,3 +73,23 @@ def test_bad_specs_are_named(tmp_path):
     torch.save({"weights": 1}, junk)
     with pytest.raises(ValueError, match="encoder '.*junk.pt' cannot be loaded: .*not an MPI checkpoint"):
         make_observer(str(junk), tmp_path)
+
+
+RECIPES = sorted(p.name for p in (Path(__file__).resolve().parents[2] / "pipelines").glob("mpi-*.toml"))
+
+
+@pytest.mark.parametrize("recipe", RECIPES)
+def test_a_random_encoder_of_every_shipped_recipe(recipe, hf_cache, tmp_path):
+    """`random:pipelines/X.toml` builds the recipe's own arch (official for mpi-small/base, paper for mpi-tiny) and
+    encodes frames; run as the CLI would, offline, with the recipes' text encoder id in a local HF cache."""
+    code = ("import sys, numpy as np; from mpi_data.eval.observations import make_observer; "
+            f"o = make_observer('random:pipelines/{recipe}', sys.argv[1]); "
+            "x = o.encode(np.zeros((2, 120, 160, 3), np.uint8), np.ones((2, 39), np.float32)); "
+            "print(x.shape[0], x.shape[1], bool(np.isfinite(x).all()))")
+    env = {**os.environ, "HF_HUB_CACHE": str(hf_cache), "HF_HUB_OFFLINE": "1"}
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path)], cwd=Path(__file__).resolve().parents[2],
+                         env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows, width, finite = res.stdout.split()
+    cfg = load_train_config(Path(__file__).resolve().parents[2] / "pipelines" / recipe).model
+    assert (int(rows), int(width), finite) == (2, cfg.encoder_width + 4, "True")  # ṽ + hand xyz and gripper

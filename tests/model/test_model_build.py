@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from mpi_data.model import MPI
+from mpi_data.model import PaperMPI
 from mpi_data.model.causality import DeformableFusion, DualFrame
 
 ALL_TERMS = {"loss_pred", "loss_det", "loss_con"}
@@ -11,7 +11,7 @@ ALL_TERMS = {"loss_pred", "loss_det", "loss_con"}
 
 def test_forward_outputs_and_no_nans(tiny_cfg, make_batch):
     cfg = tiny_cfg()
-    model = MPI(cfg)
+    model = PaperMPI(cfg)
     out = model(make_batch(cfg))
     assert ALL_TERMS <= out.keys()
     assert out["pred_patches"].shape == (4, cfg.num_patches, 16 * 16 * 3)
@@ -28,7 +28,7 @@ def test_forward_outputs_and_no_nans(tiny_cfg, make_batch):
                                        {"decoder": "detection", "causality": "dual-frame", "language": False}])
 def test_every_trainable_parameter_gets_a_gradient(tiny_cfg, make_batch, overrides):
     cfg = tiny_cfg(**overrides)
-    model = MPI(cfg).train()
+    model = PaperMPI(cfg).train()
     model(make_batch(cfg))["loss"].backward()
     missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
     assert not missing
@@ -45,7 +45,7 @@ def test_every_trainable_parameter_gets_a_gradient(tiny_cfg, make_batch, overrid
 def test_decoder_switch_selects_loss_terms(tiny_cfg, make_batch, decoder, terms):
     for language in (True, False):
         cfg = tiny_cfg(decoder=decoder, language=language)
-        out = MPI(cfg)(make_batch(cfg))
+        out = PaperMPI(cfg)(make_batch(cfg))
         expected = terms | ({"loss_con"} if language else set())
         assert ALL_TERMS & out.keys() == expected
         assert ("pred_patches" in out) == ("loss_pred" in terms)
@@ -56,11 +56,11 @@ def test_detection_only_needs_no_target_and_prediction_only_no_box(tiny_cfg, mak
     cfg = tiny_cfg(decoder="detection")
     batch = make_batch(cfg)
     del batch["target"]
-    assert torch.isfinite(MPI(cfg)(batch)["loss"])
+    assert torch.isfinite(PaperMPI(cfg)(batch)["loss"])
     cfg = tiny_cfg(decoder="prediction")
     batch = make_batch(cfg)
     del batch["box"]
-    model = MPI(cfg)
+    model = PaperMPI(cfg)
     assert torch.isfinite(model(batch)["loss"])
     assert model.box_head_aggregate is None and model.box_head_decoder is None
     assert not any("det_from_q" in n or "box_head" in n or "det_query" in n for n, _ in model.named_parameters())
@@ -68,10 +68,10 @@ def test_detection_only_needs_no_target_and_prediction_only_no_box(tiny_cfg, mak
 
 def test_dual_frame_has_no_deformable_params_and_decoder_sees_both_frames(tiny_cfg, make_batch):
     cfg = tiny_cfg(image_size=224, causality="dual-frame")
-    model = MPI(cfg)
+    model = PaperMPI(cfg)
     assert isinstance(model.encoder.fusion, DualFrame)
     assert not any("sampling_offsets" in n or "fusion" in n for n, _ in model.named_parameters())
-    assert isinstance(MPI(tiny_cfg()).encoder.fusion, DeformableFusion)
+    assert isinstance(PaperMPI(tiny_cfg()).encoder.fusion, DeformableFusion)
     seen = {}
 
     def record(module, args, output):
@@ -86,7 +86,7 @@ def test_dual_frame_has_no_deformable_params_and_decoder_sees_both_frames(tiny_c
 
 def test_language_off_never_calls_text_encoder(tiny_cfg, make_batch):
     cfg = tiny_cfg(language=False)
-    model = MPI(cfg)
+    model = PaperMPI(cfg)
     assert model.encoder.text is None
     assert not hasattr(model, "logit_scale")
     assert set(model.encoder.aggregator.latents) == {"vision"}
@@ -99,7 +99,7 @@ def test_language_off_never_calls_text_encoder(tiny_cfg, make_batch):
 
 def test_language_on_calls_frozen_text_encoder_once(tiny_cfg, make_batch):
     cfg = tiny_cfg()
-    model = MPI(cfg)
+    model = PaperMPI(cfg)
     calls = []
     model.encoder.text.model.register_forward_hook(lambda m, args, out: calls.append(1))
     model(make_batch(cfg))
@@ -108,7 +108,7 @@ def test_language_on_calls_frozen_text_encoder_once(tiny_cfg, make_batch):
 
 def test_target_slot_changes_prediction(tiny_cfg, make_batch):
     cfg = tiny_cfg()
-    model = MPI(cfg).eval()
+    model = PaperMPI(cfg).eval()
     batch = make_batch(cfg)
     swapped = {**batch, "target_slot": 3 - batch["target_slot"]}
     assert not torch.allclose(model(batch)["pred_patches"], model(swapped)["pred_patches"])
@@ -116,14 +116,14 @@ def test_target_slot_changes_prediction(tiny_cfg, make_batch):
 
 def test_float_and_uint8_inputs_agree(tiny_cfg, make_batch):
     cfg = tiny_cfg()
-    model = MPI(cfg).eval()
+    model = PaperMPI(cfg).eval()
     batch = make_batch(cfg)
     as_float = {**batch, "inputs": batch["inputs"].float() / 255, "target": batch["target"].float() / 255}
     torch.testing.assert_close(model(batch)["loss"], model(as_float)["loss"])
 
 
 def test_configure_optimizer_groups(tiny_cfg):
-    model = MPI(tiny_cfg())
+    model = PaperMPI(tiny_cfg())
     opt = model.configure_optimizer(lr=1e-3, weight_decay=0.05, betas=(0.9, 0.95))
     decay, no_decay = opt.param_groups
     assert decay["weight_decay"] == 0.05 and no_decay["weight_decay"] == 0.0 and decay["betas"] == (0.9, 0.95)
@@ -139,7 +139,7 @@ def test_tiny_model_overfits_a_fixed_batch(tiny_cfg, make_batch):
     """Total loss falls >= 5x within 200 steps, and not only through InfoNCE: L_pred and L_det fall as well."""
     torch.manual_seed(0)
     cfg = tiny_cfg(image_size=32)
-    model = MPI(cfg).train()
+    model = PaperMPI(cfg).train()
     batch = make_batch(cfg, batch_size=4, seed=1)
     opt = model.configure_optimizer(lr=2e-3, weight_decay=0.0)
     first = None

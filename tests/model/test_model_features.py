@@ -1,8 +1,9 @@
 import pytest
 import torch
 
-from mpi_data.model import MPI, load_encoder, save_checkpoint
-from mpi_data.model.features import checkpoint_dict, preprocess
+from mpi_data.model import PaperMPI, load_encoder, load_model, save_checkpoint
+from mpi_data.model.checkpoint import checkpoint_dict
+from mpi_data.model.preprocess import preprocess
 
 
 @pytest.fixture
@@ -10,7 +11,7 @@ def trained(tiny_cfg, make_batch, tmp_path):
     """A tiny model after one optimizer step (so no weight is at its init), saved as a checkpoint."""
     torch.manual_seed(0)
     cfg = tiny_cfg()
-    model = MPI(cfg)
+    model = PaperMPI(cfg)
     opt = model.configure_optimizer(lr=1e-2)
     model(make_batch(cfg))["loss"].backward()
     opt.step()
@@ -54,7 +55,7 @@ def test_load_encoder_with_text_and_full_model_resume(trained, make_batch):
     assert agg.shape == (4, 2 * 64) and tokens.shape == (4, model.cfg.num_patches + model.cfg.text_max_len, 64)
     torch.testing.assert_close(agg, live_agg)
     torch.testing.assert_close(tokens, live_tokens)
-    resumed = MPI.from_checkpoint(path).eval()
+    resumed = load_model(path).eval()
     batch = make_batch(model.cfg, seed=3)
     torch.testing.assert_close(resumed(batch)["loss"], model(batch)["loss"])
 
@@ -92,7 +93,7 @@ def test_any_size_is_resized_and_centre_cropped(trained):
 
 
 def test_dual_frame_encoder_returns_both_frames_tokens(tiny_cfg, tmp_path):
-    model = MPI(tiny_cfg(causality="dual-frame", language=False))
+    model = PaperMPI(tiny_cfg(causality="dual-frame", language=False))
     encoder = load_encoder(save_checkpoint(tmp_path / "dual.pt", model))
     agg, tokens = encoder.encode(torch.zeros(2, 64, 64, 3, dtype=torch.uint8))
     assert agg.shape == (2, 64) and tokens.shape == (2, 32, 64)

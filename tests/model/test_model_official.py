@@ -13,11 +13,11 @@ import torch
 from safetensors.torch import load_file
 
 from mpi_data.model import load_encoder, save_checkpoint
-from mpi_data.model.build import build_model
+from mpi_data.model.api import build_model
+from mpi_data.model.checkpoint import official_config, read_any_checkpoint
 from mpi_data.model.config import ModelConfig
-from mpi_data.model.features import prepare_images, preprocess
 from mpi_data.model.official import OfficialMPI
-from mpi_data.model.official_ckpt import official_config, read_any_checkpoint
+from mpi_data.model.preprocess import prepare_images, preprocess
 from tests.model.official_data import DATA, FIXTURE, feature_pairs, pretrain_frames, write_released_folder
 
 TOKENS_ATOL = 1e-5     # float32 rounding of the official run (its float64 rerun differs by up to 4.4e-6)

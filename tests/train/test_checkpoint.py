@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from mpi_data.model import load_encoder
-from mpi_data.train.checkpoint import CheckpointError, load_checkpoint
+from mpi_data.model.checkpoint import CheckpointError, load_checkpoint
 from mpi_data.train.loop import train
 from mpi_data.train.probe import ProbeConfig, probe
 

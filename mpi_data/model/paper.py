@@ -1,7 +1,11 @@
-"""The MPI pre-training model: encoder, decoders, heads and losses wired from one `ModelConfig`.
+"""The arch "paper" network, as the paper's text describes it: `Encoder` and `PaperMPI`, wired from one `ModelConfig`.
 
-`MPI` is the arch "paper" network; `build_model(cfg)` returns it or, for arch "official", `official.OfficialMPI`.
-Both take the batch below and return the same entries, so the trainer handles either.
+`Encoder` = ViT + causality module + token aggregator (+ the frozen text encoder when language is used), the
+representation half that downstream tasks keep; it is the `encoder` sub-module of `PaperMPI`, so its weights are the
+`encoder.*` entries of a training checkpoint. `PaperMPI` adds the decoders, heads and losses.
+
+`api.build_model(cfg)` returns `PaperMPI` or, for arch "official", `official.OfficialMPI`. Both take the batch below
+and return the same entries, so the trainer handles either.
 
 Batch contract (what the loader yields, all tensors on the model's device):
 
@@ -25,23 +29,84 @@ space, `boxes` [1 + decoder_depth, B, 4] from ṽ then from every decoder layer,
 
 from __future__ import annotations
 
-import inspect
 import logging
-from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from .config import ModelConfig
+from .aggregator import TokenAggregator
+from .causality import build_fusion
+from .config import FROZEN_TEXT_PREFIX, ModelConfig
 from .decoders import BoxHead, MLPDecoder, PixelHead, PredictionTransformer
-from .features import FROZEN_TEXT_PREFIX, Encoder, load_into, preprocess, read_checkpoint
+from .encoder import VisionTransformer
 from .layers import init_weights_mae
 from .losses import detection_loss, info_nce, patch_mse, patchify, unpatchify
+from .optim import adamw
+from .preprocess import TextInput, prepare_images, preprocess, text_inputs
+from .text import TextEncoder
 
 logger = logging.getLogger(__name__)
 
 
-class MPI(nn.Module):
+class Encoder(nn.Module):
+    """ViT -> causality fusion -> MAP aggregate, plus the text branch; see the module docstring.
+
+    `with_text=False` skips loading the text model (downstream use); the language latent of the aggregator and
+    the text projection weights then stay unused.
+    """
+
+    def __init__(self, cfg: ModelConfig, with_text: bool = True) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.vit = VisionTransformer(cfg)
+        self.fusion = build_fusion(cfg)
+        self.aggregator = TokenAggregator(cfg, ("vision", "language") if cfg.language else ("vision",))
+        self.text = TextEncoder(cfg.text_encoder, cfg.encoder_width) if cfg.language and with_text else None
+
+    def encode_frames(self, frames: Tensor, slots: Tensor) -> tuple[Tensor, Tensor]:
+        """Normalised frames [B, 2, 3, H, W] with slots [B, 2] -> (fused tokens v [B, M, d], aggregate ṽ [B, d])."""
+        tokens = self.vit(frames, slots)
+        fused = self.fusion(tokens[:, 0], tokens[:, 1])
+        return fused, self.aggregator(fused, "vision")
+
+    def encode_text(self, input_ids: Tensor, attention_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """Token ids [B, L] -> (projected language tokens [B, L, d], aggregate l̃ [B, d])."""
+        if self.text is None:
+            raise ValueError("this encoder has no text branch: build it from a config with language=True and "
+                             "load it with load_encoder(..., with_text=True).")
+        lang = self.text(input_ids, attention_mask)
+        return lang, self.aggregator(lang, "language", attention_mask)
+
+    def forward(self, images: Any, text: TextInput = None, slots: Tensor | None = None, prepared: bool = False
+                ) -> tuple[Tensor, Tensor]:
+        """`encode` with gradients (differentiable in the weights; the eval resize runs on the CPU)."""
+        x = prepare_images(images, self.cfg.image_size, prepared).to(self._device())
+        if slots is None:
+            slots = torch.zeros(x.shape[0], 2, dtype=torch.long, device=x.device)
+        tokens, aggregate = self.encode_frames(x, slots)
+        if text is None:
+            return aggregate, tokens
+        input_ids, mask = text_inputs(text, x.shape[0], self.cfg.text_max_len, self.cfg.text_encoder)
+        lang, lang_aggregate = self.encode_text(input_ids.to(x.device), mask.to(x.device))
+        return torch.cat([aggregate, lang_aggregate], dim=-1), torch.cat([tokens, lang], dim=1)
+
+    def _device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    @torch.no_grad()
+    def encode(self, images: Any, text: TextInput = None, slots: Tensor | None = None, prepared: bool = False
+               ) -> tuple[Tensor, Tensor]:
+        """Frozen features: (ṽ [B, d], fused tokens [B, M, d]); images as in the module docstring.
+
+        With `text` (narrations, or (input_ids, attention_mask)) the language side is appended:
+        ([ṽ, l̃] [B, 2d], [v, l] [B, M + L, d]), as the reference's multimodal representation.
+        `slots` [B, 2] overrides the frame slots (default: both 0).
+        """
+        return self(images, text, slots, prepared)
+
+
+class PaperMPI(nn.Module):
     """Learning Manipulation by Predicting Interaction (Zeng et al., RSS 2024); see the module docstring.
 
     Departures from the reference code: boxes are predicted by a 2-layer MLP (the paper) instead of a linear
@@ -54,7 +119,8 @@ class MPI(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         if cfg.arch != "paper":
-            raise ValueError(f"MPI is the arch='paper' network, got arch={cfg.arch!r}; build it with build_model.")
+            raise ValueError(f"PaperMPI is the arch='paper' network, got arch={cfg.arch!r}; build either arch with "
+                             "mpi_data.model.build_model")
         self.cfg = cfg
         d, dd = cfg.encoder_width, cfg.decoder_width
         self.encoder = Encoder(cfg)
@@ -68,15 +134,7 @@ class MPI(nn.Module):
             self.logit_scale = nn.Parameter(torch.tensor(cfg.log_temperature_init))
             for linear in (self.vision_proj, self.language_proj, self.encoder.text.proj):
                 init_weights_mae(linear)
-        logger.info("MPI: %.2f M trainable parameters", self.num_parameters() / 1e6)
-
-    @classmethod
-    def from_checkpoint(cls, path: str | Path) -> MPI:
-        """Rebuild the model from a checkpoint's `model_config` and load its weights (frozen text may be absent)."""
-        cfg, state, _ = read_checkpoint(path)
-        model = cls(cfg)
-        load_into(model, state, FROZEN_TEXT_PREFIX)
-        return model
+        logger.info("PaperMPI: %.2f M trainable parameters", self.num_parameters() / 1e6)
 
     def preprocess(self, images: Tensor) -> Tensor:
         """uint8 (or float in [0, 1]) RGB images [..., 3, H, W] -> ImageNet-normalised float, as in training."""
@@ -142,27 +200,3 @@ class MPI(nn.Module):
     def configure_optimizer(self, lr: float, weight_decay: float = 0.05, betas: tuple[float, float] = (0.9, 0.95)
                             ) -> torch.optim.AdamW:
         return adamw(self, lr, weight_decay, betas)
-
-
-def adamw(model: nn.Module, lr: float, weight_decay: float = 0.05, betas: tuple[float, float] = (0.9, 0.95)
-          ) -> torch.optim.AdamW:
-    """AdamW with weight decay on matrices only: biases, norms, latents and the logit scale (all < 2-D) are not
-    decayed (nanoGPT's `configure_optimizers`, the official code's groups); frozen parameters are left out."""
-    params = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
-    decay = [p for n, p in params if p.ndim >= 2 and not n.endswith(".bias")]
-    no_decay = [p for n, p in params if p.ndim < 2 or n.endswith(".bias")]
-    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-    fused = ("fused" in inspect.signature(torch.optim.AdamW).parameters
-             and bool(params) and all(p.is_cuda for _, p in params))
-    logger.info("optimizer: %d decayed tensors (%d values), %d not decayed (%d values), fused=%s",
-                len(decay), sum(p.numel() for p in decay), len(no_decay), sum(p.numel() for p in no_decay), fused)
-    return torch.optim.AdamW(groups, lr=lr, betas=betas, **({"fused": True} if fused else {}))
-
-
-def build_model(cfg: ModelConfig, text_weights: bool = True) -> nn.Module:
-    """The pre-training model of `cfg.arch`: `MPI` ("paper") or `official.OfficialMPI` ("official")."""
-    if cfg.arch == "official":
-        from .official import OfficialMPI
-
-        return OfficialMPI(cfg, text_weights=text_weights)
-    return MPI(cfg)

@@ -1,4 +1,8 @@
-"""Checkpoints of either kind: released official MPI weights and ours, told apart by their contents.
+"""Checkpoints, one reader for every kind: ours, released official MPI folders, and what a run starts from.
+
+Ours is a `torch.save`d dict `{"model": state_dict, "model_config": ModelConfig.model_dump(mode="json"), ...}`
+(`checkpoint_dict`/`save_checkpoint`; the trainer writes the same dict plus its own entries). The frozen text model
+may be left out of "model": it is reloaded from `model_config["text_encoder"]`.
 
 A released checkpoint (the official README's `checkpoints/mpi-small/`) is a folder holding a plain state_dict
 `MPI-small-state_dict.pt` (keys may carry DDP's `module.` prefix; the frozen DistilBERT is included as `lm.*`) and
@@ -11,23 +15,103 @@ its run config `MPI-small.json`, whose `dataset` and `model` sections give the c
 
 As the official loader does, the first `*.pt` and the first `*.json` of the folder are used (sorted by name here,
 so the choice is stable). The path may also name the `.pt` itself; the JSON is then looked up beside it. A folder
-is always read as a released checkpoint: ours are named by their file (RUN/last.pt). The
-DistilBERT folder needs only its `config.json` and tokenizer files when the state_dict carries `lm.*`.
+is always read as a released checkpoint: ours are named by their file (RUN/last.pt). The DistilBERT folder needs
+only its `config.json` and tokenizer files when the state_dict carries `lm.*`.
 
-Ours is a `torch.save`d dict with "model" and "model_config" (`features.checkpoint_dict`). Both load with
-`torch.load(weights_only=True)`.
+Every file is read by `load_checkpoint`, with `torch.load(weights_only=True)` (no code runs from the file): a file
+that is missing, a folder, not a torch file, damaged, or not a dict is a `CheckpointError` with one line naming the
+file and the reason, never a traceback from deep inside the unpickler. Which entries a caller needs (a training
+checkpoint's optimizer and loader state, a model's weights) it checks itself.
 """
 
 from __future__ import annotations
 
 import json
+import pickle
 from pathlib import Path
+from typing import Any
 
-from torch import Tensor
+import torch
+from torch import Tensor, nn
 
-from .config import PAPER_ONLY_WIDTHS, ModelConfig
-from .features import _strip_wrappers, load_into
-from .official import FROZEN_LM_PREFIX, OfficialMPI
+from mpi_data.io import atomic_path
+
+from .config import FROZEN_LM_PREFIX, FROZEN_TEXT_PREFIX, PAPER_ONLY_WIDTHS, ModelConfig
+
+_WRAPPER_PREFIXES = ("module.", "_orig_mod.")   # DistributedDataParallel and torch.compile
+
+
+class CheckpointError(ValueError):
+    """A file that is not a checkpoint this project can read."""
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The checkpoint at `path` as a dict, loaded onto the CPU with weights_only=True; `CheckpointError` otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: {'is a folder' if path.is_dir() else 'not found'}; pass a checkpoint file "
+                              "(RUN/last.pt)")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:  # torch's message is a page about weights_only; what it means for this file:
+        raise CheckpointError(
+            f"{path} is not a checkpoint torch can load safely (not a torch file of tensors and plain containers)"
+        ) from None
+    except Exception as e:  # noqa: BLE001 - whatever torch says, the file is not a checkpoint we can read
+        first = (str(e).strip().splitlines() or [""])[0][:160]
+        raise CheckpointError(f"{path} is not a checkpoint torch can load safely ({type(e).__name__}: {first})"
+                              ) from None
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{path} holds a {type(ckpt).__name__}, not a checkpoint dict")
+    return ckpt
+
+
+def strip_wrappers(state: dict[str, Tensor]) -> dict[str, Tensor]:
+    out = {}
+    for key, value in state.items():
+        for prefix in _WRAPPER_PREFIXES:
+            if key.startswith(prefix):
+                key = key[len(prefix):]
+        out[key] = value
+    return out
+
+
+def checkpoint_dict(model: nn.Module, include_frozen_text: bool = False, **extra: Any) -> dict[str, Any]:
+    """`{"model": state_dict, "model_config": cfg.model_dump(mode="json"), **extra}` for an MPI model of either
+    arch (or its DDP wrapper).
+
+    The frozen text model is left out unless `include_frozen_text` (it is reloaded from the config).
+    """
+    raw = getattr(model, "module", model)
+    cfg = getattr(raw, "cfg", None)
+    if not isinstance(cfg, ModelConfig):
+        raise ValueError("checkpoint_dict needs an MPI model (with a `cfg: ModelConfig`), or its DDP wrapper.")
+    state = strip_wrappers(model.state_dict())
+    if not include_frozen_text:
+        state = {k: v for k, v in state.items() if not k.startswith(raw.frozen_text_prefix)}
+    return {"model": state, "model_config": cfg.model_dump(mode="json"), **extra}
+
+
+def save_checkpoint(path: str | Path, model: nn.Module, include_frozen_text: bool = False, **extra: Any) -> Path:
+    """Write `checkpoint_dict(model, ...)` to `path` atomically (whole or absent after any crash)."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(checkpoint_dict(model, include_frozen_text, **extra), tmp)
+    return path
+
+
+def load_into(module: nn.Module, state: dict[str, Tensor], frozen_prefix: str) -> None:
+    """Load `state` strictly, except that entries under `frozen_prefix` (the frozen text model) may be absent."""
+    try:
+        missing, unexpected = module.load_state_dict(state, strict=False)
+    except RuntimeError as err:   # shapes differ: keep one line, "size mismatch for NAME: ..."
+        line = str(err).strip().splitlines()[-1].strip()
+        raise ValueError(f"checkpoint does not match the model built from its config: {line}") from err
+    missing = [k for k in missing if not k.startswith(frozen_prefix)]
+    if missing or unexpected:
+        raise ValueError(f"checkpoint does not match the model built from its config: missing {missing[:5]}, "
+                         f"unexpected {unexpected[:5]}; was it written by another version of mpi_data.model?")
+
 
 OFFICIAL_MARKER = "patch2embed.proj.weight"
 """A key every official MPI state_dict has and ours never has."""
@@ -38,7 +122,7 @@ LM_POSITION_IDS = "lm.embeddings.position_ids"
 def is_official_state(obj: object) -> bool:
     """Whether a loaded object is an official MPI state_dict (tensors keyed like `patch2embed.proj.weight`)."""
     return (isinstance(obj, dict) and bool(obj) and all(isinstance(v, Tensor) for v in obj.values())
-            and OFFICIAL_MARKER in _strip_wrappers(obj))
+            and OFFICIAL_MARKER in strip_wrappers(obj))
 
 
 def _first(folder: Path, pattern: str, what: str) -> Path:
@@ -81,12 +165,10 @@ def read_any_checkpoint(path: str | Path, text_encoder: str | None = None
     if not path.exists():
         raise ValueError(f"{path}: no such file or folder")
     pt = _first(path, "*.pt", "the state_dict") if path.is_dir() else path
-    from mpi_data.train.checkpoint import load_checkpoint  # lazily: mpi_data.train imports this package
-
     obj = load_checkpoint(pt)
     if is_official_state(obj):
         cfg = official_config(_first(pt.parent, "*.json", "the run config"), text_encoder)
-        state = {k: v for k, v in _strip_wrappers(obj).items() if k != LM_POSITION_IDS}
+        state = {k: v for k, v in strip_wrappers(obj).items() if k != LM_POSITION_IDS}
         return cfg, state, None
     if path.is_dir():
         raise ValueError(f"{path} is a folder whose {pt.name} is not an official state_dict; a folder is read as a "
@@ -97,18 +179,7 @@ def read_any_checkpoint(path: str | Path, text_encoder: str | None = None
     cfg = ModelConfig.model_validate(obj["model_config"])
     if text_encoder:
         cfg = cfg.model_copy(update={"text_encoder": text_encoder})
-    return cfg, _strip_wrappers(obj["model"]), obj
-
-
-def load_official_model(cfg: ModelConfig, state: dict[str, Tensor], with_text: bool = True) -> OfficialMPI:
-    """An `OfficialMPI` with `state` loaded strictly; the text model is built from its config when `state`
-    carries its `lm.*` weights, else loaded from its folder. Without text, `lm.*` and `lang2encoder.*` are unused."""
-    has_lm = any(k.startswith(FROZEN_LM_PREFIX) for k in state)
-    model = OfficialMPI(cfg, with_text=with_text, text_weights=not has_lm)
-    if not with_text:
-        state = {k: v for k, v in state.items() if not k.startswith((FROZEN_LM_PREFIX, "lang2encoder."))}
-    load_into(model, state, FROZEN_LM_PREFIX)
-    return model
+    return cfg, strip_wrappers(obj["model"]), obj
 
 
 NOT_ARCHITECTURE = ("text_encoder", "text_max_len", "temperature_init")
@@ -126,5 +197,5 @@ def read_init_weights(path: str | Path, cfg: ModelConfig) -> tuple[dict[str, Ten
         raise ValueError(f"--init-from {path}: its architecture differs from the run's: {', '.join(differ)}; train "
                          "with the recipe of that model (pipelines/mpi-small.toml for MPI-Small, mpi-base.toml for "
                          "MPI-Base)")
-    prefix = FROZEN_LM_PREFIX if cfg.arch == "official" else "encoder.text.model."
+    prefix = FROZEN_LM_PREFIX if cfg.arch == "official" else FROZEN_TEXT_PREFIX
     return state, any(k.startswith(prefix) for k in state)
