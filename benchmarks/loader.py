@@ -92,7 +92,7 @@ def _child(kind: str, out: str, batch: int) -> dict:
     import webdataset as wds
 
     from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
-    from mpi_data.shards.writer import iter_wds
+    from mpi_data.shards.read import iter_wds
 
     tars = sorted(str(p) for p in Path(out, "wds").glob("*.tar"))
     t = time.perf_counter()  # imports done: steady-state reading only

@@ -4,8 +4,9 @@ Phases hand over files under `OUT/.work/`, each written atomically, so a build k
 up where it stopped and ends byte-identical to an uninterrupted one:
 
 1. annotations  `.work/candidates.parquet`, `.work/annotation_rejects.parquet`, `.work/annotations.json` (last)
-2. frames       `.work/frames/<video key>.parquet`: one file per video, its samples (one row group each) and, in the
-                file metadata, its rejects; videos already staged are skipped; one video per task in a process pool,
+2. frames       `.work/frames/<video key>.parquet`: one file per video (`frames.stage.stage_video`), its samples
+                (one row group each) and, in the file metadata, its rejects; videos already staged are skipped; one
+                video per task in a process pool,
                 or per Ray task with `engine="ray"` (`mpi_data.ray_engine`: the task returns the file, this process
                 writes it)
 3. shards       samples in a seeded global order (a hash of seed and sample_id, so videos mix) cut per split into
@@ -33,28 +34,27 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Literal
 
-import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mpi_data import __version__
 from mpi_data.ego4d.layout import find_annotations
 from mpi_data.ego4d.reader import Ego4DReader, ReadStats
-from mpi_data.frames.extract import VideoResult, extract_video
-from mpi_data.frames.variants import expand, samples_per_action
+from mpi_data.frames.stage import VideoJob, stage_video
+from mpi_data.frames.variants import samples_per_action
 from mpi_data.io import (
     LockHeld,
-    commit,
+    copy_atomic,
     exclusive_lock,
     naming,
     remove_outputs,
     remove_stale_temps,
     sha256_file,
-    temp_path,
     write_bytes_atomic,
     write_json_atomic,
 )
-from mpi_data.records import SCHEMA_VERSION, FramesConfig, Recipe, Reject, TripletRecord
+from mpi_data.records import SCHEMA_VERSION, Recipe, Reject, TripletRecord
 from mpi_data.report.card import write_card
+from mpi_data.shards.index import INDEX
 from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
 from mpi_data.shards.writer import Sample, ShardInfo, parquet_name, wds_name, write_parquet_shard, write_wds_shard
 from mpi_data.storage import (
@@ -70,7 +70,6 @@ from mpi_data.storage import (
 
 MANIFEST = "manifest.parquet"
 REJECTS = "rejects.parquet"
-INDEX = "index.json"
 WORK = ".work"
 LOCK = ".mpi-data.lock"  # held while a run writes OUT; absent from a finished build
 SPLIT_ORDER = ("train", "val", "test")
@@ -263,8 +262,8 @@ def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: 
     stats, sources, read_notes = _phase_annotations(recipe, files, work, progress)
     notes += read_notes
     if manifest_only:
-        _copy_atomic(work / "candidates.parquet", out / MANIFEST)
-        _copy_atomic(work / "annotation_rejects.parquet", out / REJECTS)
+        copy_atomic(work / "candidates.parquet", out / MANIFEST)
+        copy_atomic(work / "annotation_rejects.parquet", out / REJECTS)
         by_reason = dict(sorted(stats.rejected.items()))
         index = _index(key, sources, stats, stats.accepted, by_reason, [], stats.accepted)
         write_json_atomic(out / INDEX, index)
@@ -296,12 +295,6 @@ def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: 
     write_json_atomic(out / INDEX, index)
     shutil.rmtree(work)
     return IngestResult(out, False, stats, len(records), by_reason, shards, notes, peak_rss, candidates)
-
-
-def _copy_atomic(src: Path, dst: Path) -> None:
-    tmp = temp_path(dst)
-    shutil.copyfile(src, tmp)
-    commit(tmp, dst)
 
 
 # ---- OUT state -----------------------------------------------------------------------------------------------------
@@ -464,40 +457,6 @@ def video_key(video_file: str) -> str:
     return hashlib.sha1(video_file.encode()).hexdigest()[:16]
 
 
-def order_key(seed: int, sample_id: str) -> str:
-    return hashlib.sha256(f"{seed}:{sample_id}".encode()).hexdigest()[:16]
-
-
-STAGE_SCHEMA = pa.schema([
-    ("sample_id", pa.string()), ("split", pa.string()), ("order", pa.string()), ("record", pa.string()),
-    ("init", pa.binary()), ("trans", pa.binary()), ("final", pa.binary()), ("nbytes", pa.int64()),
-])
-
-
-def stage_video(root: str, video_file: str, records_json: list[str], frames: dict, seed: int, dest: str,
-                threads: int = 0) -> int:
-    """Worker task: extract one video and write its staging file. Returns the peak RSS of the worker in bytes."""
-    import resource
-
-    cfg = FramesConfig.model_validate(frames)
-    expanded = [x for r in records_json for x in expand(TripletRecord.model_validate_json(r), cfg)]
-    records = [x for x in expanded if isinstance(x, TripletRecord)]
-    result = extract_video(root, video_file, records, cfg, threads) if records else VideoResult(video_file)
-    result.rejects[:0] = [x for x in expanded if isinstance(x, Reject)]
-    rows = []
-    for rec, images in result.samples:
-        rows.append({"sample_id": rec.sample_id, "split": rec.split, "order": order_key(seed, rec.sample_id),
-                     "record": rec.model_dump_json(), **images, "nbytes": sum(len(b) for b in images.values())})
-    table = pa.Table.from_pylist(rows, schema=STAGE_SCHEMA)
-    meta = {"video_file": video_file, "rotation": result.rotation,
-            "rejects": [r.model_dump(mode="json") for r in result.rejects]}
-    table = table.replace_schema_metadata({"mpi_data": json.dumps(meta, sort_keys=True)})
-    tmp = temp_path(Path(dest))
-    with naming(dest):
-        pq.write_table(table, tmp, row_group_size=1, compression="none")
-    commit(tmp, Path(dest))
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-
 
 def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress, engine: str = "local",
                   ray_address: str | None = None) -> tuple[list[Path], int]:
@@ -508,20 +467,23 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
     todo = [v for v, p in staged.items() if not p.exists()]
     total = len(staged)
     progress("frames", total - len(todo), total)
-    args = [(str(recipe.ingest.root), v, by_video[v], recipe.frames.model_dump(mode="json"), recipe.shards.seed,
-             str(staged[v])) for v in todo]
+    jobs = [(VideoJob(str(recipe.ingest.root), v, tuple(by_video[v]), recipe.frames.model_dump(mode="json"),
+                      recipe.shards.seed), staged[v]) for v in todo]
     if engine == "ray" and todo:
-        from mpi_data.ray_engine import stage_videos
+        from mpi_data.ray_engine import RayTaskFailed, RayUnavailable, stage_videos
 
         done = iter(range(total - len(todo) + 1, total + 1))
-        jobs = [(a[:5], staged[a[1]]) for a in args]
-        peak = stage_videos(jobs, ray_address, workers, _commit_staged, lambda: progress("frames", next(done), total))
+        try:
+            peak = stage_videos(jobs, ray_address, workers, _commit_staged,
+                                lambda: progress("frames", next(done), total))
+        except (RayUnavailable, RayTaskFailed) as e:
+            raise IngestError(str(e)) from None
         return list(staged.values()), peak
     workers = workers or os.cpu_count() or 1
     peak = 0
     if workers == 1 or len(todo) <= 1:
-        for i, a in enumerate(args):
-            peak = max(peak, stage_video(*a))  # one process: the decoder's own threads use the cores
+        for i, (job, dest) in enumerate(jobs):
+            peak = max(peak, stage_video(job, dest))  # one process: the decoder's own threads use the cores
             progress("frames", total - len(todo) + i + 1, total)
     else:
         ctx = get_context("forkserver")  # workers fork from a clean server with the modules already imported
@@ -530,7 +492,7 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
                                    initargs=(dict(os.environ),))
         try:
             with _deferred_sigint():  # workers start during the submits: stop only once all are known
-                futures = [pool.submit(_stage_task, a) for a in args]
+                futures = [pool.submit(_stage_task, job, dest) for job, dest in jobs]
             for i, fut in enumerate(as_completed(futures)):
                 peak = max(peak, fut.result())
                 progress("frames", total - len(todo) + i + 1, total)
@@ -581,14 +543,14 @@ def _worker_init(environ: dict[str, str]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the pool
 
 
-def _stage_task(a: tuple) -> int:
+def _stage_task(job: VideoJob, dest: Path) -> int:
     """One video in a pool worker, with one decoder thread (the processes use the cores)."""
     try:
-        return stage_video(*a, 1)
+        return stage_video(job, dest, 1)
     except OSError:
         raise  # a failed write: the parent names the path
     except Exception as e:
-        raise RuntimeError(f"frame extraction of {a[1]} failed: {e!r}; rerun to resume the build") from e
+        raise RuntimeError(f"frame extraction of {job.video_file} failed: {e!r}; rerun to resume the build") from e
 
 
 # ---- phase 3: shards -----------------------------------------------------------------------------------------------
@@ -679,7 +641,7 @@ def _phase_shards(out: Path, plan: dict[str, list[list[dict]]], recipe: Recipe, 
 
 
 def _sheet_samples(out: Path, shards: list[ShardInfo], n: int = 8):
-    from mpi_data.shards.writer import read_parquet_shard, read_wds_shard
+    from mpi_data.shards.read import read_parquet_shard, read_wds_shard
 
     first = next((s for s in shards if s.format == "parquet"), None) or next(iter(shards), None)
     if first is None:

@@ -1,6 +1,8 @@
-"""`--engine ray`: the frame stage of `ingest` and the label phase of `autolabel` on a Ray cluster.
+"""`--engine ray`: connecting to Ray (a local one, or a cluster with its authentication), and the frame stage of
+`ingest` as Ray tasks. `autolabel.on_ray` runs the label phase of `autolabel` over the same connection.
 
-Ray is imported here only, and only when a run asks for it, so everything else works without it installed.
+Ray is imported here (and in `autolabel.on_ray`) only, and only when a run asks for it, so everything else works
+without it installed.
 
 Frames: each video is one Ray task (one CPU, one decoder thread, spread over the nodes) that runs `stage_video` into
 a temporary file on its own node and returns the file's bytes and its worker's peak RSS; the driver commits the
@@ -8,11 +10,6 @@ bytes to `OUT/.work/frames/<key>.parquet` exactly as the process pool's workers 
 (every node reads its videos) but not OUT, which only the driver writes. A task whose worker dies (killed, out of
 memory, its node lost) is run again by Ray; an error in the task itself is not retried and stops the run, naming the
 video. On any error or Ctrl-C the outstanding tasks are cancelled, and a rerun skips the videos already committed.
-
-Labels: Ray Data over the shard groups of the parent: each group is read where it is scheduled (SRC must be
-readable from every node), its targets are captioned by a pool of captioner actors (`map_batches`, one model per GPU
-for a local model, or CPU actors; each server-backend actor keeps `concurrency` requests in flight), and the driver
-stores every answer in the answer cache as it arrives, so caching and resume are those of the local engine.
 """
 
 from __future__ import annotations
@@ -33,6 +30,10 @@ TOKEN_HOWTO = ("the head node's token (`ray get-auth-token` there) in ~/.ray/aut
 class RayUnavailable(RuntimeError):
     """Ray cannot run this command: it is not importable, or the cluster refused this client. The message is the
     one line to print."""
+
+
+class RayTaskFailed(RuntimeError):
+    """A task failed by itself, or its worker died more often than Ray retries; the message names the work."""
 
 
 def import_ray():
@@ -101,146 +102,53 @@ def connected(address: str | None) -> Iterator:
 
 # ---- ingest: one task per video ------------------------------------------------------------------------------------
 
-def stage_video_task(args: tuple) -> tuple[bytes, int]:
-    """Ray task: `stage_video` of one video into a temporary file on this node; its bytes and the peak RSS."""
-    from mpi_data.ingest import stage_video
+def stage_video_task(job) -> tuple[bytes, int]:
+    """Ray task: `stage_video` of one `VideoJob` into a temporary file on this node; its bytes and the peak RSS."""
+    from mpi_data.frames.stage import stage_video
 
     with tempfile.TemporaryDirectory(prefix="mpi-data-stage-") as tmp:
         dest = Path(tmp) / "staged.parquet"
-        rss = stage_video(*args, str(dest), 1)
+        rss = stage_video(job, dest, 1)
         return dest.read_bytes(), rss
 
 
-def stage_videos(jobs: list[tuple[tuple, Path]], address: str | None, in_flight: int | None,
+def stage_videos(jobs: list[tuple], address: str | None, in_flight: int | None,
                  commit_bytes: Callable[[Path, bytes], None], on_done: Callable[[], None]) -> int:
-    """Run `stage_video_task` for every (args, destination) job on Ray and commit each result as it arrives.
+    """Run `stage_video_task` for every (VideoJob, destination) job on Ray and commit each result as it arrives.
 
     At most `in_flight` tasks are submitted at once (default: twice the cluster's CPUs), so results never pile up in
-    the object store. Returns the largest peak RSS a task reported, in bytes."""
-    from mpi_data.ingest import IngestError
+    the object store. Returns the largest peak RSS a task reported, in bytes. Raises `RayUnavailable` when the
+    cluster refuses this client and `RayTaskFailed` naming the video when a task fails."""
+    with connected(address) as ray:
+        from ray.exceptions import RayError, RayTaskError
 
-    try:
-        with connected(address) as ray:
-            from ray.exceptions import RayError, RayTaskError
-
-            remote = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False,
-                                scheduling_strategy="SPREAD")(stage_video_task)
-            limit = in_flight or max(1, 2 * int(ray.cluster_resources().get("CPU", 1)))
-            queue = list(reversed(jobs))
-            pending: dict = {}
-            peak = 0
-            try:
-                while queue or pending:
-                    while queue and len(pending) < limit:
-                        args, dest = queue.pop()
-                        pending[remote.remote(args)] = (args[1], dest)
-                    [ready], _ = ray.wait(list(pending), num_returns=1)
-                    video, dest = pending.pop(ready)
-                    try:
-                        data, rss = ray.get(ready)
-                    except RayTaskError as e:
-                        raise IngestError(f"frame extraction of {video} failed: {e.cause!r}; rerun to resume the "
-                                          "build") from None
-                    except RayError as e:  # its worker died more often than Ray retries, or its node was lost
-                        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                        raise IngestError(f"frame extraction of {video} failed on the cluster: {first}; rerun to "
-                                          "resume the build") from None
-                    commit_bytes(dest, data)
-                    peak = max(peak, rss)
-                    on_done()
-            except BaseException:
-                for ref in pending:  # an error or Ctrl-C: nothing goes on running for this build
-                    ray.cancel(ref, force=True)
-                raise
-            return peak
-    except RayUnavailable as e:  # the cluster refused this client
-        raise IngestError(str(e)) from None
-
-
-# ---- autolabel: captioner actors over Ray Data ---------------------------------------------------------------------
-
-ANSWER_FIELDS = ("sample_id", "text", "error", "detail", "attempts")
-
-
-class CaptionActor:
-    """One captioner (a local model, or a server client with `concurrency` requests in flight) per Ray actor."""
-
-    def __init__(self, cfg_json: str):
-        from mpi_data.autolabel.backend import make_captioner
-        from mpi_data.autolabel.config import AutolabelConfig
-
-        self.captioner = make_captioner(AutolabelConfig.model_validate_json(cfg_json))
-
-    def __call__(self, batch: dict) -> dict:
-        from mpi_data.autolabel.backend import CaptionRequest
-
-        requests = [CaptionRequest(str(sid), str(prompt), bytes(init), bytes(final)) for sid, prompt, init, final
-                    in zip(batch["sample_id"], batch["prompt"], batch["init"], batch["final"], strict=True)]
-        out: dict[str, list] = {k: [] for k in ANSWER_FIELDS}
-        for req, ans in self.captioner.stream(requests):
-            out["sample_id"].append(req.sample_id)
-            out["text"].append(ans.text)
-            out["error"].append(None if ans.error is None else str(ans.error))
-            out["detail"].append(ans.detail)
-            out["attempts"].append(ans.attempts)
-        return out
-
-
-_PROMPTS: dict[str, dict[str, str]] = {}  # per worker process: the run's prompts, fetched once, by object id
-
-
-def _read_targets(src: str, prompts_ref) -> Callable[[dict], list[dict]]:
-    """Ray Data `flat_map`: one shard group of the parent -> a row per caption target it holds, with its images."""
-
-    def read(item: dict) -> list[dict]:
-        import ray
-
-        from mpi_data.shards.index import ShardEntry, read_samples
-
-        key = prompts_ref.hex()
-        if key not in _PROMPTS:
-            _PROMPTS[key] = ray.get(prompts_ref)
-        prompts = _PROMPTS[key]
-        entry = ShardEntry.model_validate_json(item["entry"])
-        return [{"sample_id": rec.sample_id, "prompt": prompts[rec.sample_id], "init": images["init"],
-                 "final": images["final"]}
-                for rec, images in read_samples(Path(src), entry) if rec.sample_id in prompts]
-
-    return read
-
-
-def caption_on_ray(cfg, src: Path, entries: list, prompts: dict[str, str]) -> Iterator[tuple[str, object]]:
-    """(sample_id, Answer) for every sample of `prompts` found in the shards `entries`, as the actors answer."""
-    from mpi_data.autolabel.backend import Answer
-    from mpi_data.autolabel.captions import Failure
-    from mpi_data.shards.index import CorruptShard
-
-    # the command's own bar shows the progress and an error is raised here as one line, so Ray Data's log (which
-    # prints a task's traceback) stays quiet unless the user sets its level
-    os.environ.setdefault("RAY_DATA_LOG_LEVEL", "CRITICAL")
-    with connected(cfg.ray_address) as ray:
-        ctx = ray.data.DataContext.get_current()
-        ctx.enable_progress_bars = False
-        ctx.print_on_execution_start = False
-        ctx.raise_original_map_exception = True  # a bad shard surfaces as our CorruptShard, not Ray's wrapper
-        resources = ray.cluster_resources()
-        gpus = int(resources.get("GPU", 0)) if cfg.backend == "transformers" and cfg.device != "cpu" else 0
-        actors = cfg.ray_actors or gpus or max(1, int(resources.get("CPU", 1)))
-        remote_args = {"num_gpus": 1} if gpus else {"num_cpus": 1}
-        key = os.environ.get(cfg.api_key_env) if cfg.backend == "openai" else None
-        if key:  # the server's key, from this process's environment, for the actors wherever they run
-            remote_args["runtime_env"] = {"env_vars": {cfg.api_key_env: key}}
-        prompts_ref = ray.put(prompts)
-        items = [{"entry": e.model_dump_json()} for e in entries]
-        ds = (ray.data.from_items(items, override_num_blocks=max(1, len(items)))
-              # reading a shard is light: it takes no CPU slot, so the actors can hold all of them
-              .flat_map(_read_targets(str(src), prompts_ref), num_cpus=0)
-              .map_batches(CaptionActor, fn_constructor_args=(cfg.model_dump_json(),), batch_size=cfg.batch_size,
-                           compute=ray.data.ActorPoolStrategy(size=actors), **remote_args))
+        remote = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False,
+                            scheduling_strategy="SPREAD")(stage_video_task)
+        limit = in_flight or max(1, 2 * int(ray.cluster_resources().get("CPU", 1)))
+        queue = list(reversed(jobs))
+        pending: dict = {}
+        peak = 0
         try:
-            for row in ds.iter_rows():
-                error = row["error"]
-                yield str(row["sample_id"]), Answer(text=row["text"], error=None if error is None else Failure(error),
-                                                    detail=str(row["detail"]), attempts=int(row["attempts"]))
-        except CorruptShard as e:  # raised as Ray's RayTaskError(CorruptShard): its own text is a traceback
-            raise CorruptShard(f"{src}: {getattr(e, 'cause', e)}; run `mpi-data validate {src}`") from None
+            while queue or pending:
+                while queue and len(pending) < limit:
+                    job, dest = queue.pop()
+                    pending[remote.remote(job)] = (job.video_file, dest)
+                [ready], _ = ray.wait(list(pending), num_returns=1)
+                video, dest = pending.pop(ready)
+                try:
+                    data, rss = ray.get(ready)
+                except RayTaskError as e:
+                    raise RayTaskFailed(f"frame extraction of {video} failed: {e.cause!r}; rerun to resume the "
+                                        "build") from None
+                except RayError as e:  # its worker died more often than Ray retries, or its node was lost
+                    first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                    raise RayTaskFailed(f"frame extraction of {video} failed on the cluster: {first}; rerun to "
+                                        "resume the build") from None
+                commit_bytes(dest, data)
+                peak = max(peak, rss)
+                on_done()
+        except BaseException:
+            for ref in pending:  # an error or Ctrl-C: nothing goes on running for this build
+                ray.cancel(ref, force=True)
+            raise
+        return peak

@@ -19,8 +19,8 @@ import pytest
 
 from mpi_data.ingest import BuildExists, ingest
 from mpi_data.records import IngestConfig, Recipe
+from mpi_data.shards.read import read_parquet_shard, read_wds_shard
 from mpi_data.shards.validate import validate
-from mpi_data.shards.writer import read_parquet_shard, read_wds_shard
 from mpi_data.synth import find_box, read_barcode
 from tests.conftest import VAL_FRACTION
 

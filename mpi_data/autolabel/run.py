@@ -28,14 +28,14 @@ import copy
 import dataclasses
 import hashlib
 import json
-import shutil
 from collections import Counter, defaultdict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from mpi_data import __version__
-from mpi_data.autolabel.backend import Answer, CaptionRequest, make_captioner
+from mpi_data.autolabel.backend import Answer, CaptionRequest
+from mpi_data.autolabel.captioners import make_captioner
 from mpi_data.autolabel.boxes import BoxRequest, box_slots_to_fill, with_auto_box
 from mpi_data.autolabel.cache import AnswerCache
 from mpi_data.autolabel.captions import (
@@ -52,21 +52,20 @@ from mpi_data.autolabel.captions import (
 from mpi_data.autolabel.config import AutolabelConfig
 from mpi_data.autolabel.images import image_ext
 from mpi_data.io import (
-    commit,
+    copy_atomic,
     remove_outputs,
     remove_stale_temps,
     sha256_file,
-    temp_path,
     write_bytes_atomic,
     write_json_atomic,
 )
 from mpi_data.records import TripletRecord, in_fraction
-from mpi_data.shards.index import BadIndex, CorruptShard, ShardEntry, read_index_bytes, read_samples
+from mpi_data.shards.index import INDEX, BadIndex, CorruptShard, ShardEntry, read_index_bytes
+from mpi_data.shards.read import read_samples
 from mpi_data.shards.tables import read_records, write_records
 from mpi_data.shards.writer import Sample, ShardInfo, write_parquet_shard, write_wds_shard
 from mpi_data.storage import build_remote, is_url, location, normalize, remote_outputs, staging
 
-INDEX = "index.json"
 MANIFEST = "manifest.parquet"
 REJECTS = "rejects.parquet"
 README = "README.md"
@@ -163,7 +162,7 @@ def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> Autolab
     shards = _phase_shards(src, out, groups, updated)
 
     write_records(out / MANIFEST, TripletRecord, [updated[r.sample_id] for r in records])
-    _copy_atomic(location(src) / REJECTS, out / REJECTS)
+    copy_atomic(location(src) / REJECTS, out / REJECTS)
     lines = "".join(json.dumps(f.to_json(), sort_keys=True) + "\n" for f in failures)
     write_bytes_atomic(out / FAILURES, lines.encode())
     lineage = {
@@ -313,14 +312,6 @@ def _clear(out: Path) -> None:
         (out / WORK / name).unlink(missing_ok=True)
 
 
-def _copy_atomic(src, dst: Path) -> None:
-    """Copy `src` (a `Path` or a `UPath`) to the local `dst`, which appears whole or not at all."""
-    tmp = temp_path(dst)
-    with src.open("rb") as f, open(tmp, "wb") as g:
-        shutil.copyfileobj(f, g, 1 << 20)
-    commit(tmp, dst)
-
-
 def _cache_hash(cfg: AutolabelConfig, template: Template, parent_sha: str, kind: str) -> str:
     if kind == "caption":
         what = {"backend": cfg.backend, "model": cfg.caption_model_name, "prompt": template.sha256,
@@ -449,7 +440,7 @@ def _caption_answers(cfg: AutolabelConfig, src: Path, groups: list[_Group], plan
     """(sample_id, answer) for every caption target in `todo`, as answers arrive, from this process's captioner or
     from captioner actors on Ray (`engine`)."""
     if cfg.engine == "ray":
-        from mpi_data.ray_engine import caption_on_ray
+        from mpi_data.autolabel.on_ray import caption_on_ray
 
         prompts = {sid: plan.caption_targets[sid] for sid in todo}
         left = set(todo)

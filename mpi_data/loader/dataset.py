@@ -36,7 +36,8 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from mpi_data.loader.plan import ShardRef, consumer_sizes, epoch_pieces, list_shards, sample_ids, select_rows
 from mpi_data.records import FRAME_SLOTS
-from mpi_data.shards.index import CorruptShard, checked_image, error_line, iter_tar_samples, read_shard
+from mpi_data.shards.index import CorruptShard
+from mpi_data.shards.read import checked_image, error_line, iter_tar_samples, read_shard
 from mpi_data.shards.writer import image_column
 
 log = logging.getLogger(__name__)

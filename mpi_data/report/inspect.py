@@ -6,7 +6,8 @@ from pathlib import Path
 
 from mpi_data.io import write_bytes_atomic
 from mpi_data.report.sheet import contact_sheet, encode_png
-from mpi_data.shards.index import read_index, read_samples
+from mpi_data.shards.index import read_index
+from mpi_data.shards.read import read_samples
 
 
 def inspect(out: Path | str, target: Path, n: int = 16, split: str | None = None) -> int:

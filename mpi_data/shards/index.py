@@ -6,8 +6,7 @@ the build's own `parquet/` (for Parquet shards) or `wds/` (for tars): no absolut
 name, no symlink that resolves outside that folder. So nothing outside OUT is opened or written because of what an
 index says.
 
-`read_shard(OUT, entry)` reads a shard once, hashing while it reads, and returns its bytes only when their size and
-sha256 are the ones the index records; `CorruptShard` otherwise. Parsing then works on those bytes (no second pass).
+Shards are read by `mpi_data.shards.read`, only as the index vouches for them.
 
 OUT may be a URL (`s3://bucket/prefix`, see `mpi_data.storage`): the same checks run on the objects, the size of a
 shard is taken from the object before a byte is read, and every read error names the URL. Symlinks do not exist
@@ -16,12 +15,8 @@ there, and entry names are plain names in their folder (`ShardEntry`), so no pat
 
 from __future__ import annotations
 
-import hashlib
-import io
 import json
-import os
 import re
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Literal
 
@@ -32,8 +27,6 @@ from mpi_data.storage import StorageError, describe, is_url, location, normalize
 INDEX = "index.json"
 FOLDERS = {"parquet": ("parquet", ".parquet"), "wds": ("wds", ".tar")}  # format -> (folder, suffix)
 NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
-READ_CHUNK = 1 << 20
-REMOTE_CHUNK = 16 << 20  # one ranged GET per chunk from an object store: few requests, bounded extra memory
 
 
 class BadIndex(ValueError):
@@ -166,98 +159,3 @@ def shard_path(out: Path | str, entry: ShardEntry):
     """Where a listed shard lives, confined to OUT (checked again: the folder may have changed since the read);
     a `UPath` when OUT is a URL."""
     return _confined(out, entry, f"{location(out) / INDEX}")
-
-
-def read_shard(out: Path | str, entry: ShardEntry) -> bytearray:
-    """The shard's bytes, read once into one buffer and hashed while read; `CorruptShard` when its size or sha256
-    differ from the index (the size is checked first, so a forged size never sizes a buffer)."""
-    path = shard_path(out, entry)
-    h = hashlib.sha256()
-    try:
-        if isinstance(path, Path):
-            with open(path, "rb") as f:
-                buf = _sized_buffer(entry, os.fstat(f.fileno()).st_size)
-                done = _read_hashed(f, buf, h, READ_CHUNK)
-        else:  # an object: its size from the store, then ranged reads (one GET per chunk)
-            buf = _sized_buffer(entry, path.fs.size(path.path))
-            with path.fs.open(path.path, "rb", block_size=REMOTE_CHUNK, cache_type="none", size=len(buf)) as f:
-                done = _read_hashed(f, buf, h, REMOTE_CHUNK)
-    except CorruptShard:
-        raise
-    except OSError as e:
-        if isinstance(path, Path):
-            raise CorruptShard(f"{entry.file}: cannot be read ({e.strerror or e})") from None
-        what = "not found" if isinstance(e, FileNotFoundError) else f"cannot be read ({describe(e)})"
-        raise CorruptShard(f"{path}: {what}") from None
-    except Exception as e:  # noqa: BLE001 - an object store's client raises its own errors (credentials, network)
-        raise CorruptShard(f"{path}: cannot be read ({describe(e)})") from None
-    if done != len(buf):
-        raise CorruptShard(f"{entry.file}: ended after {done} of {len(buf)} bytes (changed while read)")
-    if h.hexdigest() != entry.sha256:
-        raise CorruptShard(f"{entry.file}: sha256 differs from index.json (the file changed after the build)")
-    return buf
-
-
-def _sized_buffer(entry: ShardEntry, size: int) -> bytearray:
-    if size != entry.bytes:
-        raise CorruptShard(f"{entry.file}: {size} bytes, index.json says {entry.bytes}")
-    return bytearray(size)
-
-
-def _read_hashed(f, buf: bytearray, h, chunk: int) -> int:
-    """Fill `buf` from `f` with `readinto`, hashing each chunk as it lands; returns the bytes read."""
-    done, size = 0, len(buf)
-    with memoryview(buf) as view:
-        while done < size and (n := f.readinto(view[done:done + chunk])):
-            h.update(view[done:done + n])
-            done += n
-    return done
-
-
-def iter_tar_samples(data: bytes | bytearray) -> Iterator[dict]:
-    """Raw samples ({__key__, member: bytes}) of a tar held in memory, grouped by webdataset's own rules."""
-    from webdataset.tariterators import group_by_keys, tar_file_iterator
-
-    members = ({**m, "__url__": "memory"} for m in tar_file_iterator(io.BytesIO(data)))
-    for sample in group_by_keys(members):
-        sample.pop("__url__", None)
-        yield sample
-
-
-def checked_image(img, size: tuple[int, int], where: str):
-    """A decoded image (None: it did not decode) that must be `size` (w, h); `CorruptShard` naming `where` if not."""
-    if img is None:
-        raise CorruptShard(f"{where}: image does not decode")
-    w, h = size
-    if img.shape[:2] != (h, w):
-        raise CorruptShard(f"{where}: image is {img.shape[1]}x{img.shape[0]}, the record says {w}x{h}")
-    return img
-
-
-def read_samples(out: Path, entry: ShardEntry) -> list:
-    """(record, images) of every sample of a verified shard, every image decoded once at the size its record gives;
-    `CorruptShard` when the shard cannot be trusted or parsed, or an image is bad."""
-    import cv2
-    import numpy as np
-
-    from mpi_data.records import FRAME_SLOTS
-    from mpi_data.shards.writer import read_parquet_shard, read_wds_shard
-
-    data = read_shard(out, entry)
-    try:
-        samples = (read_parquet_shard if entry.format == "parquet" else read_wds_shard)(data)
-    except Exception as e:  # noqa: BLE001 - whatever the parser says, it is about this shard
-        raise CorruptShard(f"{entry.file}: does not parse ({error_line(e)})") from None
-    if len(samples) != entry.samples:
-        raise CorruptShard(f"{entry.file}: {len(samples)} samples, index.json says {entry.samples}")
-    for record, images in samples:
-        for slot in FRAME_SLOTS:
-            img = cv2.imdecode(np.frombuffer(images[slot] or b"\0", np.uint8), cv2.IMREAD_UNCHANGED)
-            checked_image(img, record.geometry.size, f"{entry.file}: sample {record.sample_id} {slot}")
-    return samples
-
-
-def error_line(e: BaseException) -> str:
-    """`Type: first line of the message` (at most 200 characters of it) of a library's exception."""
-    text = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {text[0][:200]}" if text else type(e).__name__

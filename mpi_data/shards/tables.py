@@ -19,6 +19,11 @@ from pydantic import BaseModel
 from mpi_data.io import commit, temp_path
 
 
+def image_column(slot: str) -> str:
+    """The Parquet column of a frame slot's image."""
+    return f"{slot}_image"
+
+
 def arrow_type(annotation: object) -> pa.DataType:
     """Arrow type of a pydantic field annotation (str, int, float, bool, Literal, StrEnum, Path, list, tuple, model)."""
     origin = typing.get_origin(annotation)

@@ -31,7 +31,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mpi_data.records import FRAME_SLOTS, TripletRecord
-from mpi_data.shards.index import BadIndex, ShardEntry, Totals, iter_tar_samples, read_index, shard_path
+from mpi_data.shards.index import BadIndex, ShardEntry, Totals, read_index, shard_path
+from mpi_data.shards.read import iter_tar_samples
 from mpi_data.storage import arrow, describe, location
 
 CHECKS = ("index", "files", "schema", "images", "boxes", "ids", "formats", "manifest")

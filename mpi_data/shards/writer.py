@@ -1,4 +1,4 @@
-"""Shard files: Parquet (HF `datasets`-loadable, images as `Image` structs) and WebDataset tars.
+"""Writing shard files (`mpi_data.shards.read` reads them): Parquet (HF `datasets`-loadable, images as `Image` structs) and WebDataset tars.
 
 Both carry the same records in the same order. A shard appears under its final name only when complete, and the same
 samples always give the same bytes (fixed tar mtime/owner/order, no timestamps in Parquet).
@@ -21,7 +21,7 @@ import webdataset as wds
 
 from mpi_data.io import commit, temp_path
 from mpi_data.records import FRAME_SLOTS, TripletRecord
-from mpi_data.shards.tables import arrow_schema
+from mpi_data.shards.tables import arrow_schema, image_column
 
 ROWS_PER_GROUP = 100  # bounded row groups: ~100 samples of three 224 JPEGs is a few MB
 TAR_MTIME = 0  # an int: a float mtime makes tarfile add a PAX header to every member
@@ -46,9 +46,6 @@ class ShardInfo:
     def to_json(self) -> dict:
         return dict(self.__dict__)
 
-
-def image_column(slot: str) -> str:
-    return f"{slot}_image"
 
 
 def parquet_schema() -> pa.Schema:
@@ -112,38 +109,3 @@ def _finish(tmp: Path, path: Path, rel: str, fmt: str, split: str, n: int) -> Sh
             size += len(b)
     commit(tmp, path)
     return ShardInfo(rel, fmt, split, n, size, h.hexdigest())
-
-
-def read_parquet_shard(source: Path | bytes | bytearray) -> list[tuple[TripletRecord, dict[str, bytes]]]:
-    """Records and image bytes of one Parquet shard, from its path or its bytes (see `shards.index.read_shard`)."""
-    out = []
-    in_memory = isinstance(source, (bytes, bytearray))
-    for row in pq.read_table(pa.BufferReader(source) if in_memory else source).to_pylist():
-        images = {slot: row.pop(image_column(slot))["bytes"] for slot in FRAME_SLOTS}
-        out.append((TripletRecord.model_validate(row), images))
-    return out
-
-
-def read_wds_shard(source: Path | bytes | bytearray) -> list[tuple[TripletRecord, dict[str, bytes]]]:
-    """Records and image bytes of one tar, from its path or its bytes, read with webdataset's own tar iterator."""
-    from mpi_data.shards.index import iter_tar_samples
-
-    out = []
-    in_memory = isinstance(source, (bytes, bytearray))
-    path = "tar" if in_memory else source
-    for sample in iter_tar_samples(source) if in_memory else iter_wds(source):
-        record = TripletRecord.model_validate_json(sample["json"])
-        images = {slot: next(v for k, v in sample.items() if k.startswith(f"{slot}.")) for slot in FRAME_SLOTS}
-        if record.sample_id != sample["__key__"]:
-            raise ValueError(f"{path}: key {sample['__key__']} holds record {record.sample_id}")
-        out.append((record, images))
-    return out
-
-
-def iter_wds(path: Path):
-    """Raw samples ({__key__, member: bytes}) of one tar, in order, through webdataset's own pipeline.
-
-    No node or worker splitting: the caller decides who reads which shard (see `mpi_data.loader.plan`).
-    """
-    ds = wds.WebDataset(str(path), shardshuffle=False, empty_check=False, nodesplitter=None, workersplitter=None)
-    return iter(ds)

@@ -18,9 +18,9 @@ from mpi_data.autolabel.captions import Failure
 from mpi_data.autolabel.local import TransformersCaptioner
 from mpi_data.records import TripletRecord
 from mpi_data.shards.index import BadIndex
+from mpi_data.shards.read import read_parquet_shard, read_wds_shard
 from mpi_data.shards.tables import read_records
 from mpi_data.shards.validate import validate
-from mpi_data.shards.writer import read_parquet_shard, read_wds_shard
 from tests.autolabel.dataset import NO_CAPTION, N
 
 REPO = Path(__file__).resolve().parents[2]

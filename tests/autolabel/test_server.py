@@ -18,9 +18,9 @@ from mpi_data.autolabel import AutolabelConfig, Failure, autolabel
 from mpi_data.autolabel.backend import CaptionRequest
 from mpi_data.autolabel.server import ChatClient, OpenAICaptioner, chat_endpoint, retry_after_s
 from mpi_data.records import TripletRecord
+from mpi_data.shards.read import read_parquet_shard
 from mpi_data.shards.tables import read_records
 from mpi_data.shards.validate import validate
-from mpi_data.shards.writer import read_parquet_shard
 from tests.autolabel.dataset import make_sample
 from tests.autolabel.fake_server import FakeChatServer, Reply, completion, say
 

@@ -7,7 +7,7 @@ import io
 import tarfile
 
 from mpi_data.loader.dataset import _tar_samples
-from mpi_data.shards.index import iter_tar_samples
+from mpi_data.shards.read import iter_tar_samples
 from mpi_data.shards.writer import wds_name, write_wds_shard
 from tests.loader.test_dataset import _sample
 

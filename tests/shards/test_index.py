@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mpi_data.shards.index import BadIndex, CorruptShard, read_index, read_samples
+from mpi_data.shards.index import BadIndex, CorruptShard, read_index
+from mpi_data.shards.read import read_samples
 from mpi_data.shards.validate import CHECKS, validate
 
 

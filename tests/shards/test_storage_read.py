@@ -9,7 +9,8 @@ import fsspec
 import pytest
 
 from mpi_data.report.inspect import inspect
-from mpi_data.shards.index import BadIndex, CorruptShard, read_index, read_samples, read_shard
+from mpi_data.shards.index import BadIndex, CorruptShard, read_index
+from mpi_data.shards.read import read_samples, read_shard
 from mpi_data.shards.validate import validate
 from tests.s3 import upload_folder
 

@@ -8,15 +8,8 @@ import numpy as np
 import webdataset as wds
 
 from mpi_data.records import Box, Frame, Geometry, Source, Text, TripletRecord
-from mpi_data.shards.writer import (
-    Sample,
-    parquet_name,
-    read_parquet_shard,
-    read_wds_shard,
-    wds_name,
-    write_parquet_shard,
-    write_wds_shard,
-)
+from mpi_data.shards.read import read_parquet_shard, read_wds_shard
+from mpi_data.shards.writer import Sample, parquet_name, wds_name, write_parquet_shard, write_wds_shard
 
 
 def make_sample(i: int) -> Sample:

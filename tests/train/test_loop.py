@@ -245,7 +245,7 @@ def test_train_with_skip_counts_the_skipped_samples_in_metrics_and_result(tiny_t
 
 
 def _records_of(build, name):
-    from mpi_data.shards.writer import read_parquet_shard
+    from mpi_data.shards.read import read_parquet_shard
 
     return [r for r, _ in read_parquet_shard(build / name)]
 
