@@ -457,7 +457,6 @@ def video_key(video_file: str) -> str:
     return hashlib.sha1(video_file.encode()).hexdigest()[:16]
 
 
-
 def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress, engine: str = "local",
                   ray_address: str | None = None) -> tuple[list[Path], int]:
     by_video: dict[str, list[str]] = defaultdict(list)

@@ -20,6 +20,10 @@ import os
 import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from mpi_data.frames.stage import VideoJob
 
 RAY_MISSING = "--engine ray needs Ray: pip install 'mpi-data[ray]'"
 TASK_RETRIES = 3  # runs of a frame task after its worker died, before the build stops
@@ -102,7 +106,7 @@ def connected(address: str | None) -> Iterator:
 
 # ---- ingest: one task per video ------------------------------------------------------------------------------------
 
-def stage_video_task(job) -> tuple[bytes, int]:
+def stage_video_task(job: VideoJob) -> tuple[bytes, int]:
     """Ray task: `stage_video` of one `VideoJob` into a temporary file on this node; its bytes and the peak RSS."""
     from mpi_data.frames.stage import stage_video
 
@@ -112,7 +116,7 @@ def stage_video_task(job) -> tuple[bytes, int]:
         return dest.read_bytes(), rss
 
 
-def stage_videos(jobs: list[tuple], address: str | None, in_flight: int | None,
+def stage_videos(jobs: list[tuple[VideoJob, Path]], address: str | None, in_flight: int | None,
                  commit_bytes: Callable[[Path, bytes], None], on_done: Callable[[], None]) -> int:
     """Run `stage_video_task` for every (VideoJob, destination) job on Ray and commit each result as it arrives.
 

@@ -61,6 +61,14 @@ def open_cluster():
 
 # ---- the line for each mismatch, from this process's settings ------------------------------------------------------
 
+@pytest.fixture
+def no_auth_settings(tmp_path, monkeypatch):
+    """This process with no RAY_AUTH_* setting and an empty HOME (no ~/.ray/auth_token)."""
+    for name in AUTH_VARS:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+
+
 @pytest.mark.parametrize(("settings", "ray_message", "fix"), [
     ({}, "Token authentication is enabled on this client, but it has no token",
      "this machine has no Ray token: put the head node's token (`ray get-auth-token` there) in ~/.ray/auth_token"),
@@ -71,10 +79,7 @@ def open_cluster():
     ({"RAY_AUTH_TOKEN": "t0"}, "RPC error: Token authentication is enabled on this client, but it has no token or "
      "the cluster has token authentication disabled.", "set RAY_AUTH_MODE=disabled here too"),
 ])
-def test_each_mismatch_names_its_own_fix(settings, ray_message, fix, tmp_path, monkeypatch):
-    for name in AUTH_VARS:
-        monkeypatch.delenv(name, raising=False)
-    monkeypatch.setenv("HOME", str(tmp_path))
+def test_each_mismatch_names_its_own_fix(settings, ray_message, fix, no_auth_settings, monkeypatch):
     for name, value in settings.items():
         monkeypatch.setenv(name, value)
     line = refusal("10.0.0.1:6379", ray_message)
@@ -82,10 +87,7 @@ def test_each_mismatch_names_its_own_fix(settings, ray_message, fix, tmp_path, m
     assert "\n" not in line and "t0" not in line
 
 
-def test_a_token_in_ray_token_file_counts_as_one(tmp_path, monkeypatch):
-    for name in AUTH_VARS:
-        monkeypatch.delenv(name, raising=False)
-    monkeypatch.setenv("HOME", str(tmp_path))
+def test_a_token_in_ray_token_file_counts_as_one(no_auth_settings, tmp_path):
     message = "RPC error: Token authentication is enabled on this client, but it has no token or the cluster ..."
     assert "has no Ray token" in refusal(None, message)
     (tmp_path / ".ray").mkdir()

@@ -67,6 +67,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
 
 
 def strip_wrappers(state: dict[str, Tensor]) -> dict[str, Tensor]:
+    """`state` with the key prefixes DDP (`module.`) and torch.compile (`_orig_mod.`) add taken off."""
     out = {}
     for key, value in state.items():
         for prefix in _WRAPPER_PREFIXES:
