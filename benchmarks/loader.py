@@ -100,9 +100,9 @@ def _child(kind: str, out: str, batch: int) -> dict:
     if kind.startswith("ours"):
         fmt = kind.split("-")[1]
         if kind.endswith("-unverified"):
-            import mpi_data.loader.dataset as loader_dataset
+            import mpi_data.shards.read as shards_read  # where the loader's `read_rows` reads each shard
 
-            loader_dataset.read_shard = lambda out, entry: (Path(out) / entry.file).read_bytes()
+            shards_read.read_shard = lambda out, entry: (Path(out) / entry.file).read_bytes()
         cfg = LoaderConfig(batch_size=batch, format=fmt, shuffle_buffer=256)
         for b in TripletLoader(TripletStream(Path(out), "train", cfg), num_workers=0):
             n += len(b["sample_id"])

@@ -21,7 +21,6 @@ moves a later sample into another batch; a batch all of whose samples were skipp
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import random
 from collections.abc import Callable, Iterator
@@ -34,11 +33,9 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from mpi_data.loader.plan import ShardRef, consumer_sizes, epoch_pieces, list_shards, sample_ids, select_rows
-from mpi_data.records import FRAME_SLOTS
+from mpi_data.loader.plan import consumer_sizes, epoch_pieces, list_shards, sample_ids, select_rows
 from mpi_data.shards.index import CorruptShard
-from mpi_data.shards.read import checked_image, error_line, iter_tar_samples, read_shard
-from mpi_data.shards.writer import image_column
+from mpi_data.shards.read import checked_image, read_rows
 
 log = logging.getLogger(__name__)
 
@@ -74,104 +71,6 @@ def _rng(*parts: object) -> random.Random:
 
 
 # ---- reading ---------------------------------------------------------------------------------------------------------
-
-def _read_piece(shard: ShardRef, rows: tuple[int, ...]) -> Iterator[dict]:
-    """Raw samples ({record fields..., images: {slot: bytes}, shard}) of some rows of one verified shard, in row
-    order; `CorruptShard` before any sample when the shard is not the one the index lists."""
-    entry = shard.entry
-    data = read_shard(shard.out, entry)
-    wanted = set(rows)
-    try:
-        if shard.format == "parquet":
-            import pyarrow as pa
-            import pyarrow.parquet as pq
-
-            pf = pq.ParquetFile(pa.BufferReader(data))
-            if pf.metadata.num_rows != entry.samples:
-                raise CorruptShard(f"{entry.file}: {pf.metadata.num_rows} samples, index.json says {entry.samples}")
-            columns = RECORD_COLUMNS + [image_column(s) for s in FRAME_SLOTS]
-            start = 0
-            for g in range(pf.num_row_groups):
-                n = pf.metadata.row_group(g).num_rows
-                if any(start <= r < start + n for r in rows):
-                    for i, row in enumerate(pf.read_row_group(g, columns=columns).to_pylist()):
-                        if start + i in wanted:
-                            row["images"] = {s: (row.pop(image_column(s)) or {}).get("bytes") for s in FRAME_SLOTS}
-                            row["shard"] = entry.file
-                            yield row
-                start += n
-            return
-        count = 0
-        for i, sample in enumerate(_tar_samples(data)):
-            count += 1
-            if i in wanted:
-                row = json.loads(sample["json"])
-                row["images"] = {s: next((v for k, v in sample.items() if k.startswith(f"{s}.")), None)
-                                 for s in FRAME_SLOTS}
-                row["shard"] = entry.file
-                yield row
-        if count != entry.samples:
-            raise CorruptShard(f"{entry.file}: {count} samples, index.json says {entry.samples}")
-    except CorruptShard:
-        raise
-    except Exception as e:  # noqa: BLE001 - a parser's failure on verified bytes: the index itself was edited
-        raise CorruptShard(f"{entry.file}: does not parse ({error_line(e)})") from None
-
-
-class _NotPlain(Exception):
-    """A tar member this reader does not handle itself (an extended header, a link, a meta member...)."""
-
-
-_PLAIN_TYPES = (b"0", b"\0")
-
-
-def _plain_members(data: bytearray) -> list[tuple[str, bytes]]:
-    """(name, bytes) of every member of a tar made only of plain ustar files, read from the 512-byte headers;
-    `_NotPlain` for anything else, which webdataset's own reader then takes. The contents are copied out, so that
-    samples waiting in the shuffle buffer do not keep their whole shard in memory."""
-    view = memoryview(data)
-    members, pos, end = [], 0, len(data)
-    while pos + 512 <= end:
-        header = data[pos:pos + 512]
-        if not header.strip(b"\0"):  # the end-of-archive blocks
-            return members
-        if header[156:157] not in _PLAIN_TYPES or header[257:262] != b"ustar" or header[345:346] != b"\0":
-            raise _NotPlain
-        name = header[:100].split(b"\0", 1)[0].decode()
-        if name.startswith((".", "__")) or "/" in name or "." not in name:
-            raise _NotPlain
-        size = int(header[124:136].split(b"\0", 1)[0].strip() or b"0", 8)
-        pos += 512
-        if pos + size > end:
-            raise _NotPlain
-        members.append((name, bytes(view[pos:pos + size])))
-        pos += -(-size // 512) * 512
-    raise _NotPlain  # no end-of-archive blocks
-
-
-def _tar_samples(data: bytearray) -> Iterator[dict]:
-    """Raw samples ({__key__, member: bytes}) of a verified tar: members grouped by key (the name up to its first
-    dot; the rest, lower-cased, names the member) in order, as webdataset groups them; a tar holding anything but
-    plain files goes through webdataset's own reader."""
-    try:
-        members = _plain_members(data)
-    except _NotPlain:
-        yield from iter_tar_samples(data)
-        return
-    sample: dict = {}
-    for name, content in members:
-        key, _, suffix = name.partition(".")
-        suffix = suffix.lower()
-        if sample.get("__key__") != key:
-            if sample:
-                yield sample
-            sample = {"__key__": key}
-        if suffix in sample:
-            raise ValueError(f"{name}: duplicate file name in tar file")
-        sample[suffix] = content
-    if sample:
-        yield sample
-
 
 def _shuffled(items: Iterator[dict], buffer: int, rng: random.Random) -> Iterator[dict]:
     """Reservoir-style buffer shuffle with a seeded RNG."""
@@ -249,7 +148,7 @@ def _box_safe_square(w: int, h: int, boxes: list[tuple], rng: random.Random) -> 
 
 
 def make_sample(raw: dict, cfg: LoaderConfig, epoch: int, out: tuple[np.ndarray, ...] | None = None) -> dict:
-    """One raw shard row (as `_read_piece` yields it, naming its shard) -> model inputs (uint8 images, target,
+    """One raw shard row (as `read_rows` yields it, naming its shard) -> model inputs (uint8 images, target,
     slots, box, caption); `CorruptShard` for an image that does not decode or is not the size its record gives.
 
     `out` is (input 0, input 1, target), each [S, S, 3] uint8 with S = image_size, usually rows of the batch arrays:
@@ -425,7 +324,8 @@ class TripletStream(IterableDataset):
         """The piece's rows; a shard that fails its checks has the piece's remaining rows skipped (or stops)."""
         done = 0
         try:
-            for row in _read_piece(self.shards[piece.shard], piece.rows):
+            shard = self.shards[piece.shard]
+            for row in read_rows(shard.out, shard.entry, piece.rows, RECORD_COLUMNS):
                 done += 1
                 yield row
         except CorruptShard as e:

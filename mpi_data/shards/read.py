@@ -3,8 +3,9 @@
 `read_shard(OUT, entry)` reads a shard once, hashing while it reads, and returns its bytes only when their size and
 sha256 are the ones the index records; `CorruptShard` otherwise. Parsing then works on those bytes (no second pass):
 `read_parquet_shard` and `read_wds_shard` give (record, image bytes) per sample, `iter_tar_samples` the raw members
-of a tar held in memory, grouped by webdataset's own rules, and `read_samples` all of that with every image decoded
-once and checked against its record. OUT may be a URL (`mpi_data.storage`): the size of a shard is taken from the
+of a tar held in memory, grouped by webdataset's own rules, `read_rows` the raw rows of some rows of a shard (what
+the training loader reads), and `read_samples` all of that with every image decoded once and checked against its
+record. OUT may be a URL (`mpi_data.storage`): the size of a shard is taken from the
 object before a byte is read, and every read error names the URL.
 """
 
@@ -12,8 +13,9 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import pyarrow as pa
@@ -75,14 +77,111 @@ def _read_hashed(f, buf: bytearray, h, chunk: int) -> int:
     return done
 
 
+class _NotPlain(Exception):
+    """A tar member this reader does not handle itself (an extended header, a link, a meta member...)."""
+
+
+_PLAIN_TYPES = (b"0", b"\0")
+
+
+def _plain_members(data: bytes | bytearray) -> list[tuple[str, bytes]]:
+    """(name, bytes) of every member of a tar made only of plain ustar files, read from the 512-byte headers;
+    `_NotPlain` for anything else, which webdataset's own reader then takes. The contents are copied out, so that
+    samples waiting in the shuffle buffer do not keep their whole shard in memory."""
+    view = memoryview(data)
+    members, pos, end = [], 0, len(data)
+    while pos + 512 <= end:
+        header = data[pos:pos + 512]
+        if not header.strip(b"\0"):  # the end-of-archive blocks
+            return members
+        if header[156:157] not in _PLAIN_TYPES or header[257:262] != b"ustar" or header[345:346] != b"\0":
+            raise _NotPlain
+        name = header[:100].split(b"\0", 1)[0].decode()
+        if name.startswith((".", "__")) or "/" in name or "." not in name:
+            raise _NotPlain
+        size = int(header[124:136].split(b"\0", 1)[0].strip() or b"0", 8)
+        pos += 512
+        if pos + size > end:
+            raise _NotPlain
+        members.append((name, bytes(view[pos:pos + size])))
+        pos += -(-size // 512) * 512
+    raise _NotPlain  # no end-of-archive blocks
+
+
 def iter_tar_samples(data: bytes | bytearray) -> Iterator[dict]:
-    """Raw samples ({__key__, member: bytes}) of a tar held in memory, grouped by webdataset's own rules."""
+    """Raw samples ({__key__, member: bytes}) of a tar held in memory: members grouped by key (the name up to its
+    first dot; the rest, lower-cased, names the member) in order, as webdataset groups them. A tar made only of plain
+    ustar files is read by `_plain_members`; one holding anything else goes through webdataset's own reader."""
+    try:
+        members = _plain_members(data)
+    except _NotPlain:
+        yield from _wds_tar_samples(data)
+        return
+    sample: dict = {}
+    for name, content in members:
+        key, _, suffix = name.partition(".")
+        suffix = suffix.lower()
+        if sample.get("__key__") != key:
+            if sample:
+                yield sample
+            sample = {"__key__": key}
+        if suffix in sample:
+            raise ValueError(f"{name}: duplicate file name in tar file")
+        sample[suffix] = content
+    if sample:
+        yield sample
+
+
+def _wds_tar_samples(data: bytes | bytearray) -> Iterator[dict]:
+    """Raw samples of a tar held in memory through webdataset's own `tar_file_iterator` and `group_by_keys`."""
     from webdataset.tariterators import group_by_keys, tar_file_iterator
 
     members = ({**m, "__url__": "memory"} for m in tar_file_iterator(io.BytesIO(data)))
     for sample in group_by_keys(members):
         sample.pop("__url__", None)
         yield sample
+
+
+def read_rows(out: Path | str, entry: ShardEntry, rows: Iterable[int], columns: list[str]) -> Iterator[dict]:
+    """Raw rows ({record fields..., images: {slot: bytes | None}, shard: entry.file}) of rows `rows` of one verified
+    shard (see `read_shard`), in row order. `CorruptShard` before any row when the shard is not the one the index
+    lists; as soon as it is found, when its sample count differs from the index or it does not parse. `columns` are
+    the record fields read from a Parquet shard (a tar's json member gives its record whole)."""
+    data = read_shard(out, entry)
+    rows = tuple(rows)
+    wanted = set(rows)
+    try:
+        if entry.format == "parquet":
+            pf = pq.ParquetFile(pa.BufferReader(data))
+            if pf.metadata.num_rows != entry.samples:
+                raise CorruptShard(f"{entry.file}: {pf.metadata.num_rows} samples, index.json says {entry.samples}")
+            columns = list(columns) + [image_column(s) for s in FRAME_SLOTS]
+            start = 0
+            for g in range(pf.num_row_groups):
+                n = pf.metadata.row_group(g).num_rows
+                if any(start <= r < start + n for r in rows):
+                    for i, row in enumerate(pf.read_row_group(g, columns=columns).to_pylist()):
+                        if start + i in wanted:
+                            row["images"] = {s: (row.pop(image_column(s)) or {}).get("bytes") for s in FRAME_SLOTS}
+                            row["shard"] = entry.file
+                            yield row
+                start += n
+            return
+        count = 0
+        for i, sample in enumerate(iter_tar_samples(data)):
+            count += 1
+            if i in wanted:
+                row = json.loads(sample["json"])
+                row["images"] = {s: next((v for k, v in sample.items() if k.startswith(f"{s}.")), None)
+                                 for s in FRAME_SLOTS}
+                row["shard"] = entry.file
+                yield row
+        if count != entry.samples:
+            raise CorruptShard(f"{entry.file}: {count} samples, index.json says {entry.samples}")
+    except CorruptShard:
+        raise
+    except Exception as e:  # noqa: BLE001 - a parser's failure on verified bytes: the index itself was edited
+        raise CorruptShard(f"{entry.file}: does not parse ({error_line(e)})") from None
 
 
 def checked_image(img, size: tuple[int, int], where: str):
@@ -126,7 +225,8 @@ def read_parquet_shard(source: Path | bytes | bytearray) -> list[tuple[TripletRe
 
 
 def read_wds_shard(source: Path | bytes | bytearray) -> list[tuple[TripletRecord, dict[str, bytes]]]:
-    """Records and image bytes of one tar, from its path or its bytes, read with webdataset's own tar iterator."""
+    """Records and image bytes of one tar, from its path (webdataset's own pipeline) or its bytes
+    (`iter_tar_samples`)."""
     out = []
     in_memory = isinstance(source, (bytes, bytearray))
     path = "tar" if in_memory else source
