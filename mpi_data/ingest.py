@@ -6,9 +6,8 @@ up where it stopped and ends byte-identical to an uninterrupted one:
 1. annotations  `.work/candidates.parquet`, `.work/annotation_rejects.parquet`, `.work/annotations.json` (last)
 2. frames       `.work/frames/<video key>.parquet`: one file per video (`frames.stage.stage_video`), its samples
                 (one row group each) and, in the file metadata, its rejects; videos already staged are skipped; one
-                video per task in a process pool,
-                or per Ray task with `engine="ray"` (`mpi_data.ray_engine`: the task returns the file, this process
-                writes it)
+                video per task of `engines.run_tasks`, in a process pool or, with `engine="ray"`, on Ray (there the
+                task returns the file and this process writes it)
 3. shards       samples in a seeded global order (a hash of seed and sample_id, so videos mix) cut per split into
                 `parquet/` and `wds/` shards; a shard already on disk is kept
 4. finish       `manifest.parquet`, `rejects.parquet`, `README.md` + contact sheet, and `index.json` last
@@ -18,19 +17,13 @@ up where it stopped and ends byte-identical to an uninterrupted one:
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import hashlib
 import json
-import os
 import shutil
-import signal
-import threading
+import tempfile
 from collections import Counter, defaultdict
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Literal
 
@@ -39,58 +32,29 @@ import pyarrow.parquet as pq
 from mpi_data import __version__
 from mpi_data.ego4d.layout import find_annotations
 from mpi_data.ego4d.reader import Ego4DReader, ReadStats
+from mpi_data.engines import TaskFailed, in_pool_worker, run_tasks
+from mpi_data.errors import UserError
 from mpi_data.frames.stage import VideoJob, stage_video
 from mpi_data.frames.variants import samples_per_action
-from mpi_data.io import (
-    LockHeld,
-    copy_atomic,
-    exclusive_lock,
-    naming,
-    remove_outputs,
-    remove_stale_temps,
-    sha256_file,
-    write_bytes_atomic,
-    write_json_atomic,
-)
+from mpi_data.io import copy_atomic, naming, sha256_file, write_bytes_atomic, write_json_atomic
+from mpi_data.outputs import KEY, WORK, Product, build_at_url, building, claim
 from mpi_data.records import SCHEMA_VERSION, Recipe, Reject, TripletRecord
 from mpi_data.report.card import write_card
-from mpi_data.shards.index import INDEX
+from mpi_data.shards.index import INDEX, write_index
 from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
 from mpi_data.shards.writer import Sample, ShardInfo, parquet_name, wds_name, write_parquet_shard, write_wds_shard
-from mpi_data.storage import (
-    StorageError,
-    build_remote,
-    describe,
-    is_url,
-    location,
-    remote_outputs,
-    resolved,
-    staging,
-)
+from mpi_data.storage import describe, is_url, location, resolved
 
 MANIFEST = "manifest.parquet"
 REJECTS = "rejects.parquet"
-WORK = ".work"
-LOCK = ".mpi-data.lock"  # held while a run writes OUT; absent from a finished build
 SPLIT_ORDER = ("train", "val", "test")
-OUTPUTS = (INDEX, MANIFEST, REJECTS, "README.md", "contact_sheet.png", "parquet", "wds", WORK)
+OUTPUTS = (INDEX, MANIFEST, REJECTS, "README.md", "contact_sheet.png", "parquet", "wds")
 
 Progress = Callable[[str, int, int], None]  # (phase, done, total)
 
 
-class IngestError(RuntimeError):
-    """A user-facing error: the message names the item and the reason, and the CLI prints it as one line."""
-
-
-class BuildExists(IngestError):
-    """OUT already holds something this build must not overwrite."""
-
-
-class OutputError(IngestError):
-    """Writing under OUT failed (disk full, file too large, read-only, no permission); a rerun resumes."""
-
-
-WRITE_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT}
+class IngestError(UserError):
+    """A bad argument or input of `ingest`; the message names the item and the reason."""
 
 
 @dataclass
@@ -134,6 +98,9 @@ def build_key(recipe: Recipe, files: list[Path], manifest_only: bool) -> dict:
     return {"recipe": recipe.fingerprint(), "annotations": names, "manifest_only": manifest_only}
 
 
+INGEST = Product(OUTPUTS, "recipe or other annotations", lambda index: index.get("build_key"))
+
+
 def ingest(
     recipe: Recipe,
     out: Path,
@@ -147,91 +114,44 @@ def ingest(
 ) -> IngestResult:
     """Build OUT from the recipe; see the module docstring for the phases and what a rerun does.
 
-    ``out`` is a folder or a URL (see `_ingest_to_url`). ``workers``: frame-extraction processes, at least 1;
-    None = one per core (with ``engine="ray"``: the most frame tasks in flight; None = twice the cluster's CPUs).
-    ``engine``: where the frame stage runs, a local process pool or Ray (``ray_address`` host:port, None = a local
-    Ray started for the run); the output does not depend on it. Raises ``IngestError`` (bad arguments, OUT in use or
-    holding something else, a failed write under OUT) with a one-line message.
+    ``out`` is a folder or a URL (built in staging and published, `outputs.build_at_url`). ``workers``:
+    frame-extraction processes, at least 1; None = one per core (with ``engine="ray"``: the most frame tasks in
+    flight; None = twice the cluster's CPUs). ``engine``: where the frame stage runs, a local process pool or Ray
+    (``ray_address`` host:port, None = a local Ray started for the run); the output does not depend on it. What OUT
+    may hold is `mpi_data.outputs`' to decide. Raises a `UserError` (bad arguments, OUT in use or holding something
+    else, a failed write under OUT) with a one-line message.
     """
     if engine == "local" and ray_address:
         raise IngestError(f"--ray-address {ray_address}: a setting of --engine ray")
     if engine == "ray":
-        from mpi_data.ray_engine import RayUnavailable, import_ray
+        from mpi_data.ray_engine import import_ray
 
-        try:
-            import_ray()
-        except RayUnavailable as e:
-            raise IngestError(str(e)) from None
-    if is_url(str(out)):
-        return _ingest_to_url(recipe, str(out), manifest_only=manifest_only, workers=workers, overwrite=overwrite,
-                              progress=progress or (lambda phase, done, total: None), engine=engine,
-                              ray_address=ray_address)
-    out = Path(out)
-    _check_arguments(recipe, out, workers)
+        import_ray()  # RayUnavailable, with the line to print, before anything is written
+    progress = progress or (lambda phase, done, total: None)
+    _check_arguments(recipe, workers)
     files, notes = annotation_files(recipe)
     key = build_key(recipe, files, manifest_only)
-    created = not out.exists()
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with exclusive_lock(out / LOCK):
-            return _build(recipe, out, files, notes, key, manifest_only, workers, overwrite,
-                          progress or (lambda phase, done, total: None), engine, ray_address)
-    except LockHeld as e:
-        raise IngestError(str(e)) from None
-    except OSError as e:
-        if e.errno not in WRITE_ERRNOS:
-            raise
-        where = e.filename or out
-        raise OutputError(f"cannot write {where}: {e.strerror or e}; free the space or fix the permissions, "
-                          "then rerun to resume") from None
-    finally:
-        if created and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()  # a run that wrote nothing leaves nothing
+    if is_url(str(out)):
+        url = str(out)
+
+        def build(local: Path, replace: bool) -> IngestResult:
+            result = ingest(recipe, local, manifest_only=manifest_only, workers=workers, overwrite=replace,
+                            progress=progress, engine=engine, ray_address=ray_address)
+            result.out = url
+            return result
+
+        return build_at_url(url, key, overwrite, INGEST, build, lambda index: _result_from_index(url, index))
+    out = Path(out)
+    with building(out):
+        claimed = claim(out, key, overwrite, INGEST)
+        if claimed.state == "finished":
+            result = _result_from_index(out, claimed.index)
+            result.notes += claimed.notes
+            return result
+        return _build(recipe, out, files, notes, key, manifest_only, workers, progress, engine, ray_address)
 
 
-def _ingest_to_url(recipe: Recipe, url: str, *, manifest_only: bool, workers: int | None, overwrite: bool,
-                   progress: Progress, engine: str, ray_address: str | None) -> IngestResult:
-    """A build whose OUT is a URL: made in a local staging folder (`storage.staging`; a killed run resumes there),
-    then uploaded file by file, each whole, `index.json` last (`storage.build_remote`). The remote prefix is judged
-    as a local OUT is: a finished build of the same key is up to date, one of another key is replaced only with
-    `overwrite`, a prefix holding anything that is not ours is never written into. Object stores have no lock: one
-    run per URL at a time is the user's to keep."""
-    remote = location(url)
-    files, _ = annotation_files(recipe)
-    key = build_key(recipe, files, manifest_only)
-    index = _remote_index(remote, url)
-    if index is not None and index.get("build_key") == key and not overwrite:
-        shutil.rmtree(staging(url), ignore_errors=True)  # what a run stopped after its upload left
-        return _result_from_index(url, index)
-    if index is not None and not overwrite:
-        raise BuildExists(f"{url} holds a build of another recipe or other annotations; "
-                          "pass --overwrite to replace it, or choose another OUT")
-    present = remote_outputs(url)
-    foreign = [n for n in present if n not in OUTPUTS]
-    if foreign:
-        raise BuildExists(f"{url} is not empty and holds no mpi-data build ({foreign[0]}, ...): "
-                          "choose an empty or new prefix")
-    # what is there is ours: a replaced build, or an upload that stopped before its index; the new one replaces it
-    result = build_remote(url, lambda local: ingest(recipe, local, manifest_only=manifest_only, workers=workers,
-                                                    overwrite=overwrite, progress=progress, engine=engine,
-                                                    ray_address=ray_address),
-                          [n for n in OUTPUTS if n != WORK], clear_first=bool(present))
-    result.out = url
-    return result
-
-
-def _remote_index(remote, url: str) -> dict | None:
-    """The index at `url`, None when there is none; `BuildExists` when it is not one of ours."""
-    try:
-        data = (remote / INDEX).read_bytes()
-    except FileNotFoundError:
-        return None
-    except Exception as e:  # noqa: BLE001 - OSError, or the client's own errors (credentials, network)
-        raise StorageError(f"{url}/{INDEX}: cannot be read ({describe(e)})") from None
-    return _parse_index(data, f"{url}/{INDEX}", "prefix")
-
-
-def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
+def _check_arguments(recipe: Recipe, workers: int | None) -> None:
     root = location(recipe.ingest.root)
     try:
         if not root.exists():
@@ -243,21 +163,15 @@ def _check_arguments(recipe: Recipe, out: Path, workers: int | None) -> None:
         raise
     except Exception as e:  # noqa: BLE001 - OSError, or an object store client's own (credentials, network)
         raise IngestError(f"ROOT {root} cannot be read: {describe(e)}") from None
-    if out.is_file() or (out.exists() and not out.is_dir()):
-        raise IngestError(f"OUT {out} is a file, not a folder")
     if workers is not None and workers < 1:
         raise IngestError(f"--workers {workers}: must be at least 1 (leave it out for one process per core)")
 
 
 def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: dict, manifest_only: bool,
-           workers: int | None, overwrite: bool, progress: Progress, engine: str = "local",
+           workers: int | None, progress: Progress, engine: str = "local",
            ray_address: str | None = None) -> IngestResult:
-    done = _check_out(out, key, overwrite)
-    if done is not None:
-        return done
     work = out / WORK
-    remove_stale_temps(out)  # what a killed run was writing; its finished files stay and are reused
-    write_json_atomic(work / "key.json", key)
+    write_json_atomic(work / KEY, key)
 
     stats, sources, read_notes = _phase_annotations(recipe, files, work, progress)
     notes += read_notes
@@ -265,8 +179,7 @@ def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: 
         copy_atomic(work / "candidates.parquet", out / MANIFEST)
         copy_atomic(work / "annotation_rejects.parquet", out / REJECTS)
         by_reason = dict(sorted(stats.rejected.items()))
-        index = _index(key, sources, stats, stats.accepted, by_reason, [], stats.accepted)
-        write_json_atomic(out / INDEX, index)
+        write_index(out, _index(key, sources, stats, stats.accepted, by_reason, [], stats.accepted))
         shutil.rmtree(work)
         return IngestResult(out, False, stats, stats.accepted, by_reason, [], notes)
 
@@ -292,79 +205,12 @@ def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: 
     index = _index(key, sources, stats, len(records), by_reason, shards, candidates, rotated)
     with naming(out / "README.md"):
         write_card(out, index, _sheet_samples(out, shards))
-    write_json_atomic(out / INDEX, index)
+    write_index(out, index)
     shutil.rmtree(work)
     return IngestResult(out, False, stats, len(records), by_reason, shards, notes, peak_rss, candidates)
 
 
-# ---- OUT state -----------------------------------------------------------------------------------------------------
-
-def _check_out(out: Path, key: dict, overwrite: bool) -> IngestResult | None:
-    """What OUT holds decides: a finished build of this key is returned as is (a leftover `.work/` of a run killed
-    after it wrote the index is removed); an unfinished one resumes; a build of another key is replaced only with
-    `overwrite`; a folder that holds no build of ours is never written into unless empty."""
-    index_path = out / INDEX
-    if index_path.exists():
-        index = _read_index(index_path)
-        if index.get("build_key") == key and not overwrite:
-            result = _result_from_index(out, index)
-            if (out / WORK).exists():
-                shutil.rmtree(out / WORK)
-                result.notes.append(f"removed {out / WORK}, left by a run stopped after it finished the build")
-            remove_stale_temps(out)
-            return result
-        if not overwrite:
-            raise BuildExists(f"{out} holds a build of another recipe or other annotations; "
-                              "pass --overwrite to replace it, or choose another OUT")
-        _clear(out)
-        return None
-    key_path = out / WORK / "key.json"
-    if key_path.exists():
-        if json.loads(key_path.read_text()) == key:
-            return None  # an interrupted build of the same recipe: resume it
-        if not overwrite:
-            raise BuildExists(f"{out} holds an unfinished build of another recipe; "
-                              "pass --overwrite to discard it, or choose another OUT")
-        _clear(out)
-        return None
-    if _only_leftovers(out):
-        remove_stale_temps(out)
-        shutil.rmtree(out / WORK, ignore_errors=True)
-        return None
-    raise BuildExists(f"{out} is not empty and holds no mpi-data build (no {INDEX}, no {WORK}/key.json); "
-                      "--overwrite only replaces a build of ours: choose an empty or new folder")
-
-
-def _read_index(path: Path) -> dict:
-    return _parse_index(path.read_bytes(), str(path), "folder")
-
-
-def _parse_index(data: bytes, where: str, place: str) -> dict:
-    """The index's JSON, with its build key; `BuildExists` naming `where` when it is not an index of ours."""
-    try:
-        index = json.loads(data)
-    except (ValueError, UnicodeDecodeError):
-        index = None
-    if not isinstance(index, dict) or not isinstance(index.get("build_key"), dict):
-        raise BuildExists(f"{where} is not the index of an mpi-data build; choose an empty or new {place}")
-    return index
-
-
-def _only_leftovers(out: Path) -> bool:
-    """OUT holds nothing but the lock and what a run killed before its first file was whole left (temporaries)."""
-    for p in out.rglob("*"):
-        rel = p.relative_to(out)
-        if rel.as_posix() in (LOCK, WORK) or (p.is_file() and p.name.startswith(".") and ".tmp-" in p.name):
-            continue
-        if p.is_dir() and rel.parts[0] == WORK:
-            continue
-        return False
-    return True
-
-
-def _clear(out: Path) -> None:
-    remove_outputs(out, OUTPUTS)
-
+# ---- the index -----------------------------------------------------------------------------------------------------
 
 def _result_from_index(out: Path, index: dict) -> IngestResult:
     t = index["totals"]
@@ -459,6 +305,8 @@ def video_key(video_file: str) -> str:
 
 def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Progress, engine: str = "local",
                   ray_address: str | None = None) -> tuple[list[Path], int]:
+    """Stage every video not staged yet, one task per video on `engine` (`engines.run_tasks`); the staging files of
+    all videos, and the largest peak RSS a task reported (0 when none ran)."""
     by_video: dict[str, list[str]] = defaultdict(list)
     for rec in read_records(work / "candidates.parquet", TripletRecord):
         by_video[rec.source.video_file].append(rec.model_dump_json())
@@ -468,88 +316,46 @@ def _phase_frames(recipe: Recipe, work: Path, workers: int | None, progress: Pro
     progress("frames", total - len(todo), total)
     jobs = [(VideoJob(str(recipe.ingest.root), v, tuple(by_video[v]), recipe.frames.model_dump(mode="json"),
                       recipe.shards.seed), staged[v]) for v in todo]
-    if engine == "ray" and todo:
-        from mpi_data.ray_engine import RayTaskFailed, RayUnavailable, stage_videos
-
-        done = iter(range(total - len(todo) + 1, total + 1))
-        try:
-            peak = stage_videos(jobs, ray_address, workers, _commit_staged,
-                                lambda: progress("frames", next(done), total))
-        except (RayUnavailable, RayTaskFailed) as e:
-            raise IngestError(str(e)) from None
-        return list(staged.values()), peak
-    workers = workers or os.cpu_count() or 1
+    done = iter(range(total - len(todo) + 1, total + 1))
     peak = 0
-    if workers == 1 or len(todo) <= 1:
-        for i, (job, dest) in enumerate(jobs):
-            peak = max(peak, stage_video(job, dest))  # one process: the decoder's own threads use the cores
-            progress("frames", total - len(todo) + i + 1, total)
-    else:
-        ctx = get_context("forkserver")  # workers fork from a clean server with the modules already imported
-        ctx.set_forkserver_preload(["mpi_data.ingest"])
-        pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_worker_init,
-                                   initargs=(dict(os.environ),))
-        try:
-            with _deferred_sigint():  # workers start during the submits: stop only once all are known
-                futures = [pool.submit(_stage_task, job, dest) for job, dest in jobs]
-            for i, fut in enumerate(as_completed(futures)):
-                peak = max(peak, fut.result())
-                progress("frames", total - len(todo) + i + 1, total)
-            pool.shutdown()
-        except BaseException:
-            _stop(pool)  # an error or Ctrl-C: no worker goes on writing
-            raise
+
+    def on_result(job: tuple[VideoJob, Path], result: tuple[bytes | None, int]) -> None:
+        nonlocal peak
+        (_, dest), (data, rss) = job, result
+        if data is not None:  # made on a Ray node: written here, as a pool worker writes its own
+            with naming(dest):
+                write_bytes_atomic(dest, data)
+        peak = max(peak, rss)
+        progress("frames", next(done), total)
+
+    try:
+        run_tasks(stage_video_task if engine == "ray" else _stage_task, jobs, on_result, engine=engine,
+                  workers=workers, ray_address=ray_address, what="frame extraction", name=lambda job: job[0].video_file)
+    except TaskFailed as e:  # the videos staged so far are kept: a rerun stages the others only
+        raise TaskFailed(f"{e}; rerun to resume the build") from e.__cause__
     return list(staged.values()), peak
 
 
-def _commit_staged(dest: Path, data: bytes) -> None:
-    """A staging file made on a Ray worker, written here as a pool worker writes its own."""
-    with naming(dest):
-        write_bytes_atomic(dest, data)
+# Two task functions, because the engines differ in where the staging file can be written, not in how it is made:
+# a pool worker shares this machine's OUT and writes the file itself (no file's bytes cross a pipe or sit in this
+# process), while a Ray task may run on a node that cannot see OUT, so it stages into a temporary file there and
+# returns the bytes for the driver to commit. Both return (bytes or None, peak RSS), for the one `on_result` above.
+
+def _stage_task(job: tuple[VideoJob, Path]) -> tuple[None, int]:
+    """Local engine: one video into its staging file under OUT. One decoder thread in a pool worker (the processes
+    use the cores), the decoder's own choice when this process runs the videos one by one."""
+    video, dest = job
+    return None, stage_video(video, dest, 1 if in_pool_worker() else 0)
 
 
-@contextlib.contextmanager
-def _deferred_sigint():
-    """Hold a Ctrl-C that comes during the block and raise it after (main thread only: signals are handled there)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if caught:
-        raise KeyboardInterrupt
-
-
-def _stop(pool: ProcessPoolExecutor) -> None:
-    """Cancel what has not started and kill the workers now (what they were writing is a temporary file)."""
-    procs = list((pool._processes or {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for proc in procs:
-        proc.terminate()
-    for proc in procs:
-        proc.join(timeout=2)
-
-
-def _worker_init(environ: dict[str, str]) -> None:
-    """A worker forks from the fork server, which keeps the environment of the moment it started: take the
-    parent's of now (object-store credentials and endpoints set since then, for instance)."""
-    os.environ.clear()
-    os.environ.update(environ)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the pool
-
-
-def _stage_task(job: VideoJob, dest: Path) -> int:
-    """One video in a pool worker, with one decoder thread (the processes use the cores)."""
-    try:
-        return stage_video(job, dest, 1)
-    except OSError:
-        raise  # a failed write: the parent names the path
-    except Exception as e:
-        raise RuntimeError(f"frame extraction of {job.video_file} failed: {e!r}; rerun to resume the build") from e
+def stage_video_task(job: tuple[VideoJob, Path]) -> tuple[bytes, int]:
+    """Ray engine: one video into a temporary file on the worker's node, with one decoder thread (a task is one CPU);
+    the file's bytes and the peak RSS. (Ray titles its worker `ray::stage_video_task` while this runs.)"""
+    video, _ = job
+    with tempfile.TemporaryDirectory(prefix="mpi-data-stage-") as tmp:
+        staged = Path(tmp) / "staged.parquet"
+        rss = stage_video(video, staged, 1)
+        return staged.read_bytes(), rss
 
 
 # ---- phase 3: shards -----------------------------------------------------------------------------------------------

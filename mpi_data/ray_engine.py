@@ -1,15 +1,14 @@
-"""`--engine ray`: connecting to Ray (a local one, or a cluster with its authentication), and the frame stage of
-`ingest` as Ray tasks. `autolabel.on_ray` runs the label phase of `autolabel` over the same connection.
+"""`--engine ray`: connecting to Ray (a local one, or a cluster with its authentication), and `run_tasks`, the Ray
+engine of `mpi_data.engines.run_tasks` (`ingest` runs its frame stage on it). `autolabel.on_ray` runs the label
+phase of `autolabel` over the same connection.
 
 Ray is imported here (and in `autolabel.on_ray`) only, and only when a run asks for it, so everything else works
 without it installed.
 
-Frames: each video is one Ray task (one CPU, one decoder thread, spread over the nodes) that runs `stage_video` into
-a temporary file on its own node and returns the file's bytes and its worker's peak RSS; the driver commits the
-bytes to `OUT/.work/frames/<key>.parquet` exactly as the process pool's workers do. Workers therefore need ROOT
-(every node reads its videos) but not OUT, which only the driver writes. A task whose worker dies (killed, out of
-memory, its node lost) is run again by Ray; an error in the task itself is not retried and stops the run, naming the
-video. On any error or Ctrl-C the outstanding tasks are cancelled, and a rerun skips the videos already committed.
+Tasks: each job is one Ray task (one CPU, spread over the nodes) whose result comes back to the driver, which hands
+it to the caller as it arrives. A task whose worker dies (killed, out of memory, its node lost) is run again by Ray;
+an error in the task itself is not retried and stops the run, naming the job. On any error or Ctrl-C the outstanding
+tasks are cancelled.
 """
 
 from __future__ import annotations
@@ -17,27 +16,24 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TypeVar
 
-if TYPE_CHECKING:
-    from mpi_data.frames.stage import VideoJob
+from mpi_data.errors import UserError
+
+J = TypeVar("J")
+R = TypeVar("R")
 
 RAY_MISSING = "--engine ray needs Ray: pip install 'mpi-data[ray]'"
-TASK_RETRIES = 3  # runs of a frame task after its worker died, before the build stops
+TASK_RETRIES = 3  # runs of a task after its worker died, before the run stops
 TOKEN_HOWTO = ("the head node's token (`ray get-auth-token` there) in ~/.ray/auth_token, in a file RAY_AUTH_TOKEN_PATH "
                "names, or in RAY_AUTH_TOKEN")
 
 
-class RayUnavailable(RuntimeError):
+class RayUnavailable(UserError):
     """Ray cannot run this command: it is not importable, or the cluster refused this client. The message is the
     one line to print."""
-
-
-class RayTaskFailed(RuntimeError):
-    """A task failed by itself, or its worker died more often than Ray retries; the message names the work."""
 
 
 def import_ray():
@@ -104,55 +100,42 @@ def connected(address: str | None) -> Iterator:
         ray.shutdown()
 
 
-# ---- ingest: one task per video ------------------------------------------------------------------------------------
+# ---- tasks: one per job -------------------------------------------------------------------------------------------
 
-def stage_video_task(job: VideoJob) -> tuple[bytes, int]:
-    """Ray task: `stage_video` of one `VideoJob` into a temporary file on this node; its bytes and the peak RSS."""
-    from mpi_data.frames.stage import stage_video
+def run_tasks(fn: Callable[[J], R], jobs: list[J], on_result: Callable[[J, R], None], *, address: str | None,
+              in_flight: int | None, failed: Callable[[J, BaseException | str], Exception]) -> None:
+    """`fn(job)` for every job as a Ray task on the cluster at `address` (see `connected`), `on_result(job, result)`
+    in this process as each result arrives. Reached through `mpi_data.engines.run_tasks`, which names the jobs.
 
-    with tempfile.TemporaryDirectory(prefix="mpi-data-stage-") as tmp:
-        dest = Path(tmp) / "staged.parquet"
-        rss = stage_video(job, dest, 1)
-        return dest.read_bytes(), rss
-
-
-def stage_videos(jobs: list[tuple[VideoJob, Path]], address: str | None, in_flight: int | None,
-                 commit_bytes: Callable[[Path, bytes], None], on_done: Callable[[], None]) -> int:
-    """Run `stage_video_task` for every (VideoJob, destination) job on Ray and commit each result as it arrives.
-
-    At most `in_flight` tasks are submitted at once (default: twice the cluster's CPUs), so results never pile up in
-    the object store. Returns the largest peak RSS a task reported, in bytes. Raises `RayUnavailable` when the
-    cluster refuses this client and `RayTaskFailed` naming the video when a task fails."""
+    Each task takes one CPU and is spread over the nodes; Ray reruns one whose worker died (`TASK_RETRIES` times),
+    never one that raised. At most `in_flight` tasks are submitted at once (default: twice the cluster's CPUs), so
+    results never pile up in the object store. A task that raised stops the run with `failed(job, its exception)`,
+    one whose worker died past the retries with `failed(job, Ray's first line)`; on any error or Ctrl-C the
+    outstanding tasks are cancelled. The worker process is titled `ray::<fn's name>` while it runs a task."""
     with connected(address) as ray:
         from ray.exceptions import RayError, RayTaskError
 
         remote = ray.remote(num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False,
-                            scheduling_strategy="SPREAD")(stage_video_task)
+                            scheduling_strategy="SPREAD")(fn)
         limit = in_flight or max(1, 2 * int(ray.cluster_resources().get("CPU", 1)))
         queue = list(reversed(jobs))
         pending: dict = {}
-        peak = 0
         try:
             while queue or pending:
                 while queue and len(pending) < limit:
-                    job, dest = queue.pop()
-                    pending[remote.remote(job)] = (job.video_file, dest)
+                    job = queue.pop()
+                    pending[remote.remote(job)] = job
                 [ready], _ = ray.wait(list(pending), num_returns=1)
-                video, dest = pending.pop(ready)
+                job = pending.pop(ready)
                 try:
-                    data, rss = ray.get(ready)
+                    result = ray.get(ready)
                 except RayTaskError as e:
-                    raise RayTaskFailed(f"frame extraction of {video} failed: {e.cause!r}; rerun to resume the "
-                                        "build") from None
+                    raise failed(job, e.cause if e.cause is not None else e) from e
                 except RayError as e:  # its worker died more often than Ray retries, or its node was lost
                     first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                    raise RayTaskFailed(f"frame extraction of {video} failed on the cluster: {first}; rerun to "
-                                        "resume the build") from None
-                commit_bytes(dest, data)
-                peak = max(peak, rss)
-                on_done()
+                    raise failed(job, first) from e
+                on_result(job, result)
         except BaseException:
-            for ref in pending:  # an error or Ctrl-C: nothing goes on running for this build
+            for ref in pending:  # an error or Ctrl-C: nothing goes on running for this run
                 ray.cancel(ref, force=True)
             raise
-        return peak

@@ -16,11 +16,13 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
-import re
 import posixpath
+import re
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TypeVar
+
+from mpi_data.errors import UserError
 
 T = TypeVar("T")
 
@@ -29,7 +31,7 @@ _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 _PACKAGES = {"s3": "s3fs", "s3a": "s3fs", "gs": "gcsfs", "gcs": "gcsfs"}
 
 
-class StorageError(RuntimeError):
+class StorageError(UserError):
     """A location that cannot be used: an unknown protocol, a missing package, a bucket that cannot be reached."""
 
 

@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mpi_data.ingest import BuildExists, ingest
+from mpi_data.ingest import ingest
+from mpi_data.outputs import OutputExists
 from mpi_data.records import IngestConfig, Recipe
 from mpi_data.shards.read import read_parquet_shard, read_wds_shard
 from mpi_data.shards.validate import validate
@@ -133,11 +134,11 @@ def test_rerun_does_nothing_and_other_recipe_is_refused(synth, builds, tmp_path)
     before = tree_digest(out)
     again = ingest(Recipe(ingest=IngestConfig(root=synth.root, videos="clips", val_fraction=VAL_FRACTION)), out)
     assert again.up_to_date and tree_digest(out) == before
-    with pytest.raises(BuildExists, match="--overwrite"):
+    with pytest.raises(OutputExists, match="--overwrite"):
         ingest(Recipe(ingest=IngestConfig(root=synth.root, videos="clips", val_fraction=0.5)), out)
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
-    with pytest.raises(BuildExists, match="not empty"):
+    with pytest.raises(OutputExists, match="not empty"):
         ingest(Recipe(ingest=IngestConfig(root=synth.root)), tmp_path / "mine")
 
 

@@ -22,8 +22,9 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from mpi_data.ingest import LOCK, IngestError, ingest
+from mpi_data.ingest import ingest
 from mpi_data.io import exclusive_lock
+from mpi_data.outputs import LOCK, OutputInUse
 from mpi_data.records import IngestConfig, Recipe, Reject, RejectReason
 from mpi_data.shards.tables import read_records
 from mpi_data.shards.validate import validate
@@ -179,7 +180,7 @@ def test_a_second_run_on_a_locked_out_names_the_holder_and_exits_1(synth, tmp_pa
         assert res.returncode == 1
         line = one_line_error(res.stderr)
         assert f"pid {os.getpid()} on {socket.gethostname()}, started 20" in line, line
-        with pytest.raises(IngestError, match="in use by another run"):
+        with pytest.raises(OutputInUse, match="in use by another run"):
             ingest(Recipe(ingest=IngestConfig(root=synth.root)), out, manifest_only=True)
         assert os.listdir(out) == [LOCK]  # the refused runs wrote nothing
     assert not (out / LOCK).exists()

@@ -18,9 +18,8 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-
-from mpi_data.ingest import IngestError, ingest
-from mpi_data.ray_engine import RAY_MISSING, stage_video_task
+from mpi_data.ingest import IngestError, ingest, stage_video_task
+from mpi_data.ray_engine import RAY_MISSING, RayUnavailable
 from mpi_data.records import IngestConfig, Recipe
 from tests.conftest import VAL_FRACTION
 from tests.test_ingest import ROOT, _cli, _wait_for, tree_digest
@@ -92,7 +91,7 @@ def test_a_driver_killed_mid_build_resumes_to_identical_bytes(synth, builds, ray
 
 def test_without_ray_the_engine_is_refused_with_one_line(synth, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
-    with pytest.raises(IngestError) as e:
+    with pytest.raises(RayUnavailable) as e:
         ingest(recipe(synth), tmp_path / "out", engine="ray")
     assert str(e.value) == RAY_MISSING == "--engine ray needs Ray: pip install 'mpi-data[ray]'"
     res = CliRunner().invoke(app, ["ingest", str(synth.root), str(tmp_path / "out"), "--engine", "ray"])

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from mpi_data.ingest import BuildExists, ingest
+from mpi_data.ingest import ingest
+from mpi_data.outputs import OutputExists
 from mpi_data.records import IngestConfig, Recipe
 from mpi_data.shards.index import BadIndex, read_index
 from mpi_data.storage import StorageError
@@ -90,7 +91,7 @@ def test_a_prefix_holding_other_files_is_never_written_into(s3, synth, bucket_ro
     fs = s3fs.S3FileSystem(skip_instance_cache=True)
     url = f"{bucket_root}/theirs"
     fs.pipe_file(f"{url.removeprefix('s3://')}/notes.txt", b"keep me")
-    with pytest.raises(BuildExists, match="holds no mpi-data build"):
+    with pytest.raises(OutputExists, match="holds no mpi-data build"):
         ingest(_recipe(f"{bucket_root}/ego4d"), url, workers=1)
     assert fs.cat_file(f"{url.removeprefix('s3://')}/notes.txt") == b"keep me"
     assert sorted(fs.find(url.removeprefix("s3://"))) == [f"{url.removeprefix('s3://')}/notes.txt"]

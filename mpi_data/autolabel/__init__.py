@@ -23,9 +23,9 @@ from mpi_data.autolabel.config import AutolabelConfig
 from mpi_data.records import in_fraction
 
 if TYPE_CHECKING:
-    from mpi_data.autolabel.run import AutolabelResult, LabelFailure, OutputExists, autolabel
+    from mpi_data.autolabel.run import AutolabelResult, LabelFailure, autolabel
 
-_RUN = ("AutolabelResult", "LabelFailure", "OutputExists", "autolabel")
+_RUN = ("AutolabelResult", "LabelFailure", "autolabel")
 
 
 def __getattr__(name: str):
@@ -42,7 +42,6 @@ __all__ = [
     "AutolabelResult",
     "Failure",
     "LabelFailure",
-    "OutputExists",
     "autolabel",
     "in_fraction",
     "select_caption",

@@ -18,6 +18,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Literal
 
+from mpi_data.autolabel.config import AutolabelError
 from mpi_data.records import Text, TripletRecord
 
 PLACEHOLDERS = ("frames", "noun", "verb")
@@ -75,7 +76,7 @@ def load_template(path: Path) -> Template:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
-        raise FileNotFoundError(f"prompt template {path}: {e}; pass --prompt with a template file "
+        raise AutolabelError(f"prompt template {path}: {e}; pass --prompt with a template file "
                                 "(see pipelines/autolabel-prompt.txt)") from e
     try:
         fields = [f for _, f, spec, conv in string.Formatter().parse(text) if f is not None]

@@ -13,12 +13,17 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from mpi_data.errors import UserError
 from mpi_data.records import FRAME_SLOTS
 from mpi_data.storage import normalize
 
 Slot = Literal["init", "trans", "final"]
 DEFAULT_PROMPT = Path("pipelines/autolabel-prompt.txt")
 REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+class AutolabelError(UserError, ValueError):
+    """A source or setting autolabel cannot work with: the message names it and the fix."""
 
 
 class AutolabelConfig(BaseModel):
@@ -29,8 +34,9 @@ class AutolabelConfig(BaseModel):
     src: str | Path = Field(description="a built dataset folder or URL (holds index.json, manifest.parquet and "
                             "shards); a URL stays a string, `s3://bucket/prefix`")
     out: str | Path = Field(
-        description="a new folder or URL for the labelled version; an existing non-empty one is refused unless "
-        "`overwrite`, except an unfinished run of the same config, which is resumed"
+        description="a new folder or URL for the labelled version; one holding a build of another config is "
+        "replaced only with `overwrite`, an unfinished run of the same config is resumed, a folder holding "
+        "anything else is refused"
     )
 
     @field_validator("src", "out")
@@ -125,7 +131,8 @@ class AutolabelConfig(BaseModel):
     box_slots: list[Slot] = Field(
         list(FRAME_SLOTS), min_length=1, description="frames whose boxes may be filled"
     )
-    overwrite: bool = Field(False, description="replace what `out` holds (cached model answers are kept)")
+    overwrite: bool = Field(False, description="replace a build of another config or parent in `out`, never a "
+                            "folder that holds no build (cached model answers are kept)")
     engine: Literal["local", "ray"] = Field(
         "local", description="where captions are computed: local (this process) or ray (Ray Data over a cluster's "
         "captioner actors; src must be readable from every node); the output does not depend on it"

@@ -35,9 +35,9 @@ from pathlib import Path
 
 from mpi_data import __version__
 from mpi_data.autolabel.backend import Answer, CaptionRequest
-from mpi_data.autolabel.captioners import make_captioner
 from mpi_data.autolabel.boxes import BoxRequest, box_slots_to_fill, with_auto_box
 from mpi_data.autolabel.cache import AnswerCache
+from mpi_data.autolabel.captioners import make_captioner
 from mpi_data.autolabel.captions import (
     TRANSIENT,
     Failure,
@@ -49,36 +49,25 @@ from mpi_data.autolabel.captions import (
     record_verb,
     with_auto_caption,
 )
-from mpi_data.autolabel.config import AutolabelConfig
+from mpi_data.autolabel.config import AutolabelConfig, AutolabelError
 from mpi_data.autolabel.images import image_ext
-from mpi_data.io import (
-    copy_atomic,
-    remove_outputs,
-    remove_stale_temps,
-    sha256_file,
-    write_bytes_atomic,
-    write_json_atomic,
-)
+from mpi_data.io import copy_atomic, sha256_file, write_bytes_atomic, write_json_atomic
+from mpi_data.outputs import KEY, WORK, Product, build_at_url, building, claim
 from mpi_data.records import TripletRecord, in_fraction
-from mpi_data.shards.index import INDEX, BadIndex, CorruptShard, ShardEntry, read_index_bytes
+from mpi_data.shards.index import INDEX, CorruptShard, ShardEntry, read_index_bytes, write_index
 from mpi_data.shards.read import read_samples
 from mpi_data.shards.tables import read_records, write_records
 from mpi_data.shards.writer import Sample, ShardInfo, write_parquet_shard, write_wds_shard
-from mpi_data.storage import build_remote, is_url, location, normalize, remote_outputs, staging
+from mpi_data.storage import is_url, location, normalize
 
 MANIFEST = "manifest.parquet"
 REJECTS = "rejects.parquet"
 README = "README.md"
 FAILURES = "autolabel_failures.jsonl"
-WORK = ".work"
 CACHE = "cache"
 OUTPUTS = (INDEX, MANIFEST, REJECTS, README, FAILURES, "contact_sheet.png", "parquet", "wds")
 
 Progress = Callable[[int, int], None]  # (done, total) answers, cached ones included
-
-
-class OutputExists(RuntimeError):
-    """OUT holds something this run must not overwrite."""
 
 
 @dataclass(frozen=True)
@@ -134,13 +123,22 @@ def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> Autolab
     fingerprint = cfg.fingerprint(template.sha256)
     key = {"parent_index_sha256": parent_sha, "autolabel": fingerprint}
     if is_url(out):
-        return _autolabel_to_url(cfg, out, key, progress)
-    finished = _check_out(out, key, cfg.overwrite)
-    if finished is not None:
-        return finished
+        def build(local: Path, replace: bool) -> AutolabelResult:
+            result = autolabel(cfg.model_copy(update={"out": local, "overwrite": replace}), progress)
+            return dataclasses.replace(result, out=out, up_to_date=False)
+
+        return build_at_url(out, key, cfg.overwrite, AUTOLABEL, build, lambda index: _result_from_index(out, index))
+    with building(out):
+        claimed = claim(out, key, cfg.overwrite, AUTOLABEL)
+        if claimed.state == "finished":
+            return _result_from_index(out, claimed.index)
+        return _run(cfg, src, out, parent, parent_sha, template, fingerprint, key, progress)
+
+
+def _run(cfg: AutolabelConfig, src, out: Path, parent: dict, parent_sha: str, template: Template, fingerprint: dict,
+         key: dict, progress: Progress) -> AutolabelResult:
     work = out / WORK
-    remove_stale_temps(out)
-    write_json_atomic(work / "key.json", key)
+    write_json_atomic(work / KEY, key)
 
     with (location(src) / MANIFEST).open("rb") as f:
         records = list(read_records(f, TripletRecord))
@@ -177,8 +175,8 @@ def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> Autolab
     }
     index = _index(parent, key, shards, lineage)
     write_bytes_atomic(out / README, _readme(index, cfg).encode())
-    write_json_atomic(out / INDEX, index)
-    for name in ("key.json", "labels.done"):
+    write_index(out, index)
+    for name in (KEY, "labels.done"):
         (work / name).unlink(missing_ok=True)
     return _result(out, False, lineage, failures, shards, computed, cached)
 
@@ -190,11 +188,11 @@ def _read_parent(src: Path | str) -> tuple[dict, str]:
     checked, data = read_index_bytes(src)
     index = json.loads(data)
     if not checked.shards:
-        raise ValueError(f"{src} has no shards (a --manifest-only build?): autolabel needs the stored images; "
+        raise AutolabelError(f"{src} has no shards (a --manifest-only build?): autolabel needs the stored images; "
                          "build the dataset with frames first")
     for name in (MANIFEST, REJECTS):
         if not (location(src) / name).exists():
-            raise FileNotFoundError(f"{location(src) / name} is missing; run `mpi-data validate {src}`")
+            raise AutolabelError(f"{location(src) / name} is missing; run `mpi-data validate {src}`")
     return index, hashlib.sha256(data).hexdigest()
 
 
@@ -205,86 +203,7 @@ def _check_paths(src: Path | str, out: Path | str) -> None:
         s, o = src.resolve(), out.resolve()
         same = s == o or s.is_relative_to(o)
     if same:
-        raise ValueError(f"out {out} would hold or replace the source {src}: choose a new folder for the new version")
-
-
-def _check_out(out: Path, key: dict, overwrite: bool) -> AutolabelResult | None:
-    """None to go on (fresh or resumed); a result when OUT already holds this run, finished."""
-    index_path = out / INDEX
-    if index_path.exists():
-        try:
-            index = json.loads(read_index_bytes(out)[1])
-        except BadIndex as e:
-            if not overwrite:
-                raise OutputExists(f"{out} holds an index.json that is not a finished build ({e}); pass overwrite "
-                                   "(--overwrite) to replace it, or choose a new folder") from None
-            _clear(out)
-            return None
-        if _lineage_key(index) == key and not overwrite:
-            return _result_from_index(out, index)
-        if not overwrite:
-            raise OutputExists(f"{out} holds another build; pass overwrite (--overwrite) to replace it, or choose a "
-                               "new folder")
-        _clear(out)
-        return None
-    key_path = out / WORK / "key.json"
-    if key_path.exists():
-        if json.loads(key_path.read_text()) == key and not overwrite:
-            return None  # an interrupted run of this config: resume it
-        if not any(p.name != WORK for p in out.iterdir()):
-            _clear(out)  # a run stopped before writing anything but cached answers (which stay valid)
-            return None
-        if not overwrite:
-            raise OutputExists(f"{out} holds an unfinished autolabel run of another config or parent; pass overwrite "
-                               "(--overwrite) to discard it (cached answers are kept), or choose a new folder")
-        _clear(out)
-        return None
-    if out.exists() and any(p.name != WORK for p in out.iterdir()):
-        if not overwrite:
-            raise OutputExists(f"{out} is not empty: choose a new folder for the new version, or pass overwrite "
-                               "(--overwrite)")
-        _clear(out)
-    return None
-
-
-def _autolabel_to_url(cfg: AutolabelConfig, url: str, key: dict, progress: Progress) -> AutolabelResult:
-    """The run for an OUT URL: the folder checks against the bucket, the run in staging, then the upload."""
-    replace = _check_remote(url, key, cfg.overwrite)
-    if isinstance(replace, AutolabelResult):
-        return replace
-
-    def build(local: Path) -> AutolabelResult:
-        # staging is ours alone: a run of another config left there is replaced (its answer caches are kept)
-        staged = cfg.model_copy(update={"out": local, "overwrite": _staged_key(local) not in (None, key)})
-        return autolabel(staged, progress)
-
-    result = build_remote(url, build, OUTPUTS, clear_first=replace)
-    return dataclasses.replace(result, out=url, up_to_date=False)
-
-
-def _check_remote(url: str, key: dict, overwrite: bool) -> AutolabelResult | bool:
-    """`_check_out` for a URL: a result when it holds this run, finished; else whether to remove what it holds."""
-    names = remote_outputs(url)
-    if INDEX in names:
-        try:
-            index = json.loads(read_index_bytes(url)[1])
-        except BadIndex as e:
-            if not overwrite:
-                raise OutputExists(f"{url} holds an index.json that is not a finished build ({e}); pass overwrite "
-                                   "(--overwrite) to replace it, or choose a new folder") from None
-            return True
-        if _lineage_key(index) == key and not overwrite:
-            return _result_from_index(url, index)
-        if not overwrite:
-            raise OutputExists(f"{url} holds another build; pass overwrite (--overwrite) to replace it, or choose a "
-                               "new folder")
-        return True
-    if names and _staged_key(staging(url)) != key:  # not an interrupted upload of this run
-        if not overwrite:
-            raise OutputExists(f"{url} is not empty: choose a new folder for the new version, or pass overwrite "
-                               "(--overwrite)")
-        return True
-    return False
+        raise AutolabelError(f"out {out} would hold or replace the source {src}: choose a new folder for the new version")
 
 
 def _lineage_key(index: dict) -> dict:
@@ -293,23 +212,8 @@ def _lineage_key(index: dict) -> dict:
     return {"parent_index_sha256": lineage.get("parent_index_sha256"), "autolabel": lineage.get("autolabel")}
 
 
-def _staged_key(local: Path) -> dict | None:
-    """The key of the run a staging folder holds, finished (index.json) or not (.work/key.json); None if none."""
-    try:
-        if (local / INDEX).exists():
-            return _lineage_key(json.loads((local / INDEX).read_text()))
-        if (local / WORK / "key.json").exists():
-            return json.loads((local / WORK / "key.json").read_text())
-    except ValueError:  # a damaged file: not a run to resume
-        return {}
-    return None
-
-
-def _clear(out: Path) -> None:
-    """Remove what a run writes, except the answer caches (keyed by what decides the answers, so still valid)."""
-    remove_outputs(out, OUTPUTS)
-    for name in ("key.json", "labels.done"):
-        (out / WORK / name).unlink(missing_ok=True)
+# a replace keeps the answer caches: they are keyed by what decides the answers, so still valid
+AUTOLABEL = Product(OUTPUTS, "config or parent", _lineage_key, keep=(CACHE,))
 
 
 def _cache_hash(cfg: AutolabelConfig, template: Template, parent_sha: str, kind: str) -> str:
@@ -348,7 +252,7 @@ def _shard_groups(index: dict) -> list[_Group]:
     for split in splits:
         lists = [v for (s, _), v in sorted(by_split_fmt.items()) if s == split]
         if len({len(v) for v in lists}) != 1:
-            raise ValueError(f"split {split}: formats list different shard counts in index.json; run "
+            raise AutolabelError(f"split {split}: formats list different shard counts in index.json; run "
                              "`mpi-data validate` on the source")
         groups += [_Group(split, tuple(es)) for es in zip(*lists, strict=True)]
     return groups

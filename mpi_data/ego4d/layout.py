@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import hashlib
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Iterator
 from typing import BinaryIO, Literal
 
 import ijson
 import numpy as np
+
+from mpi_data.errors import UserError
 
 V2_MAIN = Path("v2/annotations/fho_main.json")
 V1_SCOD = (Path("v1/annotations/fho_scod_train.json"), Path("v1/annotations/fho_scod_val.json"))
@@ -25,7 +27,7 @@ ROW_DEPTH = 2  # the items of the top-level `videos` / `clips` list start below 
 NAME_MAX = 255  # bytes in one file name on Linux, macOS and Windows file systems
 
 
-class AnnotationError(ValueError):
+class AnnotationError(UserError, ValueError):
     """A malformed annotation file: names the file and the JSON path of the bad item."""
 
     def __init__(self, file: Path | str, json_path: str, message: str):
@@ -308,7 +310,7 @@ def find_annotations(root: Path) -> tuple[list[Path], str | None]:
         return [v2], note
     if v1:
         return v1, None
-    raise FileNotFoundError(
+    raise UserError(
         f"no FHO annotations under {root}: expected {V2_MAIN} or {V1_SCOD[0]} / {V1_SCOD[1]} "
         "(the Ego4D CLI writes them with --datasets annotations --benchmarks FHO), or name files with --annotations"
     )

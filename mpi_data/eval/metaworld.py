@@ -36,6 +36,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mpi_data.errors import UserError
 from mpi_data.io import write_bytes_atomic
 
 logger = logging.getLogger(__name__)
@@ -58,7 +59,11 @@ Act = Callable[[np.ndarray | None, np.ndarray], Action]
 """act(frame or None, state) -> action [4]: a policy as the rollout calls it."""
 
 
-class RenderingUnavailable(RuntimeError):
+class EvalError(UserError, ValueError):
+    """An evaluation that cannot run as asked: an unknown task or camera, an encoder that does not load."""
+
+
+class RenderingUnavailable(UserError):
     """Meta-World cannot run or cannot render a frame here; the message says what is missing."""
 
 
@@ -97,11 +102,11 @@ def check_tasks(tasks: Iterable[str]) -> None:
 
     unknown = [t for t in tasks if t not in ALL_V3_ENVIRONMENTS]
     if unknown:
-        raise ValueError(f"unknown Meta-World task(s) {unknown}: use v3 names such as {', '.join(PAPER_TASKS)} "
+        raise EvalError(f"unknown Meta-World task(s) {unknown}: use v3 names such as {', '.join(PAPER_TASKS)} "
                          f"(all {len(ALL_V3_ENVIRONMENTS)}: metaworld.env_dict.ALL_V3_ENVIRONMENTS)")
     unscripted = [t for t in tasks if t not in ENV_POLICY_MAP]
     if unscripted:
-        raise ValueError(f"Meta-World task(s) {unscripted} have no scripted policy to demonstrate them")
+        raise EvalError(f"Meta-World task(s) {unscripted} have no scripted policy to demonstrate them")
 
 
 def upright(frame: np.ndarray, camera: str) -> np.ndarray:
@@ -128,7 +133,7 @@ class TaskWorld:
         cameras = [model.camera(i).name for i in range(model.ncam)]
         if camera not in cameras:
             self.env.close()
-            raise ValueError(f"camera {camera!r} is not in Meta-World's scene; its cameras are {cameras}")
+            raise EvalError(f"camera {camera!r} is not in Meta-World's scene; its cameras are {cameras}")
         if quality == "fast":
             model.vis.quality.offsamples = 0
             model.light_castshadow[:] = 0

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import torch
 
-from mpi_data.eval.metaworld import PROPRIO
+from mpi_data.eval.metaworld import PROPRIO, EvalError
 
 REFERENCE = ("state", "pixels")
 PIXELS_SIZE = 32
@@ -81,17 +81,17 @@ def make_observer(spec: str, work: Path, device: str = "cpu") -> Observer:
     if spec.startswith("random:"):
         recipe = Path(spec[len("random:"):])
         if not recipe.is_file():
-            raise FileNotFoundError(f"encoder {spec!r}: no training recipe at {recipe}")
+            raise EvalError(f"encoder {spec!r}: no training recipe at {recipe}")
         checkpoint = random_checkpoint(recipe, work)
     else:
         checkpoint = Path(spec)
         if not checkpoint.exists():
-            raise FileNotFoundError(f"encoder {spec!r}: no such checkpoint; give a checkpoint file, "
+            raise EvalError(f"encoder {spec!r}: no such checkpoint; give a checkpoint file, "
                                     f"{' or '.join(REFERENCE)}, or random:RECIPE.toml")
     try:
         encode = frozen_encoder(checkpoint, device)
     except (ValueError, OSError, RuntimeError) as err:
-        raise ValueError(f"encoder {spec!r} cannot be loaded: {err}") from err
+        raise EvalError(f"encoder {spec!r} cannot be loaded: {err}") from err
     return Observer(spec, True, lambda frames, states: np.concatenate([encode(frames), _proprio(states)], axis=1))
 
 

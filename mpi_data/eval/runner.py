@@ -25,8 +25,19 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from mpi_data.eval.bc import BCConfig, train_bc
-from mpi_data.eval.metaworld import (PAPER_TASKS, POSITIONS, Demo, Quality, TaskWorld, cache_folder, check_tasks,
-                                     load_demos, metaworld_version, rollout)
+from mpi_data.eval.metaworld import (
+    PAPER_TASKS,
+    POSITIONS,
+    Demo,
+    EvalError,
+    Quality,
+    TaskWorld,
+    cache_folder,
+    check_tasks,
+    load_demos,
+    metaworld_version,
+    rollout,
+)
 from mpi_data.eval.observations import Observer, make_observer
 from mpi_data.io import write_bytes_atomic
 
@@ -100,10 +111,10 @@ def evaluate_metaworld(cfg: MetaWorldConfig, encoders: Sequence[str], out: Path,
 
     out, cache = Path(out), Path(cache)
     if not encoders:
-        raise ValueError("no encoder to evaluate: give state, pixels, random:RECIPE or a checkpoint")
+        raise EvalError("no encoder to evaluate: give state, pixels, random:RECIPE or a checkpoint")
     twice = sorted({e for e in encoders if list(encoders).count(e) > 1})
     if twice:
-        raise ValueError(f"encoder(s) {twice} given more than once")
+        raise EvalError(f"encoder(s) {twice} given more than once")
     import_metaworld()
     check_tasks(cfg.tasks)
     observers = [make_observer(spec, out / "encoders", cfg.device) for spec in encoders]

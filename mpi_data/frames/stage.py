@@ -1,7 +1,7 @@
 """The frame stage of `ingest` for one video: decode its actions' frames and write the video's staging file.
 
-`stage_video(job, dest)` is the unit of work both engines run (the process pool in `ingest`, and Ray tasks in
-`mpi_data.ray_engine`): a `VideoJob` says which video and which candidate records, the frame settings and the
+`stage_video(job, dest)` is the unit of work both engines of `mpi_data.engines.run_tasks` run for `ingest` (a
+process pool, or Ray tasks): a `VideoJob` says which video and which candidate records, the frame settings and the
 shard seed; the staging file at `dest` (Parquet, one row per sample, written atomically) holds each sample's record,
 its three encoded images, its split and its place in the seeded global order, and in its metadata the video's
 rotation and every reject of the stage. The shard phase reads only these files.

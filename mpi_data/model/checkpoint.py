@@ -34,6 +34,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from mpi_data.errors import UserError
 from mpi_data.io import atomic_path
 
 from .config import FROZEN_LM_PREFIX, FROZEN_TEXT_PREFIX, PAPER_ONLY_WIDTHS, ModelConfig
@@ -41,7 +42,7 @@ from .config import FROZEN_LM_PREFIX, FROZEN_TEXT_PREFIX, PAPER_ONLY_WIDTHS, Mod
 _WRAPPER_PREFIXES = ("module.", "_orig_mod.")   # DistributedDataParallel and torch.compile
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A file that is not a checkpoint this project can read."""
 
 
@@ -107,10 +108,10 @@ def load_into(module: nn.Module, state: dict[str, Tensor], frozen_prefix: str) -
         missing, unexpected = module.load_state_dict(state, strict=False)
     except RuntimeError as err:   # shapes differ: keep one line, "size mismatch for NAME: ..."
         line = str(err).strip().splitlines()[-1].strip()
-        raise ValueError(f"checkpoint does not match the model built from its config: {line}") from err
+        raise CheckpointError(f"checkpoint does not match the model built from its config: {line}") from err
     missing = [k for k in missing if not k.startswith(frozen_prefix)]
     if missing or unexpected:
-        raise ValueError(f"checkpoint does not match the model built from its config: missing {missing[:5]}, "
+        raise CheckpointError(f"checkpoint does not match the model built from its config: missing {missing[:5]}, "
                          f"unexpected {unexpected[:5]}; was it written by another version of mpi_data.model?")
 
 
@@ -129,7 +130,7 @@ def is_official_state(obj: object) -> bool:
 def _first(folder: Path, pattern: str, what: str) -> Path:
     found = sorted(folder.glob(pattern))
     if not found:
-        raise ValueError(f"{folder}: no {pattern} file ({what}); a released MPI checkpoint folder holds "
+        raise CheckpointError(f"{folder}: no {pattern} file ({what}); a released MPI checkpoint folder holds "
                          "MPI-<size>-state_dict.pt and MPI-<size>.json")
     return found[0]
 
@@ -150,7 +151,7 @@ def official_config(json_path: str | Path, text_encoder: str | None = None) -> M
                       mlp_ratio=model.get("mlp_ratio", 4.0),
                       text_encoder=text_encoder or model["language_model"])
     except (OSError, ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"{json_path} is not an official MPI run config (needs dataset.resolution and the "
+        raise CheckpointError(f"{json_path} is not an official MPI run config (needs dataset.resolution and the "
                          f"model section's encoder/decoder sizes and language_model): {err!r}") from err
     return ModelConfig(**fields)
 
@@ -164,7 +165,7 @@ def read_any_checkpoint(path: str | Path, text_encoder: str | None = None
     """
     path = Path(path)
     if not path.exists():
-        raise ValueError(f"{path}: no such file or folder")
+        raise CheckpointError(f"{path}: no such file or folder")
     pt = _first(path, "*.pt", "the state_dict") if path.is_dir() else path
     obj = load_checkpoint(pt)
     if is_official_state(obj):
@@ -172,10 +173,10 @@ def read_any_checkpoint(path: str | Path, text_encoder: str | None = None
         state = {k: v for k, v in strip_wrappers(obj).items() if k != LM_POSITION_IDS}
         return cfg, state, None
     if path.is_dir():
-        raise ValueError(f"{path} is a folder whose {pt.name} is not an official state_dict; a folder is read as a "
+        raise CheckpointError(f"{path} is a folder whose {pt.name} is not an official state_dict; a folder is read as a "
                          "released checkpoint, so name our checkpoint file itself (e.g. RUN/last.pt)")
     if not isinstance(obj, dict) or "model" not in obj or "model_config" not in obj:
-        raise ValueError(f"{pt} is not an MPI checkpoint: expected our dict with 'model' and 'model_config', or "
+        raise CheckpointError(f"{pt} is not an MPI checkpoint: expected our dict with 'model' and 'model_config', or "
                          "an official state_dict (a released folder with its .pt and .json)")
     cfg = ModelConfig.model_validate(obj["model_config"])
     if text_encoder:
@@ -195,7 +196,7 @@ def read_init_weights(path: str | Path, cfg: ModelConfig) -> tuple[dict[str, Ten
     ours, theirs = cfg.model_dump(exclude=ignore), found.model_dump(exclude=ignore)
     differ = [f"{name}={theirs[name]!r} (the run has {ours[name]!r})" for name in ours if ours[name] != theirs[name]]
     if differ:
-        raise ValueError(f"--init-from {path}: its architecture differs from the run's: {', '.join(differ)}; train "
+        raise CheckpointError(f"--init-from {path}: its architecture differs from the run's: {', '.join(differ)}; train "
                          "with the recipe of that model (pipelines/mpi-small.toml for MPI-Small, mpi-base.toml for "
                          "MPI-Base)")
     prefix = FROZEN_LM_PREFIX if cfg.arch == "official" else FROZEN_TEXT_PREFIX

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mpi_data.errors import UserError
 from mpi_data.io import write_bytes_atomic
 from mpi_data.report.sheet import contact_sheet, encode_png
 from mpi_data.shards.index import read_index
@@ -25,6 +26,6 @@ def inspect(out: Path | str, target: Path, n: int = 16, split: str | None = None
         if len(samples) >= n:
             break
     if not samples:
-        raise ValueError(f"{out} has no samples{f' in split {split}' if split else ''}")
+        raise UserError(f"{out} has no samples{f' in split {split}' if split else ''}")
     write_bytes_atomic(Path(target), encode_png(contact_sheet(samples)))
     return len(samples)

@@ -22,6 +22,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from mpi_data.config import one_line
+from mpi_data.errors import UserError
+from mpi_data.io import write_json_atomic
 from mpi_data.storage import StorageError, describe, is_url, location, normalize
 
 INDEX = "index.json"
@@ -29,11 +32,11 @@ FOLDERS = {"parquet": ("parquet", ".parquet"), "wds": ("wds", ".tar")}  # format
 NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 
 
-class BadIndex(ValueError):
+class BadIndex(UserError, ValueError):
     """index.json is missing, malformed, or names a path the build does not own."""
 
 
-class CorruptShard(ValueError):
+class CorruptShard(UserError, ValueError):
     """A shard or one of its samples is not what the index and the record say (one line: shard, sample, reason)."""
 
 
@@ -104,13 +107,6 @@ class BuildIndex(BaseModel):
         return ((self.recipe or {}).get("frames") or {}).get("variant", "keyframes")
 
 
-def _one_line(e: ValidationError) -> str:
-    first = e.errors()[0]
-    where = ".".join(str(p) for p in first["loc"]) or "top level"
-    more = f" (and {e.error_count() - 1} more)" if e.error_count() > 1 else ""
-    return f"{where}: {first['msg'].removeprefix('Value error, ')}{more}"
-
-
 def read_index(out: Path) -> BuildIndex:
     """The build's index, checked; `BadIndex` with one line naming the file and the bad entry otherwise."""
     return read_index_bytes(out)[0]
@@ -136,7 +132,7 @@ def read_index_bytes(out: Path | str) -> tuple[BuildIndex, bytes]:
     try:
         index = BuildIndex.model_validate(json.loads(data))
     except ValidationError as e:
-        raise BadIndex(f"{path}: {_one_line(e)}") from None
+        raise BadIndex(f"{path}: {one_line(e)}") from None
     except ValueError as e:
         raise BadIndex(f"{path}: {type(e).__name__}: {e}") from None
     for i, s in enumerate(index.shards):
@@ -159,3 +155,13 @@ def shard_path(out: Path | str, entry: ShardEntry):
     """Where a listed shard lives, confined to OUT (checked again: the folder may have changed since the read);
     a `UPath` when OUT is a URL."""
     return _confined(out, entry, f"{location(out) / INDEX}")
+
+
+def write_index(out: Path, index: dict) -> None:
+    """Write OUT's index, the commit point of a build (so last), atomically; it must read back as `BuildIndex`
+    (every reader's model), so a stage can never publish an index its readers refuse."""
+    try:
+        BuildIndex.model_validate(index)
+    except ValidationError as e:
+        raise ValueError(f"the index written to {out} does not read back: {one_line(e)}") from None
+    write_json_atomic(Path(out) / INDEX, index)

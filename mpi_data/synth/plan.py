@@ -23,6 +23,7 @@ import uuid
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from mpi_data.errors import UserError
 from mpi_data.synth import text as T
 from mpi_data.synth.barcode import BAND_BOTTOM
 from mpi_data.synth.pixels import BASE_PALETTE, NUM_OFFSETS, action_color, pixel_span
@@ -236,7 +237,7 @@ class Plan:
         return [(v, c, iv) for v in self.videos for c in v.clips for iv in c.intervals]
 
 
-class CapacityError(ValueError):
+class CapacityError(UserError, ValueError):
     pass
 
 

@@ -30,7 +30,6 @@ import json
 import logging
 import os
 import re
-import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
@@ -38,9 +37,10 @@ from typing import Any, Literal
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from mpi_data.config import load_config
 from mpi_data.eval.runner import MetaWorldConfig
 from mpi_data.io import write_text_atomic
-from mpi_data.train.config import ABLATIONS, TrainConfig, apply_ablation, load_train_config
+from mpi_data.train.config import ABLATIONS, TrainConfig, TrainError, apply_ablation, load_train_config
 from mpi_data.train.loop import LAST, LOSS_TERMS, METRICS, OnStep, read_metrics, train
 from mpi_data.train.probe import ProbeConfig, ProbeResult, probe
 
@@ -113,12 +113,7 @@ class AblationGrid(BaseModel):
 
 
 def load_grid(path: Path) -> AblationGrid:
-    with open(path, "rb") as f:
-        data = tomllib.load(f)
-    try:
-        return AblationGrid.model_validate(data)
-    except ValueError as err:
-        raise ValueError(f"{path}: {err}") from err
+    return load_config(AblationGrid, path)
 
 
 def final_losses(records: list[dict]) -> dict[str, float]:
@@ -208,7 +203,7 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
         if done.exists():
             recorded = json.loads(done.read_text())
             if recorded.get("config") != row["config"]:
-                raise ValueError(f"{done} was written for another config than the grid's run {run.name!r}; "
+                raise TrainError(f"{done} was written for another config than the grid's run {run.name!r}; "
                                  "delete that run folder to retrain it, or give the run a new name")
             if evaluate and master and recorded.get("metaworld", {}).get("config") != eval_settings:
                 _notify(on_run, run.name, index, len(configs), "evaluating")

@@ -17,13 +17,14 @@ flag names next to ordinary overrides, so the command line exposes every ablatio
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from mpi_data.config import ConfigError, load_config, validated
+from mpi_data.errors import UserError
 from mpi_data.loader.dataset import LoaderConfig
 from mpi_data.model.config import ModelConfig, mpi_base, mpi_small, mpi_tiny
 
@@ -32,6 +33,10 @@ Preset = Literal["tiny", "small", "base"]
 Frames = Literal["keyframes", "sequential"]
 LR_REFERENCE_BATCH = 256
 """The learning rate is `base_lr * effective_batch / 256` (the MAE / MPI scaling rule)."""
+
+
+class TrainError(UserError, ValueError):
+    """A run that cannot start or go on as asked (a bad resume, a build that does not fit the recipe)."""
 
 
 class TrainConfig(BaseModel):
@@ -127,7 +132,7 @@ class TrainConfig(BaseModel):
         """Micro-batches per optimiser step on each rank; raises when the effective batch does not divide."""
         per_step = self.loader.batch_size * world_size
         if self.effective_batch % per_step:
-            raise ValueError(f"effective_batch={self.effective_batch} is not divisible by batch_size x world size = "
+            raise TrainError(f"effective_batch={self.effective_batch} is not divisible by batch_size x world size = "
                              f"{self.loader.batch_size} x {world_size} = {per_step}; change effective_batch, "
                              "loader.batch_size or the number of processes")
         return self.effective_batch // per_step
@@ -169,14 +174,14 @@ def _language(value: Any) -> bool:
         return value
     if value in ("on", "off"):
         return value == "on"
-    raise ValueError(f"language={value!r}: use 'on' or 'off'")
+    raise ConfigError(f"language={value!r}: use 'on' or 'off'")
 
 
 def apply_ablation(cfg: TrainConfig, **flags: Any) -> TrainConfig:
     """`cfg` with the given ablation flags (names in `ABLATIONS`) applied; flags set to None are left alone."""
     unknown = sorted(set(flags) - set(ABLATIONS))
     if unknown:
-        raise ValueError(f"unknown ablation flag(s) {unknown}; the flags are {sorted(ABLATIONS)}")
+        raise ConfigError(f"unknown ablation flag(s) {unknown}; the flags are {sorted(ABLATIONS)}")
     data = cfg.model_dump(mode="json")
     for name, value in flags.items():
         if value is None:
@@ -185,47 +190,21 @@ def apply_ablation(cfg: TrainConfig, **flags: Any) -> TrainConfig:
             value = _language(value)
         *section, key = ABLATIONS[name].target.split(".")
         (data[section[0]] if section else data)[key] = value
-    return TrainConfig.model_validate(data)
+    return validated(TrainConfig, data)
 
 
 # ---- recipes --------------------------------------------------------------------------------------------------------
 
-def _set_path(data: dict, dotted: str, value: Any) -> None:
-    *parents, key = dotted.split(".")
-    node = data
-    for part in parents:
-        node = node.setdefault(part, {})
-        if not isinstance(node, dict):
-            raise ValueError(f"override {dotted!r}: {part!r} is not a section")
-    node[key] = value
-
-
 def load_train_config(path: Path | None, overrides: dict[str, Any] | None = None) -> TrainConfig:
-    """Read a TOML recipe (or the defaults when `path` is None) and apply `overrides`.
+    """Read a TOML recipe (or the defaults when `path` is None) and apply `overrides` (`config.load_config`).
 
-    Override keys are ablation flags (`p`, `decoder`, ... see `ABLATIONS`), top-level fields (`max_steps`), dotted
-    paths (`loader.batch_size`) or sections given as dicts (`{"model": {...}}`); None values are ignored, so a
-    command line can pass every option it has.
+    Override keys are ablation flags (`p`, `decoder`, ... see `ABLATIONS`, each set at its target), top-level fields
+    (`max_steps`) or dotted paths (`loader.batch_size`); None values are ignored, so a command line can pass every
+    option it has.
     """
-    data: dict[str, Any] = {}
-    if path is not None:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    flags: dict[str, Any] = {}
+    dotted = {}
     for key, value in (overrides or {}).items():
-        if value is None:
-            continue
-        if key in ABLATIONS:
-            flags[key] = value
-        elif isinstance(value, dict):
-            for sub, v in value.items():
-                if v is not None:
-                    _set_path(data, f"{key}.{sub}", v)
-        else:
-            _set_path(data, key, value)
-    try:
-        cfg = TrainConfig.model_validate(data)
-    except ValueError as err:
-        where = f"{path}: " if path is not None else ""
-        raise ValueError(f"{where}{err}") from err
-    return apply_ablation(cfg, **flags) if flags else cfg
+        if key in ABLATIONS and value is not None:
+            key, value = ABLATIONS[key].target, _language(value) if key == "language" else value
+        dotted[key] = value
+    return load_config(TrainConfig, path, dotted)

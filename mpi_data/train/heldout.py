@@ -24,6 +24,7 @@ from torch import Tensor, nn
 
 from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
 from mpi_data.model.losses import detection_loss, normalize_patches, patch_mse, patchify
+from mpi_data.train.config import TrainError
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,7 @@ def held_out_losses(model: nn.Module, shards: Path, split: str, loader: LoaderCo
     finally:
         model.train(was_training)
     if n == 0:
-        raise ValueError(f"split {split!r} of {shards} has no full batch of {cfg.batch_size}: nothing to score")
+        raise TrainError(f"split {split!r} of {shards} has no full batch of {cfg.batch_size}: nothing to score")
 
     def mean(key: str) -> float | None:
         return sums[key] / n if key in sums else None

@@ -63,7 +63,7 @@ from mpi_data.model.checkpoint import checkpoint_dict, load_checkpoint, load_int
 from mpi_data.model.text import load_tokenizer
 from mpi_data.shards.index import read_index
 from mpi_data.storage import normalize
-from mpi_data.train.config import TrainConfig
+from mpi_data.train.config import TrainConfig, TrainError
 from mpi_data.train.plot import draw_loss_curve
 
 logger = logging.getLogger(__name__)
@@ -134,7 +134,7 @@ class Processes:
 
 def _device(choice: str, local_rank: int) -> torch.device:
     if choice == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device='cuda' but no CUDA device is visible; use device='cpu' or 'auto'")
+        raise TrainError("device='cuda' but no CUDA device is visible; use device='cpu' or 'auto'")
     if choice == "cpu" or not torch.cuda.is_available():
         return torch.device("cpu")
     torch.cuda.set_device(local_rank)
@@ -152,7 +152,7 @@ def setup_processes(device: str = "auto") -> Processes:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     local = int(os.environ.get("LOCAL_RANK", str(rank)))
     if not 0 <= rank < world:
-        raise ValueError(f"RANK={rank} is outside WORLD_SIZE={world}; launch with torchrun or set both")
+        raise TrainError(f"RANK={rank} is outside WORLD_SIZE={world}; launch with torchrun or set both")
     dev = _device(device, local)
     owns = False
     if not dist.is_initialized():
@@ -175,10 +175,10 @@ def check_frames(shards: Path, frames: str) -> None:
     if variant == frames:
         return
     if frames == "sequential":
-        raise ValueError(f"frames='sequential' needs a build made by the sequential ingest variant (index.json "
+        raise TrainError(f"frames='sequential' needs a build made by the sequential ingest variant (index.json "
                          f"recipe.frames.variant == 'sequential'), but {shards} holds {variant!r} frames; point "
                          "--shards at a sequential build or drop --frames sequential")
-    raise ValueError(f"{shards} was built with frames variant {variant!r}, not keyframes; pass --frames {variant} "
+    raise TrainError(f"{shards} was built with frames variant {variant!r}, not keyframes; pass --frames {variant} "
                      "to train on it, or point --shards at a keyframes build")
 
 
@@ -196,7 +196,7 @@ def steps_per_epoch(stream: TripletStream, accumulation: int) -> int:
     counts = rank_batches(stream)
     steps = min(counts) // accumulation
     if steps == 0:
-        raise ValueError(f"an epoch has only {min(counts)} batch(es) on the smallest rank but one optimiser step "
+        raise TrainError(f"an epoch has only {min(counts)} batch(es) on the smallest rank but one optimiser step "
                          f"takes {accumulation}; lower loader.batch_size or effective_batch, use fewer workers "
                          "or ranks, or add data")
     return steps
@@ -236,7 +236,7 @@ def read_run_checkpoint(path: Path) -> dict:
     ckpt = load_checkpoint(path)
     missing = [k for k in ("model", "model_config", "optimizer", "step", "loader", "config") if k not in ckpt]
     if missing:
-        raise ValueError(f"{path} is not a training checkpoint (missing {missing}); resume needs a last.pt "
+        raise TrainError(f"{path} is not a training checkpoint (missing {missing}); resume needs a last.pt "
                          "written by mpi_data.train")
     return ckpt
 
@@ -248,10 +248,10 @@ def _check_resumable(cfg: TrainConfig, ckpt: dict, world_size: int, path: Path) 
         (c.get("loader") or {}).pop("on_corrupt", None)
     differ = [k for k in RESUME_MUST_MATCH if saved.get(k) != now.get(k)]
     if differ:
-        raise ValueError(f"{path} was written with other settings for {differ}; resume with the run's own "
+        raise TrainError(f"{path} was written with other settings for {differ}; resume with the run's own "
                          f"config ({CONFIG} in the run folder) or start a new run folder")
     if int(ckpt.get("world_size", 1)) != world_size:
-        raise ValueError(f"{path} was written by {ckpt.get('world_size')} process(es), this run has {world_size}; "
+        raise TrainError(f"{path} was written by {ckpt.get('world_size')} process(es), this run has {world_size}; "
                          "resume with the same number of processes (the data split and accumulation depend on it)")
 
 
@@ -314,13 +314,13 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
            on_batch: Callable[[dict], None] | None, procs: Processes, init_from: Path | None = None) -> TrainResult:
     rank, world, device = procs.rank, procs.world_size, procs.device
     if resume and init_from is not None:
-        raise ValueError("--init-from starts a new run and --resume continues one: pass only one of them")
+        raise TrainError("--init-from starts a new run and --resume continues one: pass only one of them")
     accumulation = cfg.accumulation_steps(world)
     last_path = run_dir / LAST
     if resume and not last_path.exists():
-        raise FileNotFoundError(f"{last_path} not found: nothing to resume; run without --resume to start")
+        raise TrainError(f"{last_path} not found: nothing to resume; run without --resume to start")
     if not resume and last_path.exists():
-        raise FileExistsError(f"{run_dir} already holds a run ({LAST}); pass --resume to continue it or choose "
+        raise TrainError(f"{run_dir} already holds a run ({LAST}); pass --resume to continue it or choose "
                               "another run folder")
     if procs.distributed:
         dist.barrier()  # every rank has looked at run_dir before rank 0 writes to it
@@ -451,7 +451,7 @@ def _accumulate(model: torch.nn.Module, batches: Iterator[dict], accumulation: i
         batch = next(batches, None)
         if batch is None:
             if corrupt:
-                raise ValueError(f"the loader ran short of this epoch's batches after {len(corrupt)} corrupt "
+                raise TrainError(f"the loader ran short of this epoch's batches after {len(corrupt)} corrupt "
                                  f"sample(s) were skipped (first: {corrupt[0]}); repair or rebuild the shards "
                                  "(`mpi-data validate` lists every damaged one)")
             raise RuntimeError(f"the loader ran out after {micro} of {accumulation} micro-batches: the steps per "

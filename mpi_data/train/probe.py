@@ -34,6 +34,7 @@ from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
 from mpi_data.model import Encoder, load_encoder
 from mpi_data.model.losses import box_cxcywh_to_xyxy
 from mpi_data.shards.index import read_index
+from mpi_data.train.config import TrainError
 
 logger = logging.getLogger(__name__)
 
@@ -174,7 +175,7 @@ def probe(checkpoint: Path, shards: Path, cfg: ProbeConfig | None = None) -> Pro
     """Fit the where-to-interact probe on the frozen encoder of `checkpoint` and score it; see the module docstring."""
     cfg = cfg or ProbeConfig()
     if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device='cuda' but no CUDA device is visible; use device='cpu' or 'auto'")
+        raise TrainError("device='cuda' but no CUDA device is visible; use device='cpu' or 'auto'")
     device = torch.device("cuda" if cfg.device != "cpu" and torch.cuda.is_available() else "cpu")
     val_split = cfg.val_split
     if val_split == "auto":
@@ -187,12 +188,12 @@ def probe(checkpoint: Path, shards: Path, cfg: ProbeConfig | None = None) -> Pro
         x_train, y_train = x_train[~held], y_train[~held]
         val_source = f"{HOLDOUT:.0%} of {cfg.train_split} held out (seen in pre-training)"
         if len(x_val) == 0:
-            raise ValueError(f"the held-out share of {cfg.train_split} is empty; the build needs more samples")
+            raise TrainError(f"the held-out share of {cfg.train_split} is empty; the build needs more samples")
     else:
         x_val, y_val, _ = split_features(encoder, shards, val_split, cfg, device)
         val_source = val_split
     if len(x_train) < 2:
-        raise ValueError(f"the {cfg.train_split} split has {len(x_train)} sample(s); the probe needs at least 2")
+        raise TrainError(f"the {cfg.train_split} split has {len(x_train)} sample(s); the probe needs at least 2")
     ridge = cfg.ridge if cfg.ridge is not None else choose_ridge(x_train, y_train, cfg.folds)
     head = fit_ridge(x_train, y_train, ridge)
     mean_iou, ap50 = scores(predict(x_val, head), y_val)

@@ -9,7 +9,7 @@ from pydantic import ValidationError
 
 from mpi_data.autolabel import AutolabelConfig, Failure, in_fraction, select_caption
 from mpi_data.autolabel.captions import clean_caption, load_template, readable, with_auto_caption
-from mpi_data.autolabel.config import model_folder_name
+from mpi_data.autolabel.config import AutolabelError, model_folder_name
 from mpi_data.records import Text
 
 REPO = Path(__file__).resolve().parents[2]
@@ -58,7 +58,7 @@ def test_template_errors(tmp_path):
     (tmp_path / "bad.txt").write_text("Describe {object} in {frames}")
     with pytest.raises(ValueError, match="unknown placeholder"):
         load_template(tmp_path / "bad.txt")
-    with pytest.raises(FileNotFoundError, match="--prompt"):
+    with pytest.raises(AutolabelError, match="--prompt"):
         load_template(tmp_path / "missing.txt")
     (tmp_path / "braces.txt").write_text("Answer as JSON {{\"caption\": ...}} about the {noun}")
     rendered = load_template(tmp_path / "braces.txt").render("pair", "cup", None)

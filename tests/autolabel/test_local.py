@@ -12,10 +12,11 @@ from pathlib import Path
 
 import pytest
 
-from mpi_data.autolabel import AutolabelConfig, OutputExists, autolabel, in_fraction
+from mpi_data.autolabel import AutolabelConfig, autolabel, in_fraction
 from mpi_data.autolabel.backend import Answer, CaptionRequest
 from mpi_data.autolabel.captions import Failure
 from mpi_data.autolabel.local import TransformersCaptioner
+from mpi_data.outputs import OutputExists
 from mpi_data.records import TripletRecord
 from mpi_data.shards.index import BadIndex
 from mpi_data.shards.read import read_parquet_shard, read_wds_shard

@@ -15,7 +15,8 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from mpi_data.autolabel import AutolabelConfig, OutputExists, autolabel
+from mpi_data.autolabel import AutolabelConfig, autolabel
+from mpi_data.outputs import OutputExists
 from mpi_data.shards.index import BadIndex, read_index
 from mpi_data.shards.validate import validate
 from mpi_data.storage import files_under, location, staging
@@ -95,7 +96,7 @@ def test_the_folder_checks_hold_for_a_bucket_prefix(source, s3, server, staged):
     upload_folder(source, src)
     out = f"{s3.bucket()}/labelled"
     first = autolabel(_cfg(src, out, server)).lineage["autolabel"]
-    with pytest.raises(OutputExists, match=rf"^{out} holds another build; pass overwrite"):
+    with pytest.raises(OutputExists, match=rf"^{out} holds a build of another config or parent; pass --overwrite"):
         autolabel(_cfg(src, out, server, mode="add"))
     before = len(server.requests)
     added = autolabel(_cfg(src, out, server, mode="add", overwrite=True))
@@ -107,10 +108,10 @@ def test_the_folder_checks_hold_for_a_bucket_prefix(source, s3, server, staged):
     other = f"{s3.bucket()}/mine"
     fs, path = fsspec.core.url_to_fs(other)
     fs.pipe_file(f"{path}/notes.txt", b"keep me")
-    with pytest.raises(OutputExists, match=rf"^{other} is not empty: choose a new folder"):
-        autolabel(_cfg(src, other, server))
-    autolabel(_cfg(src, other, server, overwrite=True))
-    assert _remote_files(other)["notes.txt"] == b"keep me" and validate(other).ok
+    for overwrite in (False, True):  # --overwrite replaces a build of ours, never what someone else put there
+        with pytest.raises(OutputExists, match=rf"^{other} is not empty and holds no mpi-data build \(notes.txt"):
+            autolabel(_cfg(src, other, server, overwrite=overwrite))
+    assert _remote_files(other) == {"notes.txt": b"keep me"}
 
     with pytest.raises(ValueError, match="would hold or replace the source"):
         autolabel(_cfg(src, src.rsplit("/", 1)[0], server))

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from mpi_data.eval.metaworld import EvalError
 from mpi_data.eval.observations import PIXELS_SIZE, make_observer
 from mpi_data.model import PaperMPI, load_encoder, mpi_tiny, save_checkpoint
 from mpi_data.train.config import load_train_config
@@ -65,9 +66,9 @@ def test_reference_rows(frames, states, tmp_path):
 
 
 def test_bad_specs_are_named(tmp_path):
-    with pytest.raises(FileNotFoundError, match="encoder 'nope.pt': no such checkpoint"):
+    with pytest.raises(EvalError, match="encoder 'nope.pt': no such checkpoint"):
         make_observer("nope.pt", tmp_path)
-    with pytest.raises(FileNotFoundError, match="no training recipe at missing.toml"):
+    with pytest.raises(EvalError, match="no training recipe at missing.toml"):
         make_observer("random:missing.toml", tmp_path)
     junk = tmp_path / "junk.pt"
     torch.save({"weights": 1}, junk)

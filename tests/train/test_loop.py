@@ -12,7 +12,7 @@ import torch
 
 from mpi_data.loader.dataset import LoaderConfig, TripletStream
 from mpi_data.model import load_encoder
-from mpi_data.train.config import apply_ablation, load_train_config
+from mpi_data.train.config import TrainError, apply_ablation, load_train_config
 from mpi_data.train.loop import (
     Schedule,
     lr_at,
@@ -137,10 +137,10 @@ def test_resume_continues_exactly(tiny_train, toy_build, tmp_path, stop, steps, 
 
 def test_existing_runs_are_not_overwritten_and_resume_checks_the_config(tiny_train, toy_build, tmp_path):
     run = tmp_path / "run"
-    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+    with pytest.raises(TrainError, match="nothing to resume"):
         train(tiny_train(), toy_build, run, resume=True)
     train(tiny_train(max_steps=1), toy_build, run)
-    with pytest.raises(FileExistsError, match="--resume"):
+    with pytest.raises(TrainError, match="--resume"):
         train(tiny_train(max_steps=1), toy_build, run)
     with pytest.raises(ValueError, match="'loader'"):
         train(tiny_train(max_steps=2, loader={"batch_size": 2}), toy_build, run, resume=True)

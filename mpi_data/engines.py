@@ -1,0 +1,162 @@
+"""Where independent tasks run: `run_tasks(fn, jobs, on_result, ...)`, one signature for a local process pool and
+for Ray, knowing nothing of what the tasks do.
+
+`fn(job)` runs in a worker (a pool process, a Ray task on some node) and returns a picklable result;
+`on_result(job, result)` runs in the calling process as each result arrives, in completion order, so whatever the
+caller keeps (files it writes, totals, progress) is written by one process. A run stops at its first error, with
+nothing left running: Ctrl-C, an error in `on_result`, or a failed task stops every worker at once (the pool's
+processes are killed, Ray's outstanding tasks are cancelled).
+
+Errors, the same on both engines: an exception raised by `fn` becomes `TaskFailed`, whose message names the job
+(`<what> of <name(job)> failed: <the exception's repr>`), chained to the exception itself. On the local engine an
+`OSError` of `fn` is raised as itself instead (a failed write: the caller names the path it could not write). A pool
+process that dies (killed, out of memory) is `TaskFailed` too; a Ray worker that dies is rerun by Ray
+(`ray_engine.TASK_RETRIES`), and past that is `TaskFailed` naming the job, `... failed on the cluster: <Ray's first
+line>`. Ray itself (`ray_engine.RayUnavailable`: not installed, a cluster that refuses this client) is raised as is.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import threading
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from multiprocessing import get_context
+from typing import Literal, TypeVar
+
+from mpi_data.errors import UserError
+
+J = TypeVar("J")
+R = TypeVar("R")
+
+_IN_POOL_WORKER = False  # set in the pool's processes by `_worker_init`
+
+
+class TaskFailed(UserError):
+    """A task's function failed (or its worker died past what the engine retries); the message names the job."""
+
+
+def in_pool_worker() -> bool:
+    """Whether this process is a worker of the local pool, one of several sharing the cores (a task then uses one
+    thread), rather than the calling process running the tasks one after another itself."""
+    return _IN_POOL_WORKER
+
+
+def run_tasks(
+    fn: Callable[[J], R],
+    jobs: Iterable[J],
+    on_result: Callable[[J, R], None],
+    *,
+    engine: Literal["local", "ray"] = "local",
+    workers: int | None = None,
+    ray_address: str | None = None,
+    what: str = "task",
+    name: Callable[[J], str] = str,
+    preload: Sequence[str] | None = None,
+) -> None:
+    """`fn(job)` for every job on `engine`, `on_result(job, result)` here as each result arrives; no jobs, nothing
+    starts.
+
+    ``engine="local"``: ``workers`` processes (None = one per core) forked from a fork server that has imported
+    ``preload`` (default: the module of ``fn``), so a worker starts with the heavy modules loaded; with one worker
+    or one job, ``fn`` runs in this process, without a pool. ``fn`` must be a module-level function and jobs and
+    results picklable. ``engine="ray"``: one Ray task per job on the cluster at ``ray_address`` (None = a local Ray
+    for the run), ``workers`` the most in flight (None = twice the cluster's CPUs); see `ray_engine.run_tasks`.
+    ``what`` and ``name(job)`` make the message of `TaskFailed` (see the module docstring for the errors)."""
+    jobs = list(jobs)
+    if not jobs:
+        return
+
+    def failed(job: J, cause: BaseException | str) -> TaskFailed:
+        if isinstance(cause, BaseException):
+            return TaskFailed(f"{what} of {name(job)} failed: {cause!r}")
+        return TaskFailed(f"{what} of {name(job)} failed on the cluster: {cause}")
+
+    if engine == "ray":
+        from mpi_data import ray_engine
+
+        ray_engine.run_tasks(fn, jobs, on_result, address=ray_address, in_flight=workers, failed=failed)
+    elif engine != "local":
+        raise ValueError(f"engine {engine!r}: one of 'local', 'ray'")
+    elif (workers or os.cpu_count() or 1) == 1 or len(jobs) == 1:
+        for job in jobs:
+            try:
+                result = fn(job)
+            except OSError:
+                raise
+            except Exception as e:
+                raise failed(job, e) from e
+            on_result(job, result)
+    else:
+        _run_pool(fn, jobs, on_result, workers or os.cpu_count() or 1, failed, what,
+                  [fn.__module__] if preload is None else list(preload))
+
+
+# ---- the local engine ----------------------------------------------------------------------------------------------
+
+def _run_pool(fn: Callable[[J], R], jobs: list[J], on_result: Callable[[J, R], None], workers: int,
+              failed: Callable[[J, BaseException], TaskFailed], what: str, preload: list[str]) -> None:
+    ctx = get_context("forkserver")  # workers fork from a clean server with the modules already imported
+    ctx.set_forkserver_preload(preload)
+    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init,
+                               initargs=(dict(os.environ),))
+    try:
+        with _deferred_sigint():  # workers start during the submits: stop only once all are known
+            futures = {pool.submit(fn, job): job for job in jobs}
+        for fut in as_completed(futures):
+            job = futures[fut]
+            on_result(job, _result(fut, job, failed, what))
+        pool.shutdown()
+    except BaseException:
+        _stop(pool)  # an error or Ctrl-C: no worker goes on running
+        raise
+
+
+def _result(fut: Future, job, failed: Callable, what: str):
+    try:
+        return fut.result()
+    except OSError:
+        raise  # a failed write: the caller names the path
+    except BrokenProcessPool as e:  # which job's process died is not known: every job in flight reports it
+        raise TaskFailed(f"{what} failed: a worker process died (killed, or out of memory)") from e
+    except Exception as e:
+        raise failed(job, e) from e
+
+
+@contextlib.contextmanager
+def _deferred_sigint() -> Iterator[None]:
+    """Hold a Ctrl-C that comes during the block and raise it after (main thread only: signals are handled there)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started and kill the workers now (what they were writing should be a temporary file)."""
+    procs = list((pool._processes or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.join(timeout=2)
+
+
+def _worker_init(environ: dict[str, str]) -> None:
+    """A worker forks from the fork server, which keeps the environment of the moment it started: take the
+    parent's of now (object-store credentials and endpoints set since then, for instance)."""
+    global _IN_POOL_WORKER
+    _IN_POOL_WORKER = True
+    os.environ.clear()
+    os.environ.update(environ)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the pool
