@@ -85,6 +85,12 @@ def _settings(model, args: dict, sections: tuple[str, ...] = ()) -> dict:
     return out
 
 
+def _robot_opt(name: str, note: str = ""):
+    from mpi_data.synth.robot import RobotWorldConfig
+
+    return _opt(RobotWorldConfig, name, note=note)
+
+
 def _ingest_opt(dotted: str, *flags: str, note: str = ""):
     return _opt(Recipe, dotted, *flags, note=note)
 
@@ -109,6 +115,26 @@ def synth(
                                           "texture": texture})
     with Bars() as bars:
         truth = generate(cfg, progress=bars.update)
+    console.print(f"wrote {root} (ground truth: {truth})")
+
+
+@app.command("synth-robot")
+def synth_robot(
+    root: Annotated[Path, typer.Argument(metavar="ROOT", help="folder to write the Ego4D-format root into")],
+    tasks: Annotated[str | None, _robot_opt("tasks", ", comma separated")] = None,
+    episodes: Annotated[int | None, _robot_opt("episodes")] = None,
+    noise: Annotated[float | None, _robot_opt("noise")] = None,
+    seed: Annotated[int | None, _robot_opt("seed")] = None,
+    camera: Annotated[str | None, _robot_opt("camera")] = None,
+    size: Annotated[int | None, _robot_opt("size")] = None,
+) -> None:
+    """Write a robot-interaction root in Ego4D format: Meta-World scripted episodes, contact from the physics."""
+    args = dict(locals(), root=str(root))
+    from mpi_data.synth.robot import RobotWorldConfig, write_robot_world
+
+    cfg = load_config(RobotWorldConfig, None, _settings(RobotWorldConfig, args))
+    with Bars() as bars:
+        truth = write_robot_world(cfg, progress=bars.update)
     console.print(f"wrote {root} (ground truth: {truth})")
 
 

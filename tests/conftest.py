@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -119,3 +120,17 @@ def hf_cache(tmp_path_factory) -> Path:
     (repo / "refs").mkdir()
     (repo / "refs" / "main").write_text(revision)
     return cache
+
+
+@pytest.fixture(scope="session")
+def metaworld():
+    """The imported `metaworld` module, for the evaluation's and the robot world's tests. Where headless rendering
+    cannot start they skip with the reason, except on CI, where such a machine fails them."""
+    from mpi_data.eval.metaworld import RenderingUnavailable, import_metaworld
+
+    try:
+        return import_metaworld()
+    except RenderingUnavailable as err:
+        if os.environ.get("CI"):
+            raise
+        pytest.skip(f"Meta-World cannot render here: {err}")

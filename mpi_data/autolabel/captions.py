@@ -77,7 +77,7 @@ def load_template(path: Path) -> Template:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise AutolabelError(f"prompt template {path}: {e}; pass --prompt with a template file "
-                                "(see pipelines/autolabel-prompt.txt)") from e
+                             "(see pipelines/autolabel-prompt.txt)") from e
     try:
         fields = [f for _, f, spec, conv in string.Formatter().parse(text) if f is not None]
     except ValueError as e:

@@ -189,7 +189,7 @@ def _read_parent(src: Path | str) -> tuple[dict, str]:
     index = json.loads(data)
     if not checked.shards:
         raise AutolabelError(f"{src} has no shards (a --manifest-only build?): autolabel needs the stored images; "
-                         "build the dataset with frames first")
+                             "build the dataset with frames first")
     for name in (MANIFEST, REJECTS):
         if not (location(src) / name).exists():
             raise AutolabelError(f"{location(src) / name} is missing; run `mpi-data validate {src}`")
@@ -203,7 +203,8 @@ def _check_paths(src: Path | str, out: Path | str) -> None:
         s, o = src.resolve(), out.resolve()
         same = s == o or s.is_relative_to(o)
     if same:
-        raise AutolabelError(f"out {out} would hold or replace the source {src}: choose a new folder for the new version")
+        raise AutolabelError(f"out {out} would hold or replace the source {src}: choose a new folder for the new "
+                             "version")
 
 
 def _lineage_key(index: dict) -> dict:
@@ -253,7 +254,7 @@ def _shard_groups(index: dict) -> list[_Group]:
         lists = [v for (s, _), v in sorted(by_split_fmt.items()) if s == split]
         if len({len(v) for v in lists}) != 1:
             raise AutolabelError(f"split {split}: formats list different shard counts in index.json; run "
-                             "`mpi-data validate` on the source")
+                                 "`mpi-data validate` on the source")
         groups += [_Group(split, tuple(es)) for es in zip(*lists, strict=True)]
     return groups
 

@@ -103,7 +103,7 @@ def check_tasks(tasks: Iterable[str]) -> None:
     unknown = [t for t in tasks if t not in ALL_V3_ENVIRONMENTS]
     if unknown:
         raise EvalError(f"unknown Meta-World task(s) {unknown}: use v3 names such as {', '.join(PAPER_TASKS)} "
-                         f"(all {len(ALL_V3_ENVIRONMENTS)}: metaworld.env_dict.ALL_V3_ENVIRONMENTS)")
+                        f"(all {len(ALL_V3_ENVIRONMENTS)}: metaworld.env_dict.ALL_V3_ENVIRONMENTS)")
     unscripted = [t for t in tasks if t not in ENV_POLICY_MAP]
     if unscripted:
         raise EvalError(f"Meta-World task(s) {unscripted} have no scripted policy to demonstrate them")

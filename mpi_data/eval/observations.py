@@ -72,7 +72,7 @@ def random_checkpoint(recipe: Path, folder: Path) -> Path:
 def make_observer(spec: str, work: Path, device: str = "cpu") -> Observer:
     """The observer of an encoder spec (see the module docstring); `work` holds random-init checkpoints.
 
-    Raises ValueError or FileNotFoundError naming the spec when it cannot be loaded.
+    Raises `EvalError` naming the spec when it cannot be loaded.
     """
     if spec == "state":
         return Observer(spec, False, lambda frames, states: states.astype(np.float32))
@@ -87,7 +87,7 @@ def make_observer(spec: str, work: Path, device: str = "cpu") -> Observer:
         checkpoint = Path(spec)
         if not checkpoint.exists():
             raise EvalError(f"encoder {spec!r}: no such checkpoint; give a checkpoint file, "
-                                    f"{' or '.join(REFERENCE)}, or random:RECIPE.toml")
+                            f"{' or '.join(REFERENCE)}, or random:RECIPE.toml")
     try:
         encode = frozen_encoder(checkpoint, device)
     except (ValueError, OSError, RuntimeError) as err:

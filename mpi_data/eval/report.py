@@ -60,7 +60,17 @@ def render_table(result: dict) -> str:
         f"Scripted demonstrations that succeeded: {demos}.",
         PROTOCOL.format(camera=cfg["camera"], size=cfg["image_size"], quality=cfg["quality"], steps=cfg["bc"]["steps"]),
     ]
-    return "\n".join(["# Meta-World success", "", *lines, *notes]) + "\n"
+    paired = []
+    if result.get("paired"):
+        paired = ["", "## Paired differences", "", "| a − b | mean success difference [95 % CI] | McNemar p | "
+                  "episodes only a / only b won |", "|---|---|---|---|"]
+        paired += [f"| `{p['a']}` − `{p['b']}` | {p['diff']:+.3f} [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}] | "
+                   f"{p['p_mcnemar']:.3g} | {p['a_only']} / {p['b_only']} |" for p in result["paired"]]
+        paired.append("")
+        paired.append("Same tasks, positions and BC seeds for every encoder, so rows differ episode by episode: the "
+                      "difference is the mean over tasks, its interval a bootstrap that resamples whole seeds and "
+                      "whole positions within each task; McNemar's exact test counts the discordant episodes.")
+    return "\n".join(["# Meta-World success", "", *lines, *notes, *paired]) + "\n"
 
 
 def draw_success_chart(result: dict, path: Path) -> Path:

@@ -39,6 +39,7 @@ from mpi_data.eval.metaworld import (
     rollout,
 )
 from mpi_data.eval.observations import Observer, make_observer
+from mpi_data.eval.stats import paired_difference
 from mpi_data.io import write_bytes_atomic
 
 Progress = Callable[[str, int, int], None]
@@ -65,7 +66,9 @@ class MetaWorldConfig(BaseModel):
     quality: Quality = Field("fast", description="rendering: fast (no shadows, no multisampling; about 7x less CPU "
                              "in software) or full (Meta-World's scene as it is)")
     horizon: int = Field(500, ge=1, le=500, description="evaluation episode length in steps (Meta-World: 500)")
-    benchmark_seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of MT1's 50 start positions per task")
+    benchmark_seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of MT1's 50 start positions per task: 0 "
+                                "for reported results; tune any setting (BC steps, learning rate, feature layer) on "
+                                "another seed, whose positions are all different, never on 0")
     bc: BCConfig = Field(default_factory=BCConfig, description="policy head and its training")
     device: str = Field("cpu", min_length=1, description="torch device of the frozen encoders")
 
@@ -156,7 +159,7 @@ def _evaluate_task(world: TaskWorld, demos: list[Demo], observer: Observer, cfg:
     features = np.concatenate([observer.encode(d.frames if observer.frames else None, d.states) for d in demos])
     actions = np.concatenate([d.actions for d in demos])
     positions = range(POSITIONS - cfg.episodes, POSITIONS)
-    per_seed, steps = [], []
+    per_seed, outcomes, steps = [], [], []
     for seed in range(cfg.seeds):
         policy = train_bc(features, actions, cfg.bc, seed)
 
@@ -164,17 +167,20 @@ def _evaluate_task(world: TaskWorld, demos: list[Demo], observer: Observer, cfg:
             frames = None if frame is None else frame[None]
             return policy.act(observer.encode(frames, state[None])[0])
 
-        wins = 0
+        wins, won = 0, []
         for i, position in enumerate(positions):
             success, n = rollout(world, position, act, cfg.horizon, observer.frames)
             wins += success
+            won.append(bool(success))
             steps.append(n)
             if progress is not None:
                 progress(phase, seed * cfg.episodes + i + 1, cfg.seeds * cfg.episodes)
         per_seed.append(wins)
+        outcomes.append(won)
     cpu_s, wall_s = time.process_time() - cpu, time.perf_counter() - wall
     row["tasks"][world.task] = {**score(sum(per_seed), cfg.seeds * cfg.episodes), "per_seed": per_seed,
-                                "positions": [positions[0], positions[-1]], "mean_steps": float(np.mean(steps)),
+                                "outcomes": outcomes, "positions": [positions[0], positions[-1]],
+                                "mean_steps": float(np.mean(steps)),
                                 "feature_dim": int(features.shape[1]), "train_pairs": int(len(features)),
                                 "cpu_s": cpu_s, "wall_s": wall_s}
     row["cpu_s"] += cpu_s
@@ -185,6 +191,10 @@ def _summarise(result: dict) -> None:
     for row in result["encoders"].values():
         tasks = row["tasks"].values()
         row["mean"] = score(sum(t["successes"] for t in tasks), sum(t["trials"] for t in tasks)) if tasks else None
+    rows = list(result["encoders"].items())
+    result["paired"] = [
+        {"a": na, "b": nb, **paired_difference(*({t: v["outcomes"] for t, v in r["tasks"].items()} for r in (ra, rb)))}
+        for i, (na, ra) in enumerate(rows) for nb, rb in rows[i + 1:] if set(ra["tasks"]) & set(rb["tasks"])]
 
 
 def write_outputs(result: dict, out: Path) -> None:

@@ -112,7 +112,7 @@ def load_into(module: nn.Module, state: dict[str, Tensor], frozen_prefix: str) -
     missing = [k for k in missing if not k.startswith(frozen_prefix)]
     if missing or unexpected:
         raise CheckpointError(f"checkpoint does not match the model built from its config: missing {missing[:5]}, "
-                         f"unexpected {unexpected[:5]}; was it written by another version of mpi_data.model?")
+                              f"unexpected {unexpected[:5]}; was it written by another version of mpi_data.model?")
 
 
 OFFICIAL_MARKER = "patch2embed.proj.weight"
@@ -131,7 +131,7 @@ def _first(folder: Path, pattern: str, what: str) -> Path:
     found = sorted(folder.glob(pattern))
     if not found:
         raise CheckpointError(f"{folder}: no {pattern} file ({what}); a released MPI checkpoint folder holds "
-                         "MPI-<size>-state_dict.pt and MPI-<size>.json")
+                              "MPI-<size>-state_dict.pt and MPI-<size>.json")
     return found[0]
 
 
@@ -152,7 +152,7 @@ def official_config(json_path: str | Path, text_encoder: str | None = None) -> M
                       text_encoder=text_encoder or model["language_model"])
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise CheckpointError(f"{json_path} is not an official MPI run config (needs dataset.resolution and the "
-                         f"model section's encoder/decoder sizes and language_model): {err!r}") from err
+                              f"model section's encoder/decoder sizes and language_model): {err!r}") from err
     return ModelConfig(**fields)
 
 
@@ -174,10 +174,10 @@ def read_any_checkpoint(path: str | Path, text_encoder: str | None = None
         return cfg, state, None
     if path.is_dir():
         raise CheckpointError(f"{path} is a folder whose {pt.name} is not an official state_dict; a folder is read as a "
-                         "released checkpoint, so name our checkpoint file itself (e.g. RUN/last.pt)")
+                              "released checkpoint, so name our checkpoint file itself (e.g. RUN/last.pt)")
     if not isinstance(obj, dict) or "model" not in obj or "model_config" not in obj:
         raise CheckpointError(f"{pt} is not an MPI checkpoint: expected our dict with 'model' and 'model_config', or "
-                         "an official state_dict (a released folder with its .pt and .json)")
+                              "an official state_dict (a released folder with its .pt and .json)")
     cfg = ModelConfig.model_validate(obj["model_config"])
     if text_encoder:
         cfg = cfg.model_copy(update={"text_encoder": text_encoder})
@@ -196,8 +196,8 @@ def read_init_weights(path: str | Path, cfg: ModelConfig) -> tuple[dict[str, Ten
     ours, theirs = cfg.model_dump(exclude=ignore), found.model_dump(exclude=ignore)
     differ = [f"{name}={theirs[name]!r} (the run has {ours[name]!r})" for name in ours if ours[name] != theirs[name]]
     if differ:
-        raise CheckpointError(f"--init-from {path}: its architecture differs from the run's: {', '.join(differ)}; train "
-                         "with the recipe of that model (pipelines/mpi-small.toml for MPI-Small, mpi-base.toml for "
-                         "MPI-Base)")
+        raise CheckpointError(f"--init-from {path}: its architecture differs from the run's: {', '.join(differ)}; "
+                              "train with the recipe of that model (pipelines/mpi-small.toml for MPI-Small, "
+                              "mpi-base.toml for MPI-Base)")
     prefix = FROZEN_LM_PREFIX if cfg.arch == "official" else FROZEN_TEXT_PREFIX
     return state, any(k.startswith(prefix) for k in state)

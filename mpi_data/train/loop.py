@@ -321,7 +321,7 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
         raise TrainError(f"{last_path} not found: nothing to resume; run without --resume to start")
     if not resume and last_path.exists():
         raise TrainError(f"{run_dir} already holds a run ({LAST}); pass --resume to continue it or choose "
-                              "another run folder")
+                         "another run folder")
     if procs.distributed:
         dist.barrier()  # every rank has looked at run_dir before rank 0 writes to it
 

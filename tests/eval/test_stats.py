@@ -1,0 +1,53 @@
+"""The paired comparison of two encoders: the point difference, its bootstrap interval and McNemar's test."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mpi_data.eval.stats import paired_difference
+
+
+def _outcomes(rng, p: float, seeds: int = 3, positions: int = 25) -> list[list[bool]]:
+    return (rng.random((seeds, positions)) < p).tolist()
+
+
+def test_identical_rows_differ_by_nothing():
+    rng = np.random.default_rng(0)
+    a = {"t1": _outcomes(rng, 0.5), "t2": _outcomes(rng, 0.7)}
+    r = paired_difference(a, a)
+    assert r["diff"] == r["ci_low"] == r["ci_high"] == 0.0 and r["p_mcnemar"] == 1.0
+    assert r["a_only"] == r["b_only"] == 0 and r["tasks"] == ["t1", "t2"]
+
+
+def test_the_difference_is_the_mean_over_tasks_of_each_tasks_mean():
+    a = {"t1": [[True] * 10], "t2": [[True] * 5 + [False] * 5]}
+    b = {"t1": [[False] * 10], "t2": [[True] * 10]}
+    r = paired_difference(a, b)
+    assert r["diff"] == pytest.approx((1.0 + -0.5) / 2)
+    assert r["a_only"] == 10 and r["b_only"] == 5
+    assert r["ci_low"] <= r["diff"] <= r["ci_high"]
+    wins = paired_difference({"t": [[True] * 20]}, {"t": [[False] * 20]})
+    assert wins["diff"] == wins["ci_low"] == wins["ci_high"] == 1.0 and wins["p_mcnemar"] < 1e-5
+
+
+def test_the_interval_narrows_with_more_episodes_and_holds_its_coverage():
+    rng = np.random.default_rng(1)
+    few = paired_difference({"t": _outcomes(rng, 0.6, 1, 10)}, {"t": _outcomes(rng, 0.4, 1, 10)})
+    many = paired_difference({"t": _outcomes(rng, 0.6, 3, 50)}, {"t": _outcomes(rng, 0.4, 3, 50)})
+    assert many["ci_high"] - many["ci_low"] < few["ci_high"] - few["ci_low"]
+    # two encoders of the same skill: the interval holds 0 in about 95% of repeats
+    hits = 0
+    for i in range(100):
+        a = {f"t{k}": _outcomes(rng, 0.3 + 0.1 * k, 2, 25) for k in range(3)}
+        b = {f"t{k}": _outcomes(rng, 0.3 + 0.1 * k, 2, 25) for k in range(3)}
+        r = paired_difference(a, b, resamples=2000, seed=i)
+        hits += r["ci_low"] <= 0.0 <= r["ci_high"]
+    assert 85 <= hits <= 100
+
+
+def test_unpaired_outcomes_are_refused():
+    with pytest.raises(ValueError, match="not paired"):
+        paired_difference({"t": [[True, False]]}, {"t": [[True]]})
+    with pytest.raises(ValueError, match="no task"):
+        paired_difference({"t": [[True]]}, {"u": [[True]]})

@@ -1,0 +1,151 @@
+"""The robot-interaction world, checked on pixels: MuJoCo's own segmentation render says where the gripper and the
+object are, independently of the boxes' projection; the stored frames of an ingested build are compared with the
+frames the simulator rendered."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from mpi_data.eval.metaworld import PAPER_TASKS
+from mpi_data.ingest import ingest
+from mpi_data.records import IngestConfig, Recipe
+from mpi_data.shards.validate import validate
+from mpi_data.synth.robot import TASKS, RobotWorldConfig, subtree_geoms, visible, write_robot_world
+from tests.test_ingest import decode, samples_of
+
+TASKS_TRIED = ("door-open-v3", "push-v3")
+
+
+@pytest.fixture(scope="module")
+def world(metaworld, tmp_path_factory):
+    """A robot world of two tasks x two episodes, with the segmentation masks and the frames the simulator
+    rendered at every step."""
+    import mujoco
+
+    root = tmp_path_factory.mktemp("robot") / "root"
+    cfg = RobotWorldConfig(root=root, tasks=TASKS_TRIED, episodes=2)
+    seen: dict[tuple[str, int], dict[int, dict]] = {}
+
+    def observe(task, position, frame, w):
+        model = w.env.model
+        if not hasattr(w, "_masks_of"):
+            hand = set(visible(model, subtree_geoms(model, model.body("hand").id)))
+            obj = set(visible(model, subtree_geoms(model, model.body(TASKS[task].body).id)))
+            w._masks_of = (hand, obj)
+        hand, obj = w._masks_of
+        w.renderer.update_scene(w.env.data, camera=cfg.camera)
+        w.renderer.enable_segmentation_rendering()
+        seg = w.renderer.render()[::-1, ::-1]  # the corner camera's frames are rotated upright
+        w.renderer.disable_segmentation_rendering()
+        w.renderer.enable_depth_rendering()
+        depth = w.renderer.render()[::-1, ::-1].copy()
+        w.renderer.disable_depth_rendering()
+        ids = np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, seg[..., 0], -1)
+        fovy = model.cam_fovy[model.camera(cfg.camera).id]
+        seen.setdefault((task, position), {})[frame] = {
+            "hand": np.isin(ids, list(hand)), "object": np.isin(ids, list(obj)), "rgb": w.frame(),
+            "points": _points(depth, fovy)}
+
+    truth = json.loads(write_robot_world(cfg, observer=observe).read_text())
+    return root, truth, seen
+
+
+def _bbox(mask: np.ndarray) -> tuple[float, float, float, float]:
+    ys, xs = np.nonzero(mask)
+    return xs.min(), ys.min(), xs.max() + 1 - xs.min(), ys.max() + 1 - ys.min()
+
+
+def _inside(mask: np.ndarray, box) -> float:
+    x, y, w, h = box
+    ys, xs = np.nonzero(mask)
+    return float(np.mean((xs >= x - 1) & (xs < x + w + 1) & (ys >= y - 1) & (ys < y + h + 1)))
+
+
+def _points(depth: np.ndarray, fovy: float) -> np.ndarray:
+    """The depth image back-projected: the camera-frame 3D point (metres) each pixel shows, [H, W, 3]. (The image
+    is rotated by 180 degrees, which rotates every point alike and keeps their distances.)"""
+    h, w = depth.shape
+    f = 0.5 * h / np.tan(np.deg2rad(fovy) / 2)
+    v, u = np.mgrid[0:h, 0:w] + 0.5
+    return np.stack([(u - w / 2) * depth / f, -(v - h / 2) * depth / f, -depth], axis=-1)
+
+
+def _distance(masks: dict) -> float:
+    """Metres between the nearest visible points of the gripper and the object, from the rendered depth."""
+    a, b = masks["points"][masks["hand"]], masks["points"][masks["object"]]
+    a, b = a[:: max(1, len(a) // 1500)], b[:: max(1, len(b) // 1500)]
+    return float(np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)).min())
+
+
+def test_the_tasks_are_none_of_the_evaluation_tasks():
+    assert not set(TASKS) & set(PAPER_TASKS)
+    with pytest.raises(ValueError, match="not in the robot world"):
+        RobotWorldConfig(root="r", tasks=("drawer-open-v3",))
+
+
+def test_every_episode_touches_its_object_and_is_written(world):
+    root, truth, _ = world
+    episodes = truth["episodes"]
+    assert len(episodes) == 4 and all(e["keyframes"] for e in episodes)
+    for e in episodes:
+        k = e["keyframes"]
+        assert k["pre_frame"] < k["pnr_frame"] == e["contact"] < k["post_frame"] < e["num_frames"]
+        assert (root / "v2" / "clips" / f"{e['clip_uid']}.mp4").is_file()
+
+
+def test_boxes_sit_on_the_gripper_and_the_object(world):
+    _, truth, seen = world
+    for e in truth["episodes"]:
+        for kind, frame in e["keyframes"].items():
+            masks = seen[(e["task"], e["position"])][frame]
+            for part in ("hand", "object"):
+                box, mask = e["boxes"][kind][part], masks[part]
+                assert mask.sum() > 20, (e["task"], kind, part)
+                assert _inside(mask, box) > 0.98, (e["task"], kind, part, box, _bbox(mask))
+                mx, my, mw, mh = _bbox(mask)
+                assert box[2] * box[3] < 4 * mw * mh, (e["task"], kind, part, box, _bbox(mask))
+
+
+def test_contact_happens_at_pnr_frame_on_pixels(world):
+    _, truth, seen = world
+    for e in truth["episodes"]:
+        masks = seen[(e["task"], e["position"])]
+        k = e["keyframes"]
+        at = {kind: _distance(masks[f]) for kind, f in k.items()}
+        assert at["pnr_frame"] < 0.02, (e["task"], e["position"], at)
+        assert at["pre_frame"] > 2 * at["pnr_frame"], (e["task"], e["position"], at)
+
+
+def test_ingest_stores_the_annotated_frames_and_validates(world, tmp_path):
+    root, truth, seen = world
+    out = tmp_path / "out"
+    result = ingest(Recipe(ingest=IngestConfig(root=root, val_fraction=0.25)), out, workers=1)
+    assert result.accepted == 4 and result.rejected == 0
+    assert validate(out).ok
+    by_clip = {e["clip_uid"]: e for e in truth["episodes"]}
+    slots = {"init": "pre_frame", "trans": "pnr_frame", "final": "post_frame"}
+    for record, images in samples_of(out, "parquet"):
+        e = by_clip[record.source.clip_uid]
+        frames = seen[(e["task"], e["position"])]
+        assert record.text.narration == f"#C C {TASKS[e['task']].verbs} the {TASKS[e['task']].noun}"
+        for slot, kind in slots.items():
+            stored = decode(images[slot]).astype(np.float32)
+            frame = e["keyframes"][kind]
+            err = np.abs(stored - frames[frame]["rgb"]).mean()
+            other = frame + (3 if frame + 3 in frames else -3)  # three steps away: the robot has moved
+            assert err < 4.0 and err < np.abs(stored - frames[other]["rgb"]).mean(), (slot, err)
+
+
+def test_cli_writes_a_root_ingest_reads(metaworld, tmp_path):
+    res = CliRunner().invoke(app, ["synth-robot", str(tmp_path / "root"), "--tasks", "button-press-v3",
+                                   "--episodes", "1"])
+    assert res.exit_code == 0, res.output
+    res = CliRunner().invoke(app, ["ingest", str(tmp_path / "root"), str(tmp_path / "out")])
+    assert res.exit_code == 0 and "accepted 1 + rejected 0: ok" in " ".join(res.output.split()), res.output
+    res = CliRunner().invoke(app, ["synth-robot", str(tmp_path / "r2"), "--tasks", "hammer-v3"])
+    assert res.exit_code == 1 and res.output.startswith("error: tasks: task(s) ['hammer-v3'] are not in the robot")
