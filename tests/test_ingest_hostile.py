@@ -332,3 +332,31 @@ def test_a_rotated_clip_is_stored_upright_and_says_so(synth, builds, tmp_path):
     others = [r for r, _ in stored if r.source.video_file != clip]
     assert all(r.geometry.rotation == 0 for r in others)
     assert validate(out).ok
+
+
+# ---- boxes at the edge of float range ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("width, height", [(1e-10, 5e-324), (5e-324, 5e-324), (1e308, 1e308)])
+def test_a_box_of_extreme_floats_never_stops_the_build(synth, tmp_path, width, height):
+    """A box whose area underflows to 0 (or overflows) once raised ZeroDivisionError and built nothing: now the
+    build finishes, every action is accepted or rejected, and it validates."""
+    root = link_root(synth, tmp_path / "root")
+    main = root / "v2/annotations/fho_main.json"
+    data = json.loads(main.read_text())
+    main.unlink()
+    changed = 0
+    for video in data["videos"]:
+        w, h = video["video_metadata"]["width"], video["video_metadata"]["height"]
+        for interval in video["annotated_intervals"]:
+            for action in interval["narrated_actions"]:
+                for frame in action.get("frames") or []:
+                    for box in frame["boxes"] if frame["frame_type"] == "pnr_frame" else []:
+                        if box["object_type"] == "object_of_change":
+                            # at the top edge, inside the centre crop: y1 = 0 + height stays above y0
+                            box["bbox"].update(x=(w - h) / 2 + 1, y=0, width=width, height=height)
+                            changed += 1
+    main.write_text(json.dumps(data))
+    assert changed > 10
+    result = ingest(Recipe(ingest=IngestConfig(root=root, val_fraction=VAL_FRACTION)), tmp_path / "out", workers=1)
+    assert result.annotations.items_read == result.accepted + result.rejected
+    assert validate(tmp_path / "out").ok

@@ -113,7 +113,6 @@ def transform_box(
     first, so ``visible`` is the share of the in-frame box that the crop keeps.
     """
     bx0, by0, bx1, by1 = (float(v) for v in box)
-    area = (bx1 - bx0) * (by1 - by0)
     if not (bx1 > bx0 and by1 > by0):
         return None
     cx0, cy0, cx1, cy1 = crop
@@ -121,7 +120,9 @@ def transform_box(
     ix1, iy1 = min(bx1, cx1), min(by1, cy1)
     if not (ix1 > ix0 and iy1 > iy0):
         return None
-    visible = min(1.0, (ix1 - ix0) * (iy1 - iy0) / area)
+    # the kept share per axis, multiplied: each ratio is in (0, 1] and defined wherever the box has extent, where the
+    # area itself may underflow to 0 (a 1e-10 x 5e-324 box) or overflow to inf (a 1e308 x 1e308 one)
+    visible = min(1.0, ((ix1 - ix0) / (bx1 - bx0)) * ((iy1 - iy0) / (by1 - by0)))
     out_w, out_h = size
     sx = out_w / (cx1 - cx0)
     sy = out_h / (cy1 - cy0)

@@ -122,3 +122,47 @@ def test_rotate_box_follows_the_pixels_of_rotate_image(degrees):
     turned = rotate_image(img, degrees)
     ys, xs = np.nonzero(turned)
     assert rotate_box((3, 2, 11, 5), w, h, degrees) == (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+
+
+# ---- totality over every finite float -----------------------------------------------------------------------------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+FINITE = st.floats(allow_nan=False, allow_infinity=False, allow_subnormal=True)
+SIZES = st.tuples(st.integers(1, 4000), st.integers(1, 4000))
+
+
+@settings(max_examples=500, deadline=None)
+@given(FINITE, FINITE, FINITE, FINITE, SIZES, st.sampled_from(["center", "full"]), st.sampled_from([0, 90, 180, 270]),
+       st.integers(16, 512))
+def test_box_geometry_is_total_over_finite_floats(a, b, c, d, frame, mode, degrees, image_size):
+    """Any finite box, subnormal or huge, maps to a box of positive area inside the output image, or to nothing; it
+    never raises (a 1e-10 x 5e-324 box once divided by an area that underflowed to 0)."""
+    from mpi_data.frames.geometry import rotate_box
+
+    width, height = frame
+    box = (min(a, c), min(b, d), max(a, c), max(b, d))
+    turned = rotate_box(box, width, height, degrees)
+    w, h = (height, width) if degrees in (90, 270) else (width, height)
+    crop = plan_crop(w, h, mode)
+    size = output_size(crop, image_size, mode)
+    mapped = transform_box(turned, crop, size)
+    if mapped is None:
+        return
+    (x0, y0, x1, y1), visible = mapped
+    assert 0.0 <= x0 < x1 <= size[0] and 0.0 <= y0 < y1 <= size[1]
+    assert 0.0 <= visible <= 1.0  # 0.0 only where the true share is below the smallest float
+    record = transform_record_box(Box(object_type="object_of_change", x0=turned[0], y0=turned[1], x1=turned[2],
+                                      y1=turned[3]), crop, size) if turned[2] > turned[0] and turned[3] > turned[1] \
+        else None
+    assert record is None or 0.0 <= record.visible <= 1.0
+
+
+def test_a_box_whose_area_underflows_keeps_its_share():
+    """The example of the report: 1e-10 x 5e-324 has positive extent on both axes and an area of 0.0."""
+    assert 1e-10 * 5e-324 == 0.0
+    mapped = transform_box((0.0, 0.0, 1e-10, 5e-324), (0, 0, 100, 100), (50, 50))
+    assert mapped is None or mapped[1] == 1.0  # the whole box is inside; its output height underflows to nothing
+    (x0, y0, x1, y1), visible = transform_box((-1e-10, 0.0, 1e-10, 5e-324), (0, 0, 100, 200), (100, 200))
+    assert visible == 0.5 and x1 > x0 and y1 > y0
