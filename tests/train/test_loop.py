@@ -135,6 +135,20 @@ def test_resume_continues_exactly(tiny_train, toy_build, tmp_path, stop, steps, 
         torch.testing.assert_close(p, q, rtol=0, atol=1e-6, msg=name)
 
 
+def test_a_seed_and_a_thread_count_make_one_run(tiny_train, toy_build, tmp_path):
+    """Same seed, same thread count: every logged number but the throughput, and the weights, bit for bit."""
+    cfg = tiny_train(max_steps=6, threads=1)
+    runs = [train(cfg, toy_build, tmp_path / name) for name in ("a", "b")]
+    logs = [[{k: v for k, v in r.items() if k != "samples_per_s"} for r in read_metrics(tmp_path / n / "metrics.jsonl")]
+            for n in ("a", "b")]
+    assert logs[0] == logs[1] and len(logs[0]) == 6
+    for (name, p), q in zip(runs[0].model.state_dict().items(), runs[1].model.state_dict().values()):
+        assert torch.equal(p, q), name
+    other = train(tiny_train(max_steps=6, threads=1, seed=cfg.seed + 1), toy_build, tmp_path / "c")
+    assert read_metrics(tmp_path / "c" / "metrics.jsonl")[0]["loss"] != logs[0][0]["loss"]
+    assert other.step == 6
+
+
 def test_existing_runs_are_not_overwritten_and_resume_checks_the_config(tiny_train, toy_build, tmp_path):
     run = tmp_path / "run"
     with pytest.raises(TrainError, match="nothing to resume"):
