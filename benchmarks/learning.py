@@ -15,8 +15,8 @@ the videos in val: about 360 train and 200 val samples), trains `pipelines/mpi-t
   much of the answer the init frame holds.
 
 The default budget (about 10 minutes on 2 idle cores: ~1.5 min to build, ~8 to train on one thread, seconds to
-score) met every target under seeds 21, 22 and 23 (probe mean IoU 0.321, 0.226, 0.260 against 0.070; L_det 0.59x,
-0.71x, 0.67x; L_con 0.41x, 0.29x, 0.36x); at 1000 steps only seed 21 did. Each stage prints its time. The synthetic
+score) met every target under seeds 21 to 25 (probe mean IoU 0.392, 0.309, 0.318, 0.238, 0.291 against 0.070;
+L_det 0.52x, 0.63x, 0.60x, 0.69x, 0.66x; L_con 0.27x, 0.27x, 0.31x, 0.30x, 0.25x). Each stage prints its time. The synthetic
 root and the build are kept under --work and reused (the same world as `make demo`). Exit status 1 when a target
 is missed.
 """
