@@ -51,19 +51,15 @@ def merged(path: Path | None, overrides: Mapping[str, Any] | None = None) -> dic
     value is a section: each of its entries is set, not the section replaced)."""
     data = read_toml(path) if path is not None else {}
     for dotted, value in (overrides or {}).items():
-        if isinstance(value, Mapping):
-            for sub, v in merged(None, value).items():
-                _set_all(data, f"{dotted}.{sub}", v)
-        elif value is not None:
-            set_dotted(data, dotted, value)
+        _override(data, dotted, value)
     return data
 
 
-def _set_all(data: dict, dotted: str, value: Any) -> None:
+def _override(data: dict, dotted: str, value: Any) -> None:
     if isinstance(value, Mapping):
         for sub, v in value.items():
-            _set_all(data, f"{dotted}.{sub}", v)
-    else:
+            _override(data, f"{dotted}.{sub}", v)
+    elif value is not None:
         set_dotted(data, dotted, value)
 
 

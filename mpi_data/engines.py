@@ -22,7 +22,7 @@ import os
 import signal
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing import get_context
 from typing import Literal, TypeVar
@@ -79,20 +79,15 @@ def run_tasks(
         from mpi_data import ray_engine
 
         ray_engine.run_tasks(fn, jobs, on_result, address=ray_address, in_flight=workers, failed=failed)
-    elif engine != "local":
+        return
+    if engine != "local":
         raise ValueError(f"engine {engine!r}: one of 'local', 'ray'")
-    elif (workers or os.cpu_count() or 1) == 1 or len(jobs) == 1:
+    workers = workers or os.cpu_count() or 1
+    if workers == 1 or len(jobs) == 1:
         for job in jobs:
-            try:
-                result = fn(job)
-            except OSError:
-                raise
-            except Exception as e:
-                raise failed(job, e) from e
-            on_result(job, result)
+            on_result(job, _outcome(lambda job=job: fn(job), job, failed))
     else:
-        _run_pool(fn, jobs, on_result, workers or os.cpu_count() or 1, failed, what,
-                  [fn.__module__] if preload is None else list(preload))
+        _run_pool(fn, jobs, on_result, workers, failed, what, [fn.__module__] if preload is None else list(preload))
 
 
 # ---- the local engine ----------------------------------------------------------------------------------------------
@@ -108,20 +103,24 @@ def _run_pool(fn: Callable[[J], R], jobs: list[J], on_result: Callable[[J, R], N
             futures = {pool.submit(fn, job): job for job in jobs}
         for fut in as_completed(futures):
             job = futures[fut]
-            on_result(job, _result(fut, job, failed, what))
+            try:
+                result = _outcome(fut.result, job, failed)
+            except BrokenProcessPool as e:  # which job's process died is not known: every job in flight reports it
+                raise TaskFailed(f"{what} failed: a worker process died (killed, or out of memory)") from e
+            on_result(job, result)
         pool.shutdown()
     except BaseException:
         _stop(pool)  # an error or Ctrl-C: no worker goes on running
         raise
 
 
-def _result(fut: Future, job, failed: Callable, what: str):
+def _outcome(get: Callable[[], R], job: J, failed: Callable[[J, BaseException], TaskFailed]) -> R:
+    """`get()`, the result of `job`: an `OSError` as itself (a failed write: the caller names the path), a broken
+    pool as itself (the caller says so), any other exception as the `TaskFailed` of `failed`."""
     try:
-        return fut.result()
-    except OSError:
-        raise  # a failed write: the caller names the path
-    except BrokenProcessPool as e:  # which job's process died is not known: every job in flight reports it
-        raise TaskFailed(f"{what} failed: a worker process died (killed, or out of memory)") from e
+        return get()
+    except (OSError, BrokenProcessPool):
+        raise
     except Exception as e:
         raise failed(job, e) from e
 

@@ -100,11 +100,11 @@ def claim(out: Path, key: dict, overwrite: bool, product: Product) -> Claim:
         if started == key:
             remove_stale_temps(out)
             return Claim("resume")
-        if overwrite or not _wrote_outputs(out):
+        if overwrite or not _others(out):
             return _fresh(out, product)
         raise OutputExists(f"{out} holds an unfinished build of another {product.what}; pass --overwrite to "
                            "discard it, or choose another OUT")
-    theirs = sorted(p.name for p in out.iterdir() if p.name not in (LOCK, WORK) and not _is_temp(p))
+    theirs = _others(out)
     if theirs:
         raise OutputExists(_foreign(out, theirs[0], "folder"))
     return _fresh(out, product)
@@ -141,8 +141,7 @@ def build_at_url(url: str, key: dict, overwrite: bool, product: Product, build: 
             with contextlib.suppress(OSError):
                 local.rmdir()
         return finished(c.index)
-    return build_remote(url, lambda folder: build(folder, started_key(folder, finished_too=True, product=product)
-                                                   not in (None, key)),
+    return build_remote(url, lambda folder: build(folder, _staged_key(folder, product) not in (None, key)),
                         product.outputs, clear_first=c.clear_first)
 
 
@@ -176,17 +175,23 @@ def clear(out: Path, product: Product) -> None:
     remove_stale_temps(out)
 
 
-def started_key(out: Path, *, finished_too: bool = False, product: Product | None = None) -> object | None:
-    """The key of the build OUT holds unfinished (`.work/key.json`), or finished too when `finished_too` (read
-    with `product.key_of`); None when there is none, `{}` when the file is damaged (no build to resume)."""
+def started_key(out: Path) -> object | None:
+    """The key of the build OUT holds unfinished (`.work/key.json`); None when there is none, `{}` when the file is
+    damaged (no build to resume)."""
     try:
-        if finished_too and (out / INDEX).exists():
-            return product.key_of(json.loads((out / INDEX).read_text()))
-        if (out / WORK / KEY).exists():
-            return json.loads((out / WORK / KEY).read_text())
+        return json.loads((out / WORK / KEY).read_text()) if (out / WORK / KEY).exists() else None
     except (ValueError, UnicodeDecodeError):
         return {}
-    return None
+
+
+def _staged_key(folder: Path, product: Product) -> object | None:
+    """The key of the build a staging folder holds, finished (its index) or not; None, or `{}` when damaged."""
+    if not (folder / INDEX).exists():
+        return started_key(folder)
+    try:
+        return product.key_of(json.loads((folder / INDEX).read_text()))
+    except (ValueError, UnicodeDecodeError):
+        return {}
 
 
 def parse_index(data: bytes, where: str, place: str) -> dict:
@@ -227,8 +232,9 @@ def _tidy_work(out: Path, product: Product) -> bool:
     return bool(gone)
 
 
-def _wrote_outputs(out: Path) -> bool:
-    return any(p.name not in (LOCK, WORK) and not _is_temp(p) for p in out.iterdir())
+def _others(out: Path) -> list[str]:
+    """Top-level names in OUT besides the lock, `.work/` and temporaries: what a run wrote, or someone else's."""
+    return sorted(p.name for p in out.iterdir() if p.name not in (LOCK, WORK) and not _is_temp(p))
 
 
 def _is_temp(p: Path) -> bool:
