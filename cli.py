@@ -397,6 +397,9 @@ def eval_metaworld(
         "runs/eval/metaworld"),
     cache: Annotated[Path, typer.Option(help="demonstration cache, shared by every encoder")] = Path(
         "runs/eval/demos"),
+    workers: Annotated[int | None, typer.Option(min=1, help="processes that train and roll out the policies "
+                                                "(the numbers do not depend on it)", show_default="one per core")
+                       ] = None,
 ) -> None:
     """Meta-World success of frozen encoders: behaviour cloning on scripted demonstrations, held-out starts."""
     args = dict(locals(), tasks=[t for item in tasks for t in item.split(",") if t] if tasks else None)
@@ -404,7 +407,7 @@ def eval_metaworld(
 
     cfg = load_config(MetaWorldConfig, None, {**_settings(MetaWorldConfig, args), "bc.steps": bc_steps})
     with Bars() as bars:
-        result = evaluate_metaworld(cfg, encoder, out, cache, progress=bars.update)
+        result = evaluate_metaworld(cfg, encoder, out, cache, progress=bars.update, workers=workers)
     console.print((out / "metaworld.md").read_text(), markup=False, highlight=False)
     console.print(f"wrote {out}/metaworld.json, metaworld.md, metaworld.png "
                   f"({len(result['encoders'])} encoder(s) x {len(cfg.tasks)} task(s))")

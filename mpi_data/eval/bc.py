@@ -40,8 +40,9 @@ class BCPolicy(nn.Module):
 
     @torch.no_grad()
     def act(self, features: np.ndarray) -> np.ndarray:
-        """One observation's features [D] -> its action [A] (eval mode: BatchNorm uses its running statistics)."""
-        return self(torch.from_numpy(features).float()[None])[0].numpy()
+        """Observations' features [K, D] -> their actions [K, A] (eval mode: BatchNorm uses its running statistics,
+        so each observation's action is its own whatever else is in the batch)."""
+        return self(torch.from_numpy(features).float()).numpy()
 
 
 def train_bc(features: np.ndarray, actions: np.ndarray, cfg: BCConfig, seed: int) -> BCPolicy:

@@ -29,7 +29,7 @@ import io
 import logging
 import os
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -55,8 +55,9 @@ CACHE_VERSION = 1
 Quality = Literal["fast", "full"]
 
 Action = np.ndarray
-Act = Callable[[np.ndarray | None, np.ndarray], Action]
-"""act(frame or None, state) -> action [4]: a policy as the rollout calls it."""
+Act = Callable[[np.ndarray | None, np.ndarray], np.ndarray]
+"""act(frames uint8 [K, H, W, 3] or None, states float32 [K, 39]) -> actions [K, 4]: a policy as `rollouts` calls
+it, on the K episodes still running."""
 
 
 class EvalError(UserError, ValueError):
@@ -118,7 +119,8 @@ class TaskWorld:
     """One Meta-World task at its MT1 start positions, rendering from `camera` at `size` x `size`.
 
     Frames come from a `mujoco.Renderer` of the task's own, which makes its GL context current at every render:
-    several worlds may live in one process, one after the other or side by side.
+    several worlds may live in one process, one after the other or side by side. `twin()` makes another episode of
+    the same task that draws with this world's renderer (see there).
     """
 
     def __init__(self, task: str, seed: int, camera: str, size: int, quality: Quality = "fast") -> None:
@@ -144,9 +146,23 @@ class TaskWorld:
         except Exception as err:  # the GL backends raise many types; all mean the same to the user
             self.env.close()
             raise _unavailable(err) from err
+        self._bench, self._owns_renderer = bench, True
         self.env.set_task(self.positions[0])
         self.env.reset()
         self.frame()  # fail here, with the reason, if rendering cannot start
+
+    def twin(self) -> TaskWorld:
+        """Another world of the same task and start positions, with a simulation of its own, drawn by this world's
+        renderer: a renderer costs about 130 MB and 0.4 s to make (OSMesa's context and the model's meshes), a
+        simulation about 25 MB and 0.1 s. The renderer reads everything that moves or was placed at reset (bodies,
+        geoms, sites) from the simulation it draws, so a twin's frames are those of its own renderer
+        (`tests/eval/test_metaworld.py` compares them). Close twins before the world they came from."""
+        twin = object.__new__(TaskWorld)
+        twin.task, twin.camera, twin.positions, twin._bench = self.task, self.camera, self.positions, self._bench
+        twin.env, twin.renderer, twin._owns_renderer = self._bench.train_classes[self.task](), self.renderer, False
+        twin.env.set_task(self.positions[0])
+        twin.env.reset()
+        return twin
 
     def reset(self, position: int) -> np.ndarray:
         self.env.set_task(self.positions[position])
@@ -166,7 +182,14 @@ class TaskWorld:
         return upright(image, self.camera)
 
     def close(self) -> None:
-        self.renderer.close()
+        if self._owns_renderer:
+            # mujoco's Renderer.close frees the model's GL objects (textures, buffers) in whatever context is
+            # current, which after another world's render is that world's: its objects, numbered alike, would be
+            # deleted under it and its next frames drawn from freed objects. Free them in our own context.
+            gl = getattr(self.renderer, "_gl_context", None)
+            if gl is not None:
+                gl.make_current()
+            self.renderer.close()
         self.env.close()
 
 
@@ -176,15 +199,30 @@ def _unavailable(err: Exception) -> RenderingUnavailable:
                                 "and PyOpenGL (pip install 'mpi-data[eval]')")
 
 
-def rollout(world: TaskWorld, position: int, act: Act, horizon: int, frames: bool) -> tuple[bool, int]:
-    """Run `act` from a start position until success or `horizon` steps: (success, steps taken)."""
-    state = world.reset(position)
+def rollouts(worlds: Sequence[TaskWorld], positions: Sequence[int], act: Act, horizon: int, frames: bool
+             ) -> list[tuple[bool, int]]:
+    """Run `act` from one start position per world, all episodes in lock step (one call of `act` per step for every
+    episode still running, so an encoder sees them as one batch), each until success or `horizon` steps:
+    (success, steps taken) per position."""
+    if len(worlds) < len(positions):
+        raise ValueError(f"{len(positions)} episodes need as many worlds, got {len(worlds)}")
+    states = [world.reset(position) for world, position in zip(worlds, positions)]
+    outcome = [(False, horizon)] * len(positions)
+    running = list(range(len(positions)))
     for step in range(1, horizon + 1):
-        action = np.clip(act(world.frame() if frames else None, state), -1.0, 1.0)
-        state, success = world.step(action)
-        if success:
-            return True, step
-    return False, horizon
+        if not running:
+            break
+        seen = np.stack([worlds[i].frame() for i in running]) if frames else None
+        actions = np.clip(act(seen, np.stack([states[i] for i in running])), -1.0, 1.0)
+        still = []
+        for i, action in zip(running, actions):
+            states[i], success = worlds[i].step(action)
+            if success:
+                outcome[i] = (True, step)
+            else:
+                still.append(i)
+        running = still
+    return outcome
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ side to S * 256 / 224, centre crop S x S, ImageNet normalisation), as the paper'
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +40,9 @@ class Observer:
     frames: bool
     encode: Callable[[np.ndarray | None, np.ndarray], np.ndarray]
     """encode(frames uint8 [N, H, W, 3] or None, states float32 [N, 39]) -> features float32 [N, D]."""
+    key: str
+    """What decides the features: the spec's name for the reference rows, the encoder's weights (a digest of its
+    files) otherwise; cached features are looked up by it."""
 
 
 def frozen_encoder(checkpoint: str | Path, device: str = "cpu") -> Encode:
@@ -75,9 +79,9 @@ def make_observer(spec: str, work: Path, device: str = "cpu") -> Observer:
     Raises `EvalError` naming the spec when it cannot be loaded.
     """
     if spec == "state":
-        return Observer(spec, False, lambda frames, states: states.astype(np.float32))
+        return Observer(spec, False, lambda frames, states: states.astype(np.float32), "state")
     if spec == "pixels":
-        return Observer(spec, True, _pixels)
+        return Observer(spec, True, _pixels, f"pixels{PIXELS_SIZE}")
     if spec.startswith("random:"):
         recipe = Path(spec[len("random:"):])
         if not recipe.is_file():
@@ -92,7 +96,19 @@ def make_observer(spec: str, work: Path, device: str = "cpu") -> Observer:
         encode = frozen_encoder(checkpoint, device)
     except (ValueError, OSError, RuntimeError) as err:
         raise EvalError(f"encoder {spec!r} cannot be loaded: {err}") from err
-    return Observer(spec, True, lambda frames, states: np.concatenate([encode(frames), _proprio(states)], axis=1))
+    return Observer(spec, True, lambda frames, states: np.concatenate([encode(frames), _proprio(states)], axis=1),
+                    f"encoder-{_digest(checkpoint)}")
+
+
+def _digest(path: Path) -> str:
+    """sha256 of a checkpoint file, or of every file of a released folder (names and contents), 16 hex digits."""
+    h = hashlib.sha256()
+    for f in sorted(p for p in ([path] if path.is_file() else path.rglob("*")) if p.is_file()):
+        h.update(str(f.relative_to(path.parent if path.is_file() else path)).encode() + b"\0")
+        with f.open("rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()[:16]
 
 
 def _proprio(states: np.ndarray) -> np.ndarray:

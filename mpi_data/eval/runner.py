@@ -1,29 +1,41 @@
 """`evaluate_metaworld`: frozen encoders -> behaviour cloning on scripted demonstrations -> Meta-World success.
 
 For every task: the scripted demonstrations of start positions 0 .. demos-1 (cached, shared by all encoders);
-then for every encoder spec (`mpi_data.eval.observations`) the features of every demonstration frame, and for each
-of `seeds` seeds a `BCPolicy` trained on them and rolled out once from each held-out start position
-50-episodes .. 49, until success or `horizon` steps. A task's score pools its seeds: successes / (episodes x
-seeds), with a 95% Wilson interval; an encoder's mean pools all its tasks the same way. Scripted demonstrations
-that fail are listed (`failed_positions`) and not cloned; a task none of whose demonstrations succeeded is listed
-as not evaluated.
+then for every encoder spec (`mpi_data.eval.observations`) the features of every demonstration frame (cached per
+encoder, see `demo_features`), and for each of `seeds` seeds a `BCPolicy` trained on them and rolled out once from
+each held-out start position 50-episodes .. 49, until success or `horizon` steps. A task's score pools its seeds:
+successes / (episodes x seeds), with a 95% Wilson interval; an encoder's mean pools all its tasks the same way.
+Scripted demonstrations that fail are listed (`failed_positions`) and not cloned; a task none of whose
+demonstrations succeeded is listed as not evaluated.
+
+Speed: rendering a frame in software costs about 20 ms of one core, fixed by the scene's 68k mesh faces rather than
+by the image size, so it bounds an evaluation. Policies (task x encoder x seed) run in parallel processes
+(`mpi_data.engines.run_tasks`); within one, all of its episodes run in lock step (`metaworld.rollouts`), so the
+encoder sees one batch per step (about 1.3 ms a frame for the tiny model at 25 frames, 5 ms one at a time) and
+the episodes share one renderer (`TaskWorld.twin`).
 
 Writes OUT/metaworld.json (config, every count, CPU and wall time), OUT/metaworld.md (the table) and
-OUT/metaworld.png (bars with their intervals), rewritten after every task so a long run shows its progress.
-CPU time is the process's (all threads, OSMesa's included) spent on that encoder's rows: features, training and
-rollouts; recording demonstrations is counted apart, per task.
+OUT/metaworld.png (bars with their intervals), rewritten as each task's policies finish so a long run shows its
+progress. A row's `cpu_s` and `wall_s` are the CPU and wall seconds of its work (features, training, rollouts with
+rendering) summed over the processes that did it, so with W workers a row takes about wall_s / W of the clock;
+recording demonstrations is counted apart, per task, and `wall_s` of the result is the whole evaluation's clock.
 """
 
 from __future__ import annotations
 
+import io
 import json
+import os
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from mpi_data.engines import run_tasks
 from mpi_data.eval.bc import BCConfig, train_bc
 from mpi_data.eval.metaworld import (
     PAPER_TASKS,
@@ -36,7 +48,7 @@ from mpi_data.eval.metaworld import (
     check_tasks,
     load_demos,
     metaworld_version,
-    rollout,
+    rollouts,
 )
 from mpi_data.eval.observations import Observer, make_observer
 from mpi_data.eval.stats import paired_difference
@@ -104,9 +116,11 @@ def score(successes: int, trials: int) -> dict:
 
 
 def evaluate_metaworld(cfg: MetaWorldConfig, encoders: Sequence[str], out: Path, cache: Path,
-                       progress: Progress | None = None) -> dict:
+                       progress: Progress | None = None, workers: int | None = None) -> dict:
     """Evaluate every encoder spec on every task (see the module docstring); returns what OUT/metaworld.json holds.
 
+    The policies (one per task, encoder and seed) are trained and rolled out by `workers` processes (None: one per
+    core; 1: in this process); each runs on one torch thread, so the numbers do not depend on `workers`.
     Every spec and task is checked before any work: ValueError / FileNotFoundError name the bad one;
     `RenderingUnavailable` says what is missing when frames cannot be rendered.
     """
@@ -120,19 +134,54 @@ def evaluate_metaworld(cfg: MetaWorldConfig, encoders: Sequence[str], out: Path,
         raise EvalError(f"encoder(s) {twice} given more than once")
     import_metaworld()
     check_tasks(cfg.tasks)
+    wall = time.perf_counter()
     observers = [make_observer(spec, out / "encoders", cfg.device) for spec in encoders]
     result = {"config": cfg.model_dump(mode="json"), "metaworld": metaworld_version(), "confidence": CONFIDENCE,
-              "demos": {}, "encoders": {o.name: {"tasks": {}, "cpu_s": 0.0, "wall_s": 0.0} for o in observers}}
+              "demos": {}, "workers": workers or os.cpu_count() or 1,
+              "encoders": {o.name: {"tasks": {}, "cpu_s": 0.0, "wall_s": 0.0} for o in observers}}
+    jobs = []
     for task in cfg.tasks:
         world = TaskWorld(task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality)
         try:
             demos = _demos(world, cfg, cache, result, progress)
-            for observer in observers if demos else []:  # no demonstration succeeded: nothing to clone
-                _evaluate_task(world, demos, observer, cfg, result["encoders"][observer.name], progress)
         finally:
             world.close()
-        _summarise(result)
-        write_outputs(result, out)
+        folder = cache_folder(cache, task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality)
+        for observer in observers if demos else []:  # no demonstration succeeded: nothing to clone
+            cpu, started = time.process_time(), time.perf_counter()
+            features = demo_features(observer, demos, folder / "features", cfg)
+            row = result["encoders"][observer.name]
+            row["cpu_s"] += time.process_time() - cpu
+            row["wall_s"] += time.perf_counter() - started
+            jobs += [_Policy(task, observer.name, seed, str(features), cfg, str(out / "encoders"))
+                     for seed in range(cfg.seeds)]
+        del demos  # frames of every demonstration of a task: hundreds of MB
+    _summarise(result)
+    write_outputs(result, out)
+    seeds: dict[tuple[str, str], dict[int, dict]] = {}
+
+    def done(job: _Policy, r: dict) -> None:
+        row = result["encoders"][job.encoder]
+        row["cpu_s"] += r["cpu_s"]
+        row["wall_s"] += r["wall_s"]
+        runs = seeds.setdefault((job.encoder, job.task), {})
+        runs[job.seed] = r
+        if len(runs) == cfg.seeds:
+            row["tasks"][job.task] = _task_score([runs[s] for s in range(cfg.seeds)], cfg)
+            row["tasks"] = {t: row["tasks"][t] for t in cfg.tasks if t in row["tasks"]}  # in the order asked
+            _summarise(result)
+            write_outputs(result, out)
+        if progress is not None:
+            progress("policies", sum(map(len, seeds.values())), len(jobs))
+
+    try:
+        run_tasks(_run_policy, jobs, done, workers=workers, what="evaluation",
+                  name=lambda j: f"{j.encoder} on {j.task} (BC seed {j.seed})")
+    finally:
+        _close_worlds()
+    result["wall_s"] = time.perf_counter() - wall
+    _summarise(result)
+    write_outputs(result, out)
     return result
 
 
@@ -152,39 +201,101 @@ def _demos(world: TaskWorld, cfg: MetaWorldConfig, cache: Path, result: dict, pr
     return good
 
 
-def _evaluate_task(world: TaskWorld, demos: list[Demo], observer: Observer, cfg: MetaWorldConfig, row: dict,
-                   progress: Progress | None) -> None:
-    cpu, wall = time.process_time(), time.perf_counter()
-    phase = f"{observer.name} {world.task}"
+def demo_features(observer: Observer, demos: list[Demo], folder: Path, cfg: MetaWorldConfig) -> Path:
+    """The features of every frame of `demos` under `observer` and the actions taken there, as FOLDER/KEY.npz
+    (`features` [N, D], `actions` [N, 4], `positions`): computed once per encoder (its `key`: the weights, not the
+    spec's path), device and set of demonstrations, then read back by every seed and every later run."""
+    positions = [d.position for d in demos]
+    path = Path(folder) / f"{observer.key}-{cfg.device.replace(':', '')}-pos{'_'.join(map(str, positions))}.npz"
+    try:
+        with np.load(path) as cached:
+            if cached["positions"].tolist() == positions:
+                return path
+    except (OSError, ValueError, KeyError, EOFError):
+        pass  # absent or unreadable: computed again
     features = np.concatenate([observer.encode(d.frames if observer.frames else None, d.states) for d in demos])
-    actions = np.concatenate([d.actions for d in demos])
-    positions = range(POSITIONS - cfg.episodes, POSITIONS)
-    per_seed, outcomes, steps = [], [], []
-    for seed in range(cfg.seeds):
-        policy = train_bc(features, actions, cfg.bc, seed)
+    buf = io.BytesIO()
+    np.savez(buf, features=features, actions=np.concatenate([d.actions for d in demos]), positions=positions)
+    write_bytes_atomic(path, buf.getvalue())
+    return path
 
-        def act(frame: np.ndarray | None, state: np.ndarray) -> np.ndarray:
-            frames = None if frame is None else frame[None]
-            return policy.act(observer.encode(frames, state[None])[0])
 
-        wins, won = 0, []
-        for i, position in enumerate(positions):
-            success, n = rollout(world, position, act, cfg.horizon, observer.frames)
-            wins += success
-            won.append(bool(success))
-            steps.append(n)
-            if progress is not None:
-                progress(phase, seed * cfg.episodes + i + 1, cfg.seeds * cfg.episodes)
-        per_seed.append(wins)
-        outcomes.append(won)
-    cpu_s, wall_s = time.process_time() - cpu, time.perf_counter() - wall
-    row["tasks"][world.task] = {**score(sum(per_seed), cfg.seeds * cfg.episodes), "per_seed": per_seed,
-                                "outcomes": outcomes, "positions": [positions[0], positions[-1]],
-                                "mean_steps": float(np.mean(steps)),
-                                "feature_dim": int(features.shape[1]), "train_pairs": int(len(features)),
-                                "cpu_s": cpu_s, "wall_s": wall_s}
-    row["cpu_s"] += cpu_s
-    row["wall_s"] += wall_s
+@dataclass(frozen=True)
+class _Policy:
+    """One policy: trained on an encoder's demonstration features with one seed, rolled out from every held-out
+    start position of the task."""
+
+    task: str
+    encoder: str
+    seed: int
+    features: str
+    cfg: MetaWorldConfig
+    work: str
+
+
+def _run_policy(job: _Policy) -> dict:
+    """Train the policy of `job` and roll it out (in a worker, or here with one worker), on one torch thread."""
+    cpu, wall = time.process_time(), time.perf_counter()
+    cfg, threads = job.cfg, torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with np.load(job.features) as data:
+            features, actions = data["features"], data["actions"]
+        policy = train_bc(features, actions, cfg.bc, job.seed)
+        observer = _observer(job.encoder, Path(job.work), cfg.device)
+        positions = list(range(POSITIONS - cfg.episodes, POSITIONS))
+        worlds = _worlds(job.task, cfg, len(positions))
+
+        def act(frames: np.ndarray | None, states: np.ndarray) -> np.ndarray:
+            return policy.act(observer.encode(frames, states))
+
+        outcome = rollouts(worlds, positions, act, cfg.horizon, observer.frames)
+    finally:
+        torch.set_num_threads(threads)
+    return {"won": [bool(w) for w, _ in outcome], "steps": [n for _, n in outcome],
+            "feature_dim": int(features.shape[1]), "train_pairs": int(len(features)),
+            "cpu_s": time.process_time() - cpu, "wall_s": time.perf_counter() - wall}
+
+
+_OBSERVERS: dict[tuple[str, str], Observer] = {}
+_WORLDS: dict[tuple, list[TaskWorld]] = {}
+
+
+def _observer(spec: str, work: Path, device: str) -> Observer:
+    """The process's observer of a spec, loaded once."""
+    if (spec, device) not in _OBSERVERS:
+        _OBSERVERS[(spec, device)] = make_observer(spec, work, device)
+    return _OBSERVERS[(spec, device)]
+
+
+def _worlds(task: str, cfg: MetaWorldConfig, n: int) -> list[TaskWorld]:
+    """`n` worlds of the task for one lock-step rollout: one renderer and its twins, kept for the process's next
+    policy of the same task (another task closes them)."""
+    key = (task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality)
+    if key not in _WORLDS:
+        _close_worlds()
+        _WORLDS[key] = [TaskWorld(*key)]
+    worlds = _WORLDS[key]
+    worlds += [worlds[0].twin() for _ in range(n - len(worlds))]
+    return worlds[:n]
+
+
+def _close_worlds() -> None:
+    for worlds in _WORLDS.values():
+        for world in reversed(worlds):  # twins first: the first world owns the renderer
+            world.close()
+    _WORLDS.clear()
+    _OBSERVERS.clear()
+
+
+def _task_score(runs: list[dict], cfg: MetaWorldConfig) -> dict:
+    """A task's score from its seeds' runs (in seed order)."""
+    per_seed = [sum(r["won"]) for r in runs]
+    return {**score(sum(per_seed), cfg.seeds * cfg.episodes), "per_seed": per_seed,
+            "outcomes": [r["won"] for r in runs], "positions": [POSITIONS - cfg.episodes, POSITIONS - 1],
+            "mean_steps": float(np.mean([n for r in runs for n in r["steps"]])),
+            "feature_dim": runs[0]["feature_dim"], "train_pairs": runs[0]["train_pairs"],
+            "cpu_s": sum(r["cpu_s"] for r in runs), "wall_s": sum(r["wall_s"] for r in runs)}
 
 
 def _summarise(result: dict) -> None:

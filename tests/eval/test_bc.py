@@ -20,9 +20,12 @@ def test_the_head_learns_the_demonstrated_actions():
     x, y = _pairs()
     policy = train_bc(x, y, BCConfig(steps=600, hidden=64), seed=0)
     test_x, test_y = _pairs(64, seed=1)
-    error = np.mean([(policy.act(o) - a) ** 2 for o, a in zip(test_x, test_y)])
+    actions = policy.act(test_x)
+    error = np.mean((actions - test_y) ** 2)
     assert error < 0.1 * test_y.var()
     assert not policy.training
+    # an observation's action does not depend on the batch it comes in (the rollouts batch whatever still runs)
+    np.testing.assert_allclose(policy.act(test_x[5:6])[0], actions[5], rtol=1e-5, atol=1e-6)
 
 
 def test_same_seed_same_policy_other_seed_other_policy():

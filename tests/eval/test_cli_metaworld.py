@@ -20,7 +20,7 @@ def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, 
                       f'text_encoder = "{tiny_text_encoder}"\n')
     out, cache = tmp_path / "out", tmp_path / "demos"
     result = CliRunner().invoke(app, ["eval", "metaworld", "--encoder", "state", "--encoder", f"random:{recipe}",
-                                      *SMALL, "--out", str(out), "--cache", str(cache)])
+                                      *SMALL, "--out", str(out), "--cache", str(cache), "--workers", "2"])
     assert result.exit_code == 0, result.output
     data = json.loads((out / "metaworld.json").read_text())
     assert data["demos"][TASK]["recorded"] == 5 and data["demos"][TASK]["succeeded"] == 5
@@ -32,12 +32,17 @@ def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, 
     assert "| `state` | " in table and f"| `random:{recipe}` | " in table
     assert cv2.imread(str(out / "metaworld.png")) is not None
 
-    again = CliRunner().invoke(app, ["eval", "metaworld", "--encoder", "state", *SMALL, "--out", str(out / "2"),
-                                     "--cache", str(cache)])
+    # in this process instead of two workers, from the cached demonstrations and features: the same episodes
+    features = sorted(p.name for p in cache.rglob("features/*.npz"))
+    assert len(features) == 2 and features[0].startswith("encoder-") and features[1].startswith("state-")
+    again = CliRunner().invoke(app, ["eval", "metaworld", "--encoder", "state", "--encoder", f"random:{recipe}",
+                                     *SMALL, "--out", str(out / "2"), "--cache", str(cache), "--workers", "1"])
     assert again.exit_code == 0, again.output
     rerun = json.loads((out / "2" / "metaworld.json").read_text())
     assert rerun["demos"][TASK]["recorded"] == 0 and rerun["demos"][TASK]["cached"] == 5
-    assert rerun["encoders"]["state"]["tasks"][TASK]["per_seed"] == state["per_seed"]  # same demos, same policy
+    assert data["workers"] == 2 and rerun["workers"] == 1
+    for name, row in data["encoders"].items():
+        assert rerun["encoders"][name]["tasks"][TASK]["outcomes"] == row["tasks"][TASK]["outcomes"], name
 
 
 def test_bad_input_is_one_line_naming_it(metaworld, tmp_path):

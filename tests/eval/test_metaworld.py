@@ -7,8 +7,14 @@ import ctypes.util
 import numpy as np
 import pytest
 
-from mpi_data.eval.metaworld import (RenderingUnavailable, TaskWorld, cache_folder, check_tasks, import_metaworld,
-                                     load_demos)
+from mpi_data.eval.metaworld import (
+    RenderingUnavailable,
+    TaskWorld,
+    cache_folder,
+    check_tasks,
+    import_metaworld,
+    load_demos,
+)
 
 TASK = "button-press-topdown-v3"
 
@@ -109,6 +115,62 @@ def test_worlds_render_one_after_the_other_and_side_by_side(metaworld):
         assert reference.std() > 10 and np.array_equal(again.frame(), reference)
         assert other.frame().std() > 10 and not np.array_equal(other.frame(), reference)
         assert np.array_equal(again.frame(), reference)
+        other.close()  # while the other world's context is current: it must free its own GL objects, not these
+        assert np.array_equal(again.frame(), reference)
     finally:
         other.close()
         again.close()
+
+
+@pytest.mark.parametrize("task", ["drawer-open-v3", "assembly-v3"])
+def test_a_twin_draws_its_own_episode(metaworld, task):
+    """A twin shares the renderer but not the simulation: its frames are those its own renderer draws, at every
+    position (objects and goals placed at reset) and after moving, and they differ from the other world's."""
+    world = TaskWorld(task, 0, "corner", 64)
+    twin = world.twin()
+    try:
+        for position in (3, 7):
+            alone = TaskWorld(task, 0, "corner", 64)
+            try:
+                for w in (world, twin, alone):
+                    w.reset(position)
+                world.reset(position + 1)  # the first world elsewhere, so the twin cannot pass by drawing it
+                for _ in range(15):
+                    for w in (twin, alone):
+                        w.step(np.array([0.5, -0.3, 0.4, 1.0]))
+                assert np.array_equal(twin.frame(), alone.frame())
+                assert not np.array_equal(twin.frame(), world.frame())
+            finally:
+                alone.close()
+    finally:
+        twin.close()
+        world.close()
+
+
+@pytest.mark.filterwarnings("ignore:Constant")  # the scripted policy's gains, clipped as the rollout clips them
+def test_episodes_in_lock_step_end_as_they_end_one_by_one(metaworld):
+    """`rollouts` runs episodes side by side and hands `act` the frames and states of those still running: each
+    ends exactly as it does alone (the scripted policy: a success within the horizon, or not)."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from mpi_data.eval.metaworld import rollouts
+
+    policy = ENV_POLICY_MAP[TASK]()
+    seen: list[int] = []
+
+    def act(frames, states):
+        assert frames is not None and len(frames) == len(states) and frames.shape[1:] == (32, 32, 3)
+        seen.append(len(states))
+        return np.stack([policy.get_action(s) for s in states])
+
+    world = TaskWorld(TASK, 0, "corner", 32)
+    worlds = [world, world.twin(), world.twin()]
+    try:
+        together = rollouts(worlds, [40, 41, 42], act, 150, frames=True)
+        alone = [rollouts(worlds[:1], [p], act, 150, frames=True)[0] for p in (40, 41, 42)]
+    finally:
+        for w in reversed(worlds):
+            w.close()
+    assert together == alone
+    assert any(ok for ok, _ in together) and len({n for _, n in together}) > 1  # they end at different steps
+    assert seen[0] == 3 and min(seen[:150]) < 3  # finished episodes leave the batch
