@@ -2,17 +2,18 @@
 
     python benchmarks/downstream.py [--world-episodes 20] [--steps 2000] [--pretrain-seeds 21,22,23]
                                     [--tasks assembly-v3,...] [--demos 25] [--episodes 25] [--bc-seeds 3]
-                                    [--horizon 500] [--bc-steps 2000] [--hands] [--work DIR]
+                                    [--horizon 500] [--bc-steps 2000] [--hands] [--workers N] [--work DIR]
 
 1. `mpi-data synth-robot`: Meta-World scripted episodes of the robot world's tasks (none of them an evaluation
    task), contact from the physics, written as an Ego4D root;
 2. `ingest` into shards (a fifth of the episodes in val);
-3. pre-training of `pipelines/mpi-robot.toml` for `--steps` steps, once per pre-training seed, each scored on val
-   with the where-to-interact probe against the mean box;
+3. pre-training of `pipelines/mpi-robot.toml` for `--steps` steps, once per pre-training seed (the seeds in
+   parallel processes, one thread each), each scored on val with the where-to-interact probe against the mean box;
 4. `eval metaworld` on the held-out evaluation tasks with, as rows: state, pixels, the same architecture at random
    init, each pre-trained encoder, and with `--hands` the tiny recipe pre-trained on the synthetic hand world
    (the cross-domain row, `benchmarks/learning.py`'s world);
-5. the table (mean success over tasks with its Wilson interval, and each row's wall time) and the paired
+5. the table (mean success over tasks with its Wilson interval, and each row's time: the wall seconds of its
+   policies summed over the workers, and per episode) and the paired
    differences of every pre-trained row against random init and pixels (mean over tasks, bootstrap interval over
    seeds and positions, McNemar's p), with the target: pre-trained beats both by >= 0.10, the interval excluding 0.
 
@@ -68,9 +69,14 @@ def pretrain(shards: Path, run: Path, steps: int, seed: int, recipe: Path = RECI
         train(cfg, shards, run)
         print(f"pre-train {run.name}: {steps} steps in {time.perf_counter() - t:.0f} s", flush=True)
     r = probe(ckpt, shards, ProbeConfig(val_split="val", device="cpu"))
-    print(f"  probe ({r.val_source}, {r.n_val} samples): mean IoU {r.mean_iou:.3f} against the mean box's "
-          f"{r.baseline_mean_iou:.3f}", flush=True)
+    print(f"  probe {run.name} ({r.val_source}, {r.n_val} samples): mean IoU {r.mean_iou:.3f} against the mean "
+          f"box's {r.baseline_mean_iou:.3f}", flush=True)
     return ckpt
+
+
+def _pretrain_job(job: tuple[str, str, int, int]) -> str:
+    shards, run, steps, seed = job
+    return str(pretrain(Path(shards), Path(run), steps, seed))
 
 
 def main() -> None:
@@ -87,14 +93,20 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=500)
     ap.add_argument("--bc-steps", type=int, default=2000)
     ap.add_argument("--hands", action="store_true", help="add the row pre-trained on the synthetic hand world")
+    ap.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "mpi-data-bench-downstream")
     args = ap.parse_args()
 
     shards = build_robot_world(args.work, args.world_episodes)
     rows = {"state": "state", "pixels": "pixels", "random-init": f"random:{RECIPE}"}
-    for seed in (int(s) for s in args.pretrain_seeds.split(",") if s):
-        rows[f"robot-pretrained-seed{seed}"] = str(pretrain(shards, args.work / f"run-robot-{args.steps}-seed{seed}",
-                                                            args.steps, seed))
+    from mpi_data.engines import run_tasks
+
+    jobs = [(str(shards), str(args.work / f"run-robot-{args.steps}-seed{seed}"), args.steps, seed)
+            for seed in (int(s) for s in args.pretrain_seeds.split(",") if s)]
+    done: dict[int, str] = {}
+    run_tasks(_pretrain_job, jobs, lambda job, ckpt: done.__setitem__(job[3], ckpt), workers=args.workers,
+              what="pre-training", name=lambda job: f"seed {job[3]}", preload=["mpi_data.train.loop"])
+    rows.update({f"robot-pretrained-seed{seed}": done[seed] for *_, seed in jobs})
     if args.hands:
         from benchmarks.learning import Budget, build_world
 
@@ -107,15 +119,17 @@ def main() -> None:
         settings["tasks"] = tuple(t for t in args.tasks.split(",") if t)
     cfg = MetaWorldConfig(**settings)
     t = time.perf_counter()
-    result = evaluate_metaworld(cfg, list(rows.values()), args.work / "eval", args.work / "demos")
-    print(f"\nevaluated {len(rows)} rows x {len(cfg.tasks)} tasks in {time.perf_counter() - t:.0f} s "
-          f"({cfg.demos} demos, {cfg.episodes} episodes x {cfg.seeds} BC seeds per task)\n")
+    result = evaluate_metaworld(cfg, list(rows.values()), args.work / "eval", args.work / "demos",
+                                workers=args.workers)
+    print(f"\nevaluated {len(rows)} rows x {len(cfg.tasks)} tasks in {time.perf_counter() - t:.0f} s on "
+          f"{result['workers']} workers ({cfg.demos} demos, {cfg.episodes} episodes x {cfg.seeds} BC seeds per task, "
+          f"at most {cfg.horizon} steps)\n")
     names = {spec: name for name, spec in rows.items()}
-    print(f"{'row':<28}{'mean success [95% CI]':>26}{'wall s':>9}")
+    print(f"{'row':<28}{'mean success [95% CI]':>26}{'wall s':>9}{'s/episode':>11}")
     for spec, row in result["encoders"].items():
         m = row["mean"]
         print(f"{names.get(spec, spec):<28}{m['rate']:>8.3f} [{m['ci_low']:.3f}, {m['ci_high']:.3f}]"
-              f"{row['wall_s']:>9.0f}")
+              f"{row['wall_s']:>9.0f}{row['wall_s'] / m['trials']:>11.2f}")
     paired = {(p["a"], p["b"]): p for p in result["paired"]}
     print(f"\n{'paired difference a - b':<52}{'diff [95% CI]':>26}{'McNemar p':>11}")
     met = True

@@ -27,6 +27,7 @@ from mpi_data.errors import UserError
 T = TypeVar("T")
 
 _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+_USERINFO = re.compile(r"(?P<scheme>\b[A-Za-z][A-Za-z0-9+.-]*://)\S*@")
 # the packages that serve a protocol, as the `mpi-data[s3]` extra and the error message name them
 _PACKAGES = {"s3": "s3fs", "s3a": "s3fs", "gs": "gcsfs", "gcs": "gcsfs"}
 
@@ -64,12 +65,26 @@ def normalize(loc: str | os.PathLike) -> str | Path:
     return Path(loc.path) if isinstance(loc, UPath) else local_path(loc)
 
 
+def redact(text: str) -> str:
+    """`text` with the `user:password@` part of every URL in it shown as `***@`. Everything up to the token's last
+    `@` counts as that part, so a secret holding a raw `/` or `@` is hidden too."""
+    return _USERINFO.sub(r"\g<scheme>***@", text)
+
+
 def location(loc: str | os.PathLike):
-    """`Path` for a local location, `UPath` for a URL; `StorageError` naming the URL when it cannot be served."""
+    """`Path` for a local location, `UPath` for a URL; `StorageError` naming the URL when it cannot be served.
+
+    A URL that carries credentials (`s3://KEY:SECRET@bucket/...`) is refused, its secret not repeated: keys come
+    from the file system's configuration (see the module docstring), never from a URL that ends up in logs,
+    shell histories and the build's own records."""
     if not is_url(loc):
         if _upath_url(loc) is not None:
             return loc
         return normalize(loc)
+    if redact(loc) != loc:
+        raise StorageError(f"{redact(loc)}: a URL must not carry credentials (user:password@); give them through "
+                           "the environment or the file system's configuration (for s3://: AWS_ACCESS_KEY_ID, "
+                           "AWS_SECRET_ACCESS_KEY or AWS_PROFILE)")
     from upath import UPath
 
     protocol = loc.split("://", 1)[0].lower()

@@ -47,6 +47,29 @@ def test_a_missing_protocol_package_is_one_line(monkeypatch):
     assert "s3:// needs s3fs (pip install 'mpi-data[s3]')" in " ".join(res.output.split())
 
 
+@pytest.mark.parametrize("text, shown", [
+    ("s3://KEY:SECRET@bucket/out", "s3://***@bucket/out"),
+    ("gs://user@bucket/a/b", "gs://***@bucket/a/b"),
+    ("s3://KEY:SE/CR@ET@bucket/out", "s3://***@bucket/out"),   # a raw / or @ in the secret
+    ("cannot read 's3://K:S@b/x/index.json' (404)", "cannot read 's3://***@b/x/index.json' (404)"),
+    ("s3://bucket/out and /data/a@b.json", "s3://bucket/out and /data/a@b.json"),  # nothing to hide
+])
+def test_credentials_in_urls_are_hidden(text, shown):
+    assert storage.redact(text) == shown
+
+
+@pytest.mark.parametrize("argv", [
+    ["validate", "{url}"], ["inspect", "{url}"], ["train", "--shards", "{url}"], ["ingest", "{url}", "{tmp}/out"],
+    ["ingest", "{root}", "{url}"],
+])
+def test_a_url_with_credentials_is_refused_without_showing_them(argv, tmp_path, synth):
+    url = "s3://AKIAEXAMPLE:wJalr/XUtn@FEMI@bucket/out"
+    res = CliRunner().invoke(app, [a.format(url=url, tmp=tmp_path, root=synth.root) for a in argv])
+    assert res.exit_code == 1, res.output
+    assert "wJalr" not in res.output and "AKIAEXAMPLE" not in res.output and "Traceback" not in res.output
+    assert "s3://***@bucket/out: a URL must not carry credentials" in " ".join(res.output.split())
+
+
 def _build(folder: Path, shards: list[str], note: str = "") -> Path:
     for name in shards:
         (folder / "wds").mkdir(parents=True, exist_ok=True)

@@ -20,7 +20,10 @@ LABELS = {"videos": "encoding videos", "episodes": "recording episodes", "annota
 
 
 def error(message: str) -> None:
-    console.print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True, markup=True, highlight=False)
+    """`error: <message>` on the console, with any URL's credentials hidden (`storage.redact`)."""
+    from mpi_data.storage import redact
+
+    console.print(f"[bold red]error:[/] {escape(redact(message))}", soft_wrap=True, markup=True, highlight=False)
 
 
 class Bars:
@@ -82,8 +85,10 @@ def ingest_summary(result) -> None:
 def validate_summary(out: str, report) -> None:
     """One row per check of a `validate` report, then its first errors per check."""
     from mpi_data.shards.validate import CHECKS, MAX_LISTED
+    from mpi_data.storage import redact
 
-    table = Table(title=f"validate {out}")
+    out = redact(str(out))
+    table = Table(title=f"validate {escape(out)}")
     table.add_column("check")
     table.add_column("items", justify="right")
     table.add_column("result")
@@ -95,7 +100,7 @@ def validate_summary(out: str, report) -> None:
     console.print(table)
     for check in CHECKS:
         for msg in report.errors.get(check, [])[:MAX_LISTED]:
-            console.print(f"[red]{check}:[/] {escape(msg)}")
+            console.print(f"[red]{check}:[/] {escape(redact(msg))}")
         extra = len(report.errors.get(check, [])) - MAX_LISTED
         if extra > 0:
             console.print(f"[red]{check}:[/] … and {extra} more")
