@@ -171,6 +171,7 @@ class RejectReason(StrEnum):
     keyframes_out_of_order = "keyframes_out_of_order"  # not pre_frame < pnr_frame < post_frame
     frame_out_of_range = "frame_out_of_range"  # a keyframe outside the video or the clip
     duplicate_uid = "duplicate_uid"  # the same action (uid and frames) seen before
+    sample_id_collision = "sample_id_collision"  # another uid of the build has this uid's (hashed) sample id
     unsafe_id = "unsafe_id"  # a uid that would name a path outside the Ego4D root, or no file name at all
     missing_metadata = "missing_metadata"  # no fps / width / height for the video
     schema_error = "schema_error"  # a field of the wrong type or a required field missing (--keep-going)

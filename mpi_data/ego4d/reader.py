@@ -9,7 +9,7 @@ Records and rejects are produced as plain rows, the `model_dump(mode="json")` of
 Decision order for one action, first failing rule wins:
 unsafe_id, schema_error (with keep_going), rejected, invalid_annotation, no_frames, missing_keyframe,
 inconsistent_frame_numbers, keyframes_out_of_order, frame_out_of_range, missing_metadata, no_target_box,
-degenerate_box, duplicate_uid.
+degenerate_box, sample_id_collision, duplicate_uid.
 A file nested deeper than `layout.MAX_DEPTH`, with a row larger than `layout.MAX_ROW_BYTES`, or with text that is
 not Unicode (a lone surrogate escape) stops the read with an `AnnotationError`, like a truncated file.
 """
@@ -38,8 +38,9 @@ from mpi_data.storage import location, resolved
 KEYFRAME_TYPES = {"init": "pre_frame", "trans": "pnr_frame", "final": "post_frame"}
 OBJECT_TYPES = ("left_hand", "right_hand", "object_of_change", "tool")
 DEFAULT_FPS = 30.0  # Ego4D canonical videos and clips are constant 30 fps
-SLUG_MAX = 48  # characters of a uid kept in a hashed sample id
-PLAIN_MAX = SLUG_MAX + 11  # a plain uid longer than this is slugged and hashed too (real uids are 36-char UUIDs)
+SLUG_MAX = 42  # characters of a uid kept in a hashed sample id
+DIGEST_HEX = 16  # hex digits of the sha1 of the raw uid in a hashed sample id (64 bits)
+PLAIN_MAX = SLUG_MAX + 1 + DIGEST_HEX  # a plain uid longer than this is hashed too (real uids are 36-char UUIDs)
 R = RejectReason
 # Numbers yajl (ijson) refuses, an integer outside int64 or a double that overflows, are read or skipped by msgspec:
 # a row that may hold one is read with ijson. Found on the row with every digit written as 0 and every `E` as `e`:
@@ -105,13 +106,19 @@ class _Action:
 
 
 def sample_id_for(tag: str, uid: str) -> str:
-    """`{tag}_{uid}` when the uid is made of [A-Za-z0-9-] and at most PLAIN_MAX long; otherwise the first SLUG_MAX
-    characters of its slug plus a hash of the raw uid, so an id is never longer than 3 + PLAIN_MAX characters."""
+    """The sample id of an action uid, injective over uids apart from a sha1 collision (which the reader catches):
+
+    - `{tag}_{uid}` when the uid is made of [A-Za-z0-9-] and at most PLAIN_MAX long: one underscore;
+    - otherwise `{tag}_{slug}_{digest}`: the first SLUG_MAX characters of its slug ([A-Za-z0-9-] runs joined by
+      `-`, possibly empty), `_`, and DIGEST_HEX hex digits of the raw uid's sha1: two underscores.
+
+    A plain id has no second underscore, so no uid written plainly can equal another's hashed form (`a b` is
+    `v2_a-b_<digest>`, while `a-b-7dbde93504` stays itself), and later suffixes (`_dup<k>`, `_seq-<anchor>`) end in
+    what no digest is. An id is never longer than 3 + PLAIN_MAX characters before those suffixes."""
     slug = re.sub(r"[^A-Za-z0-9-]+", "-", uid).strip("-")
-    if slug != uid or not slug or len(slug) > PLAIN_MAX:
-        digest = hashlib.sha1(uid.encode()).hexdigest()[:10]
-        slug = f"{slug[:SLUG_MAX]}-{digest}" if slug else digest
-    return f"{tag}_{slug}"
+    if slug == uid and slug and len(slug) <= PLAIN_MAX:
+        return f"{tag}_{uid}"
+    return f"{tag}_{slug[:SLUG_MAX]}_{hashlib.sha1(uid.encode()).hexdigest()[:DIGEST_HEX]}"
 
 
 def v2_split(video_uid: str, val_fraction: float) -> str:
@@ -152,6 +159,7 @@ class Ego4DReader:
         # duplicate detection, kept small for millions of actions: hash of (dataset, uid) -> hashes of the frames
         # of each accepted occurrence, in order (occurrence k has sample id <id>_dup<k+1>)
         self._seen: dict[int, list[int]] = {}
+        self._hashed: dict[str, str] = {}  # hashed sample id -> the uid it was made from (uids that are not plain)
         self._video_files: dict[tuple[str, str, str], str] = {}
 
     # ---- files -------------------------------------------------------------------------------------------------
@@ -459,6 +467,11 @@ class Ego4DReader:
             frames[slot] = {"video_frame": kf.frame_number, "clip_frame": kf.clip_frame_number, "boxes": boxes}
         tag = version
         sample_id = sample_id_for(tag, a.action_uid)
+        if sample_id.count("_") > 1:  # hashed: two uids meet only by a sha1 collision, refused by name
+            other = self._hashed.setdefault(sample_id, a.action_uid)
+            if other != a.action_uid:
+                return self._reject(R.sample_id_collision, f"uid {_describe(a.action_uid)} has the sample id "
+                                    f"{sample_id} of the earlier uid {_describe(other)}", **base)
         signature = _hash64(a.clip_uid, *(frames[s]["video_frame"] for s in KEYFRAME_TYPES))
         seen = self._seen.setdefault(_hash64(dataset, a.action_uid), [])
         if signature in seen:

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mpi_data.ego4d import layout
 from mpi_data.ego4d.layout import AnnotationError
@@ -264,4 +266,46 @@ def test_sample_id_length_is_capped_and_real_uids_keep_theirs():
     assert sample_id_for("v2", uuid) == f"v2_{uuid}"
     assert sample_id_for("v2", "a" * 59) == "v2_" + "a" * 59
     ids = {sample_id_for("v2", "a" * n) for n in (60, 61, 10_000)}
-    assert len(ids) == 3 and all(len(i) == 62 and i.startswith("v2_" + "a" * 48 + "-") for i in ids)
+    assert len(ids) == 3 and all(len(i) == 62 and i.startswith("v2_" + "a" * 42 + "_") for i in ids)
+
+
+def test_a_hashed_id_is_never_another_uid_written_plainly(tmp_path):
+    """`a b` is hashed to `v2_a-b_<digest>`; the uid spelled as that hashed form, or as the old scheme's, stays
+    plain: three uids, three sample ids."""
+    hashed = sample_id_for("v2", "a b")
+    plain = hashed.replace("_", "-").replace("v2-", "", 1)  # the same characters, written as a plain uid
+    assert sample_id_for("v2", plain) == f"v2_{plain}" != hashed
+    actions = [F.action(uid="a b"), F.action(uid=plain), F.action(uid="a-b-7dbde93504")]
+    F.write(tmp_path / "root" / MAIN, F.v2_file([F.video([F.interval(actions)])]))
+    rows = list(Ego4DReader(IngestConfig(root=tmp_path / "root")).read(tmp_path / "root" / MAIN))
+    assert all(isinstance(r, TripletRecord) for r in rows)
+    assert sorted(r.sample_id for r in rows) == sorted([hashed, f"v2_{plain}", "v2_a-b-7dbde93504"])
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.lists(st.text(alphabet="ab-_ .7", max_size=70), min_size=2, max_size=8, unique=True))
+def test_sample_ids_of_distinct_uids_are_distinct(uids):
+    """Over uids made of the characters that slugging merges (and lengths around PLAIN_MAX)."""
+    ids = [sample_id_for("v2", u) for u in uids]
+    assert len(set(ids)) == len(ids) and all(SAMPLE_ID_RE.match(i) and len(i) <= 62 for i in ids)
+
+
+def test_a_collision_of_hashed_ids_is_refused_naming_both_uids(tmp_path, monkeypatch):
+    """Two uids meet on one hashed id only through the digest; with a one-digit digest, 17 long uids of one prefix
+    must meet: each later one is rejected naming both, and every action read is accounted for."""
+    from mpi_data.ego4d import reader
+
+    monkeypatch.setattr(reader, "DIGEST_HEX", 1)
+    uids = [f"{'x' * 60}-{i}" for i in range(17)]
+    F.write(tmp_path / "root" / MAIN, F.v2_file([F.video([F.interval([F.action(uid=u) for u in uids])])]))
+    r = Ego4DReader(IngestConfig(root=tmp_path / "root"))
+    rows = list(r.read(tmp_path / "root" / MAIN))
+    kept = [x for x in rows if isinstance(x, TripletRecord)]
+    refused = [x for x in rows if isinstance(x, Reject)]
+    assert len(rows) == 17 and len(kept) + len(refused) == 17 and 1 <= len(kept) <= 16
+    assert len({x.sample_id for x in kept}) == len(kept)  # what is kept is injective
+    owner = {x.sample_id: x.source.action_uid for x in kept}
+    for x in refused:
+        assert x.reason == "sample_id_collision"
+        sid = x.detail.split(" has the sample id ")[1].split(" ")[0]
+        assert repr(owner[sid]) in x.detail and repr(uids[int(x.detail.split("-")[1].split("'")[0])]) in x.detail
