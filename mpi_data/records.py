@@ -14,7 +14,6 @@ import hashlib
 import os
 import re
 from enum import StrEnum
-from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -45,6 +44,17 @@ class _Record(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+def _printable(v: str | None) -> str | None:
+    """A record's text holds no escape sequence, control or format character (`ego4d.text.printable`)."""
+    from mpi_data.ego4d.text import printable
+
+    if v is not None and printable(v) != v:
+        bad = sorted({f"U+{ord(c):04X}" for c in v if c not in printable(c) or c == "\x1b"})
+        raise ValueError(f"text holds escape sequences or control characters ({', '.join(bad[:5])}); "
+                         "a dataset's text is what a person reads, not what drives a terminal")
+    return v
+
+
 class Box(_Record):
     """One annotated box of one frame, in pixels of the image the record describes."""
 
@@ -70,6 +80,7 @@ class Box(_Record):
     def area(self) -> float:
         return (self.x1 - self.x0) * (self.y1 - self.y0)
 
+    _text = field_validator("noun", "noun_readable", "source")(_printable)
 
 class Frame(_Record):
     """One keyframe: where it is in the full video and in the clip, and its boxes."""
@@ -106,7 +117,8 @@ class Source(_Record):
 class Text(_Record):
     """The narration and captions. `caption` is the active one; both human and automatic captions are kept."""
 
-    narration: str | None = Field(None, description="narration exactly as annotated")
+    narration: str | None = Field(None, description="narration as annotated, less escape sequences and control "
+                                  "characters (the rule of `ego4d.text.printable`, which every text field keeps)")
     caption: str | None = Field(None, description="the active caption: the one the loader uses by default")
     caption_source: str | None = Field(None, description="source of `caption`: 'human' or 'auto:<model>@<prompt-hash>'")
     human_caption: str | None = Field(None, description="the cleaned narration")
@@ -117,6 +129,8 @@ class Text(_Record):
     verb_readable: str | None = None
     noun: str | None = Field(None, description="taxonomy noun of the object of change")
     noun_readable: str | None = None
+
+    _text = field_validator("*")(_printable)
 
 
 class Geometry(_Record):

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Literal
 
 from mpi_data.autolabel.config import AutolabelError
+from mpi_data.ego4d.text import printable
 from mpi_data.records import Text, TripletRecord
 
 PLACEHOLDERS = ("frames", "noun", "verb")
@@ -141,7 +142,7 @@ def clean_caption(raw: str | None, max_words: int, max_chars: int,
     """One line of caption from a model's answer, or (None, reason, detail) when it is not a caption."""
     if raw is None or not raw.strip():
         return None, Failure.empty, ""
-    raw = raw.encode("utf-8", "replace").decode("utf-8")  # lone surrogates cannot be stored
+    raw = printable(raw.encode("utf-8", "replace").decode("utf-8"))  # lone surrogates cannot be stored
     text = _THINK.sub(" ", raw)
     line = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
     line = line.replace("**", "").replace("__", "")

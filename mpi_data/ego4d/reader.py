@@ -31,7 +31,7 @@ from pydantic import ValidationError
 from mpi_data.ego4d import layout, structs
 from mpi_data.ego4d.layout import AnnotationError, VideoInfo
 from mpi_data.ego4d.models import InBox, Interval, NarratedAction, V1Clip, Video
-from mpi_data.ego4d.text import clean_narration, readable
+from mpi_data.ego4d.text import clean_narration, printable, readable
 from mpi_data.records import SCHEMA_VERSION, IngestConfig, Reject, RejectReason, TripletRecord
 from mpi_data.storage import location, resolved
 
@@ -119,6 +119,11 @@ def sample_id_for(tag: str, uid: str) -> str:
     if slug == uid and slug and len(slug) <= PLAIN_MAX:
         return f"{tag}_{uid}"
     return f"{tag}_{slug[:SLUG_MAX]}_{hashlib.sha1(uid.encode()).hexdigest()[:DIGEST_HEX]}"
+
+
+def _text(value: str | None) -> str | None:
+    """A text field as the record keeps it (`printable`); None when nothing is left."""
+    return (printable(value) or None) if value is not None else None
 
 
 def v2_split(video_uid: str, val_fraction: float) -> str:
@@ -499,9 +504,10 @@ class Ego4DReader:
             },
             **frames,
             "text": {
-                "narration": a.narration, "caption": caption, "caption_source": "human" if caption else None,
+                "narration": _text(a.narration), "caption": caption, "caption_source": "human" if caption else None,
                 "human_caption": caption, "auto_caption": None, "auto_caption_source": None, "actor": actor,
-                "verb": a.verb or a.freeform_verb, "verb_readable": readable(a.verb) or readable(a.freeform_verb),
+                "verb": _text(a.verb or a.freeform_verb),
+                "verb_readable": readable(a.verb) or readable(a.freeform_verb),
                 "noun": target["noun"], "noun_readable": target["noun_readable"],
             },
             "geometry": {"crop": [0, 0, w, h], "size": [w, h], "rotation": 0},
@@ -560,7 +566,7 @@ def _clamp(b: InBox | structs.InBox, w: int, h: int) -> dict | None:
     if x1 <= x0 or y1 <= y0:
         return None
     noun = b.structured_noun
-    return {"object_type": b.object_type, "noun": noun, "noun_readable": readable(noun) or readable(b.freeform_noun),
+    return {"object_type": b.object_type, "noun": _text(noun), "noun_readable": readable(noun) or readable(b.freeform_noun),
             "instance_number": b.instance_number, "x0": x0, "y0": y0, "x1": x1, "y1": y1, "visible": 1.0,
             "source": "human", "score": None}
 

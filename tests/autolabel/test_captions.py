@@ -24,13 +24,16 @@ REPO = Path(__file__).resolve().parents[2]
     ("Caption: **cuts the onion**", "cuts the onion"),
     ("- “wipes the table”\n\nThe first frame shows a cloth...", "wipes the table"),
     ("<think>two frames, a knife</think>\ncuts the bread", "cuts the bread"),
+    ("\x1b[2J\x1b[31mopens the jar\x1b[0m", "opens the jar"),  # a terminal's escape sequences: removed whole
+    ("wipes\x00 the\x07 ta\x08ble\x7f\u200b", "wipes the table"),  # NUL, BEL, BS, DEL, a zero-width space
+    ("\x1b]0;title\x07\u202ecuts the onion", "cuts the onion"),  # a window-title string, a bidi override
 ])
 def test_clean_caption_keeps_one_line(raw, expected):
     assert clean_caption(raw, max_words=30, max_chars=200) == (expected, None, "")
 
 
 @pytest.mark.parametrize("raw, reason", [
-    (None, Failure.empty), ("", Failure.empty), ('  ""  ', Failure.empty), ("The image shows.", Failure.empty),
+    (None, Failure.empty), ("", Failure.empty), ("\x1b[2J\x00\x07\u200b", Failure.empty), ('  ""  ', Failure.empty), ("The image shows.", Failure.empty),
     ("I'm sorry, but I can't help with that.", Failure.refused), ("I cannot see the images", Failure.refused),
     ("Sorry, the frames are too dark", Failure.refused), ("As an AI, I", Failure.refused),
     ("I am unable to describe this", Failure.refused), ("word " * 31, Failure.overlong), ("x" * 201, Failure.overlong),

@@ -9,6 +9,7 @@ import pytest
 
 from mpi_data.ego4d.layout import AnnotationError
 from mpi_data.ego4d.reader import Ego4DReader, sample_id_for, v2_split
+from mpi_data.ego4d.text import printable
 from mpi_data.ingest import ingest
 from mpi_data.records import SAMPLE_ID_RE, IngestConfig, Recipe, Reject, TripletRecord
 from tests.ego4d import factory as F
@@ -189,13 +190,34 @@ def test_missing_metadata_falls_back_to_ego4d_json_or_rejects(tmp_path):
         ("cuts the onion", "cuts the onion", None),
         ("   ", None, None),
         (None, None, None),
+        ("#C C \x1b[2J\x1b[31mopens the jar\x1b[0m", "opens the jar", "camera_wearer"),  # ANSI: removed whole
+        ("#C C wipes\x00 the\x07 ta\x08ble\x7f\u202e", "wipes the table", "camera_wearer"),  # NUL BEL BS DEL bidi
+        ("#C C cuts\nthe\tonion", "cuts the onion", "camera_wearer"),  # line breaks are whitespace
+        ("\x1b]0;owned\x07\x00\u200b", None, None),  # nothing readable left: no caption
     ],
 )
 def test_caption_cleaning(tmp_path, narration, caption, actor):
     (r,), _, _ = read_v2(tmp_path, [F.action(narration=narration)])
-    assert r.text.narration == narration
+    assert r.text.narration == (printable(narration) or None if narration is not None else None)
     assert (r.text.caption, r.text.actor) == (caption, actor)
     assert r.text.caption_source == ("human" if caption else None)
+
+
+def test_no_text_field_of_a_record_holds_control_characters(tmp_path):
+    """Verb and nouns come from the file too: every text field keeps the rule the record model enforces."""
+    action = F.action(narration="#C C opens\x1b[5m the lid")
+    action["structured_verb"] = "open_(\x1b[31mopen)"
+    for frame in action["frames"]:
+        for b in frame["boxes"]:
+            if b["structured_noun"] is not None:
+                b["structured_noun"] = "li\x00d_(cap)"
+    (r,), _, _ = read_v2(tmp_path, [action])
+    texts = [*r.text.model_dump().values(), *(v for s in ("init", "trans", "final") for b in getattr(r, s).boxes
+                                            for v in (b.noun, b.noun_readable))]
+    assert all(t is None or not isinstance(t, str) or printable(t) == t for t in texts)
+    assert (r.text.verb, r.trans.boxes[0].noun, r.trans.boxes[0].noun_readable) == ("open_(open)", "lid_(cap)", "lid")
+    with pytest.raises(ValueError, match="control characters"):
+        TripletRecord.model_validate({**r.model_dump(), "text": {**r.text.model_dump(), "caption": "a\x1b[2Jb"}})
 
 
 def test_v2_split_is_by_video_and_deterministic(tmp_path):

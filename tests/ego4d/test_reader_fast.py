@@ -184,12 +184,14 @@ def _digest(out: Path) -> str:
     return hashlib.sha256(json.dumps([rows, index], sort_keys=True).encode()).hexdigest()[:16]
 
 
-# written by the reader before rows were cut and decoded into structs (pydantic on every row)
+# written by the reader before rows were cut and decoded into structs (pydantic on every row); v1 ids (`clip@frame`)
+# are hashed, and their digests were taken again when hashed ids became `{tag}_{slug}_{sha1}` (with the previous
+# scheme the same outputs give the previous digests, 78bd6093169282a8 and 0a548ea9b13fbf5f)
 BEFORE = {
     "every_reason": "0e551f5278d11cd2",
-    "v1": "78bd6093169282a8",
+    "v1": "2eee529222cca3ce",
     "synth_v2": "e965c390689c9240",
-    "synth_v1": "0a548ea9b13fbf5f",
+    "synth_v1": "c734b356b8598155",
 }
 
 

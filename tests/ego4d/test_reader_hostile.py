@@ -228,7 +228,7 @@ def test_10000_char_uid_gets_a_capped_id_that_tar_extracts(synth, tmp_path):
     (row,) = pq.read_table(out / "manifest.parquet").to_pylist()
     assert row["source"]["action_uid"] == long_uid
     sid = row["sample_id"]
-    assert SAMPLE_ID_RE.match(sid) and len(sid) <= 62 <= SAMPLE_ID_MAX and sid.startswith("v2_" + "u" * 48 + "-")
+    assert SAMPLE_ID_RE.match(sid) and len(sid) <= 62 <= SAMPLE_ID_MAX and sid.startswith("v2_" + "u" * 42 + "_")
     (tar,) = (out / "wds").glob("*.tar")
     (tmp_path / "x").mkdir()
     if shutil.which("tar"):
