@@ -32,7 +32,7 @@ from typing import Literal, TypeVar
 
 from mpi_data.errors import UserError
 from mpi_data.io import LockHeld, exclusive_lock, remove_outputs, remove_stale_temps
-from mpi_data.shards.index import INDEX
+from mpi_data.shards.index import INDEX, BadIndex, index_bytes, index_json
 from mpi_data.storage import StorageError, build_remote, describe, location, remote_outputs, staging
 
 T = TypeVar("T")
@@ -85,7 +85,7 @@ def claim(out: Path, key: dict, overwrite: bool, product: Product) -> Claim:
     of a killed run removed. Call it inside `building(out)`."""
     index_path = out / INDEX
     if index_path.exists():
-        index = parse_index(index_path.read_bytes(), str(index_path), "folder")
+        index = parse_index(_bounded(index_path, "folder"), str(index_path), "folder")
         if product.key_of(index) == key and not overwrite:
             notes = []
             if _tidy_work(out, product):
@@ -189,25 +189,35 @@ def _staged_key(folder: Path, product: Product) -> object | None:
     if not (folder / INDEX).exists():
         return started_key(folder)
     try:
-        return product.key_of(json.loads((folder / INDEX).read_text()))
-    except (ValueError, UnicodeDecodeError):
+        return product.key_of(index_json(index_bytes(folder / INDEX), str(folder / INDEX)))
+    except ValueError:  # BadIndex, or an index of another shape: damaged
         return {}
 
 
 def parse_index(data: bytes, where: str, place: str) -> dict:
     """An index's JSON with its build key; `OutputExists` naming `where` when it is not an index of ours."""
     try:
-        index = json.loads(data)
-    except (ValueError, UnicodeDecodeError):
-        index = None
+        index, why = index_json(data, where), ""
+    except BadIndex as e:
+        index, why = None, f" ({str(e).removeprefix(f'{where}: ')})"
     if not isinstance(index, dict) or not isinstance(index.get("build_key"), dict):
-        raise OutputExists(f"{where} is not the index of an mpi-data build; choose an empty or new {place}")
+        raise OutputExists(f"{where} is not the index of an mpi-data build{why}; choose an empty or new {place}")
     return index
+
+
+def _bounded(path, place: str) -> bytes:
+    """`index_bytes(path)`; an index too large to be ours is `OutputExists`, as any other foreign index."""
+    try:
+        return index_bytes(path)
+    except BadIndex as e:
+        raise OutputExists(f"{e}; choose an empty or new {place}") from None
 
 
 def _remote_index(url: str) -> dict | None:
     try:
-        data = (location(url) / INDEX).read_bytes()
+        data = _bounded(location(url) / INDEX, "prefix")
+    except OutputExists:
+        raise
     except FileNotFoundError:
         return None
     except Exception as e:  # noqa: BLE001 - OSError, or the client's own errors (credentials, network)

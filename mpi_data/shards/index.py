@@ -8,6 +8,10 @@ index says.
 
 Shards are read by `mpi_data.shards.read`, only as the index vouches for them.
 
+The index itself is read bounded (`index_bytes`, `index_json`): at most MAX_INDEX_BYTES, and nested at most
+`ego4d.layout.MAX_DEPTH` levels, checked on the bytes before the JSON parser sees them, so a 1 GB or a 100,000-deep
+`index.json` is one line naming it rather than a `MemoryError` or a `RecursionError`.
+
 OUT may be a URL (`s3://bucket/prefix`, see `mpi_data.storage`): the same checks run on the objects, the size of a
 shard is taken from the object before a byte is read, and every read error names the URL. Symlinks do not exist
 there, and entry names are plain names in their folder (`ShardEntry`), so no path can leave the build's prefix.
@@ -15,6 +19,7 @@ there, and entry names are plain names in their folder (`ShardEntry`), so no pat
 
 from __future__ import annotations
 
+import io
 import json
 import re
 from pathlib import Path
@@ -107,6 +112,38 @@ class BuildIndex(BaseModel):
         return ((self.recipe or {}).get("frames") or {}).get("variant", "keyframes")
 
 
+MAX_INDEX_BYTES = 64 << 20
+"""Largest index read: an index takes about 300 bytes per shard, so a build of 100,000 shards needs 30 MB."""
+
+
+def index_bytes(path) -> bytes:
+    """The bytes of an index file (a `Path` or a URL's `UPath`), never more than MAX_INDEX_BYTES of them read;
+    `BadIndex` naming the file when it is larger. Other read errors (`OSError`, an object store's) pass through."""
+    with path.open("rb") as f:
+        data = f.read(MAX_INDEX_BYTES + 1)
+    if len(data) > MAX_INDEX_BYTES:
+        raise BadIndex(f"{path}: larger than {MAX_INDEX_BYTES >> 20} MB, which no index of a build is (about 300 "
+                       "bytes per shard): not read")
+    return data
+
+
+def index_json(data: bytes, where: str) -> object:
+    """An index's JSON value, its nesting checked before parsing; `BadIndex` naming `where` when it is nested too
+    deep or is not JSON."""
+    from mpi_data.ego4d.layout import BoundedReader, InputBoundError
+
+    reader = BoundedReader(io.BytesIO(data))
+    try:
+        while reader.read(1 << 20):
+            pass
+    except InputBoundError as e:
+        raise BadIndex(f"{where}: {str(e).split(' (')[0]}, which no index of a build is: not parsed") from None
+    try:
+        return json.loads(data)
+    except ValueError as e:  # UnicodeDecodeError included
+        raise BadIndex(f"{where}: not JSON ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+
+
 def read_index(out: Path) -> BuildIndex:
     """The build's index, checked; `BadIndex` with one line naming the file and the bad entry otherwise."""
     return read_index_bytes(out)[0]
@@ -122,7 +159,9 @@ def read_index_bytes(out: Path | str) -> tuple[BuildIndex, bytes]:
     if isinstance(path, Path) and not path.is_file():
         raise not_found
     try:
-        data = path.read_bytes()  # an object is read at once: a failed read says why (a missing key, no access)
+        data = index_bytes(path)  # an object is read at once: a failed read says why (a missing key, no access)
+    except BadIndex:
+        raise
     except FileNotFoundError:
         raise not_found from None
     except OSError as e:
@@ -130,11 +169,9 @@ def read_index_bytes(out: Path | str) -> tuple[BuildIndex, bytes]:
     except Exception as e:  # noqa: BLE001 - an object store's client raises its own errors (credentials, network)
         raise BadIndex(f"{path}: cannot be read ({describe(e)})") from None
     try:
-        index = BuildIndex.model_validate(json.loads(data))
+        index = BuildIndex.model_validate(index_json(data, str(path)))
     except ValidationError as e:
         raise BadIndex(f"{path}: {one_line(e)}") from None
-    except ValueError as e:
-        raise BadIndex(f"{path}: {type(e).__name__}: {e}") from None
     for i, s in enumerate(index.shards):
         _confined(out, s, f"{path}: shards[{i}]")
     return index, data

@@ -93,6 +93,51 @@ def test_an_index_that_is_not_json(build):
     assert "JSONDecodeError" in refused(build)
 
 
+DEEP = "[" * 100_000 + "]" * 100_000
+
+
+def _huge(path) -> None:
+    """An index.json past MAX_INDEX_BYTES: valid JSON (a build's index, then a long run of spaces), read never."""
+    from mpi_data.shards.index import MAX_INDEX_BYTES
+
+    with path.open("r+") as f:
+        f.seek(0, 2)
+        f.write(" " * (MAX_INDEX_BYTES + 1))
+
+
+@pytest.mark.parametrize("hostile", ["deep", "huge"])
+def test_an_index_too_deep_or_too_large_is_refused_before_it_is_parsed(build, hostile):
+    if hostile == "deep":
+        (build / "index.json").write_text(DEEP)
+        assert "JSON nested deeper than 32 levels at byte 32" in refused(build)
+    else:
+        _huge(build / "index.json")
+        assert "larger than 64 MB" in refused(build)
+
+
+@pytest.mark.parametrize("hostile", ["deep", "huge"])
+@pytest.mark.parametrize("argv", [
+    ["validate", "{out}"], ["inspect", "{out}"], ["train", "--shards", "{out}", "--max-steps", "1"],
+    ["probe", "--checkpoint", "{tmp}/none.pt", "--shards", "{out}"],
+    ["autolabel", "{out}", "{tmp}/al", "--backend", "openai", "--url", "http://127.0.0.1:9", "--model", "m"],
+    ["ingest", "{root}", "{out}"],
+])
+def test_every_reader_of_a_build_refuses_a_hostile_index_in_one_line(build, tmp_path, synth, hostile, argv):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    if hostile == "deep":
+        (build / "index.json").write_text(DEEP)
+    else:
+        _huge(build / "index.json")
+    res = CliRunner().invoke(app, [a.format(out=build, tmp=tmp_path, root=synth.root) for a in argv])
+    assert res.exit_code == 1, res.output
+    assert "Traceback" not in res.output and not isinstance(res.exception, (RecursionError, MemoryError))
+    line = [x for x in res.output.splitlines() if "index.json" in x]
+    assert line and ("nested deeper than 32" in line[-1] or "larger than 64 MB" in line[-1]), res.output
+
+
 def test_a_folder_that_is_not_a_build_runs_no_check(tmp_path):
     (tmp_path / "notes.txt").write_text("not a build")
     message = refused(tmp_path)
