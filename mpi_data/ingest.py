@@ -30,7 +30,7 @@ from typing import Literal
 import pyarrow.parquet as pq
 
 from mpi_data import __version__
-from mpi_data.ego4d.layout import find_annotations
+from mpi_data.ego4d.layout import annotation_name, find_annotations
 from mpi_data.ego4d.reader import Ego4DReader, ReadStats
 from mpi_data.engines import TaskFailed, in_pool_worker, run_tasks
 from mpi_data.errors import UserError
@@ -89,12 +89,16 @@ def annotation_files(recipe: Recipe) -> tuple[list[Path], list[str]]:
 
 
 def build_key(recipe: Recipe, files: list[Path], manifest_only: bool) -> dict:
+    """What makes two builds the same: the recipe without paths, each annotation file by its name in the build
+    (`layout.annotation_name`: relative to ROOT, or name and content hash) and size, and the manifest-only flag;
+    so the same inputs at another path, or ROOT moved, are the same build."""
     root = resolved(location(recipe.ingest.root))
     names = []
     for p in files:
         p = resolved(location(p))
-        rel = p.relative_to(root).as_posix() if p.is_relative_to(root) else str(p)
-        names.append({"file": rel, "bytes": p.stat().st_size if p.exists() else None})
+        exists = p.exists()
+        names.append({"file": annotation_name(p, root) if exists else p.name, "bytes": p.stat().st_size if exists
+                      else None})
     return {"recipe": recipe.fingerprint(), "annotations": names, "manifest_only": manifest_only}
 
 

@@ -217,3 +217,37 @@ def test_sequential_variant_stores_t_minus_2d_t_minus_d_t(synth, tmp_path):
         assert rec.init.boxes == [] and rec.trans.boxes == [] and rec.final.target_boxes()
         assert (rec.source.action_uid, t) in by_uid
     assert validate(tmp_path / "seq").ok
+
+
+def test_a_build_names_no_path_of_the_machine_and_moves_with_its_inputs(synth, tmp_path):
+    """An annotation file outside ROOT is named by its name and content hash; the same inputs at other paths are
+    the same build (same key, same bytes), and no output holds either machine layout."""
+    import shutil
+
+    builds = []
+    for place in ("here", "there"):
+        root = tmp_path / place / "root"
+        shutil.copytree(synth.root, root)
+        outside = tmp_path / place / "elsewhere" / "mine.json"
+        outside.parent.mkdir(parents=True)
+        shutil.copy(root / "v2/annotations/fho_main.json", outside)
+        out = tmp_path / place / "out"
+        ingest(Recipe(ingest=IngestConfig(root=root, annotations=[outside, root / "v2/annotations/fho_main.json"],
+                                          val_fraction=VAL_FRACTION)), out, manifest_only=True)
+        builds.append(out)
+    digest = hashlib.sha256((synth.root / "v2/annotations/fho_main.json").read_bytes()).hexdigest()[:16]
+    indexes = [json.loads((out / "index.json").read_text()) for out in builds]
+    assert indexes[0]["build_key"] == indexes[1]["build_key"]
+    assert [a["file"] for a in indexes[0]["build_key"]["annotations"]] == [f"mine.json@sha256:{digest}",
+                                                                           "v2/annotations/fho_main.json"]
+    for name in ("manifest.parquet", "rejects.parquet"):
+        assert (builds[0] / name).read_bytes() == (builds[1] / name).read_bytes(), name
+    for out in builds:
+        for f in out.rglob("*"):
+            if f.is_file():
+                assert str(tmp_path).encode() not in f.read_bytes(), f
+    # the build at "there", asked again with the inputs at "here", is the same build: nothing to do
+    here = tmp_path / "here"
+    again = ingest(Recipe(ingest=IngestConfig(root=here / "root", val_fraction=VAL_FRACTION, annotations=[
+        here / "elsewhere/mine.json", here / "root/v2/annotations/fho_main.json"])), builds[1], manifest_only=True)
+    assert again.up_to_date and json.loads((builds[1] / "index.json").read_text()) == indexes[1]

@@ -296,6 +296,29 @@ def detect_format(path: Path) -> Format:
     )
 
 
+_NAMES: dict[tuple[str, int, int], str] = {}
+
+
+def annotation_name(path, root) -> str:
+    """How a build names an annotation file, the same on every machine: its path relative to ROOT (posix), or, for
+    a file outside ROOT, `<file name>@sha256:<16 hex of its content>`, so no build holds the machine's layout and
+    the same file at another path is the same input. Both arguments are resolved locations (`storage.resolved`);
+    an outside file is hashed once per process (per path, size and modification time)."""
+    try:
+        return path.relative_to(root).as_posix()
+    except ValueError:
+        pass
+    st = path.stat()
+    key = (str(path), st.st_size, getattr(st, "st_mtime_ns", 0))
+    if key not in _NAMES:
+        h = hashlib.sha256()
+        with path.open("rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        _NAMES[key] = f"{path.name}@sha256:{h.hexdigest()[:16]}"
+    return _NAMES[key]
+
+
 def find_annotations(root: Path) -> tuple[list[Path], str | None]:
     """Annotation files under an Ego4D root, and a note on what was chosen when both versions are present."""
     v2 = root / V2_MAIN

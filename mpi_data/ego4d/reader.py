@@ -264,11 +264,7 @@ class Ego4DReader:
         return reader
 
     def _rel(self, path: Path) -> str:
-        path = resolved(path)
-        try:
-            return path.relative_to(resolved(self.root)).as_posix()
-        except ValueError:
-            return str(path)
+        return layout.annotation_name(resolved(path), resolved(self.root))
 
     # ---- v2 ------------------------------------------------------------------------------------------------------
     def _v2_video(self, rel: str, jp: str, row: object) -> Iterator[tuple[bool, dict]]:
