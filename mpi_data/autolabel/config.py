@@ -90,7 +90,8 @@ class AutolabelConfig(BaseModel):
         description="environment variable holding the server's API key (sent as a Bearer token when set)",
     )
     concurrency: int = Field(8, ge=1, le=256, description="most requests in flight at once (openai)")
-    timeout_s: float = Field(60.0, gt=0.0, le=3600.0, description="seconds to wait for a server to connect or reply")
+    timeout_s: float = Field(60.0, gt=0.0, le=3600.0,
+                             description="seconds a try may take, from connecting to the last byte of the reply")
     max_retries: int = Field(
         4, ge=0, le=20, description="retries of a request after a 429, a 5xx, a timeout or a connection error"
     )

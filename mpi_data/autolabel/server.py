@@ -5,6 +5,11 @@ At most `concurrency` requests are in flight (a thread pool; the standard librar
 A 429, a 5xx, a timeout or a connection error is retried up to `max_retries` times with exponential backoff and
 jitter, waiting at least what a `Retry-After` header asks; any other 4xx and a malformed reply are not retried.
 
+Each try has a deadline for the whole exchange, `timeout_s` from the first byte sent to the last byte of the reply
+(connection, headers and body), kept by a watchdog that shuts the socket down when it passes, so a server that
+drips a byte a second cannot hold a request for longer; a reply larger than MAX_REPLY_BYTES is not read past that
+size and fails as `malformed_response` (not retried), so one reply cannot take the memory of the run.
+
 Redirects are never followed: a 3xx is an `http_error` failure naming where it pointed, so the key (sent only in
 the `Authorization` header) goes to the host the user named and to no other, and every stored answer came from that
 endpoint (a reply from any other URL is refused as well).
@@ -33,6 +38,8 @@ from mpi_data.autolabel.images import data_url, request_images
 
 log = logging.getLogger(__name__)
 
+MAX_REPLY_BYTES = 1 << 20
+"""Largest reply read: a chat completion of a caption is a few KB, an error page a few hundred."""
 MAX_BACKOFF_S = 60.0
 MAX_RETRY_AFTER_S = 600.0
 LOOPBACK = {"localhost", "127.0.0.1", "::1"}
@@ -40,6 +47,80 @@ LOOPBACK = {"localhost", "127.0.0.1", "::1"}
 
 class _Elsewhere(Exception):
     """A reply that came from another URL than the endpoint."""
+
+
+class _TooLarge(Exception):
+    """A reply past MAX_REPLY_BYTES."""
+
+
+class _Late(Exception):
+    """The deadline of the try passed before the whole reply came."""
+
+
+class _Deadline:
+    """The deadline of one try: `watch(sock)` registers the connection's socket, which is shut down when the
+    deadline passes (then, or at once if it already has); `passed` says whether it did."""
+
+    def __init__(self, seconds: float):
+        self.passed, self._sock, self._lock = False, None, threading.Lock()
+        self._timer = threading.Timer(seconds, self._expire)
+        self._timer.daemon = True
+        self._timer.start()
+
+    def watch(self, sock: socket.socket) -> None:
+        with self._lock:
+            self._sock = sock
+            if self.passed:
+                _shut(sock)
+
+    def _expire(self) -> None:
+        with self._lock:
+            self.passed = True
+            if self._sock is not None:
+                _shut(self._sock)
+
+    def cancel(self) -> None:
+        self._timer.cancel()
+
+
+def _shut(sock: socket.socket) -> None:
+    try:
+        sock.shutdown(socket.SHUT_RDWR)  # a blocked read returns at once; the response closes the socket itself
+    except OSError:
+        pass
+
+
+def _watched(base: type[http.client.HTTPConnection]) -> type:
+    class Watched(base):
+        """A connection that hands its socket to the request's deadline once connected."""
+
+        def __init__(self, *args, deadline: _Deadline, **kwargs):
+            super().__init__(*args, **kwargs)
+            self._deadline = deadline
+
+        def connect(self):
+            super().connect()
+            self._deadline.watch(self.sock)
+
+    return Watched
+
+
+class _DeadlineHTTP(urllib.request.HTTPHandler):
+    def http_open(self, req):
+        return self.do_open(_watched(http.client.HTTPConnection), req, deadline=req.deadline)
+
+
+class _DeadlineHTTPS(urllib.request.HTTPSHandler):
+    def https_open(self, req):
+        return self.do_open(_watched(http.client.HTTPSConnection), req, context=self._context,
+                            deadline=req.deadline)
+
+
+def _read_capped(f) -> bytes:
+    data = f.read(MAX_REPLY_BYTES + 1)
+    if len(data) > MAX_REPLY_BYTES:
+        raise _TooLarge()
+    return data
 
 
 class _NoRedirect(urllib.request.HTTPRedirectHandler):
@@ -91,7 +172,7 @@ class ChatClient:
         host = urllib.parse.urlsplit(self.endpoint).hostname or ""
         # a proxy from the environment must not capture a server on this machine
         handlers = [urllib.request.ProxyHandler({})] if host in LOOPBACK or host.startswith("127.") else []
-        self._opener = urllib.request.build_opener(_NoRedirect, *handlers)
+        self._opener = urllib.request.build_opener(_NoRedirect, _DeadlineHTTP, _DeadlineHTTPS, *handlers)
 
     @classmethod
     def from_config(cls, cfg) -> ChatClient:
@@ -113,6 +194,11 @@ class ChatClient:
             except _Elsewhere as e:
                 return Answer(error=Failure.http_error, detail=f"reply came from {e}, not {self.endpoint}: refused",
                               attempts=attempt + 1)
+            except _TooLarge:
+                return Answer(error=Failure.malformed_response, detail=f"reply larger than {MAX_REPLY_BYTES:,} bytes: "
+                              "not read further", attempts=attempt + 1)
+            except _Late:
+                error, detail = Failure.timeout, f"no whole reply within {self.timeout_s:g} s"
             except (TimeoutError, socket.timeout) as e:
                 error, detail = Failure.timeout, f"no reply within {self.timeout_s:g} s ({e})"
             except urllib.error.URLError as e:
@@ -152,14 +238,26 @@ class ChatClient:
         if self.api_key:
             headers["Authorization"] = f"Bearer {self.api_key}"
         req = urllib.request.Request(self.endpoint, data=data, headers=headers, method="POST")
+        req.deadline = deadline = _Deadline(self.timeout_s)
         try:
             with self._opener.open(req, timeout=self.timeout_s) as resp:
                 if resp.geturl() != self.endpoint:  # no handler here follows redirects; never store a foreign answer
                     raise _Elsewhere(resp.geturl())
-                return resp.status, dict(resp.headers), resp.read()
+                reply = resp.status, dict(resp.headers), _read_capped(resp)
         except urllib.error.HTTPError as e:
             with e:
-                return e.code, dict(e.headers or {}), e.read() or b""
+                reply = e.code, dict(e.headers or {}), _read_capped(e) if e.fp is not None else b""
+        except (_Elsewhere, _TooLarge):
+            raise
+        except Exception:
+            if deadline.passed:  # whatever the shut-down socket made of it (a reset, an incomplete read)
+                raise _Late() from None
+            raise
+        finally:
+            deadline.cancel()
+        if deadline.passed:  # the socket was shut while the body was read: what came is not the whole reply
+            raise _Late()
+        return reply
 
 
 def _parse(body: bytes, attempts: int) -> Answer:

@@ -10,6 +10,8 @@ import base64
 import io
 import json
 import socket
+import threading
+import time
 
 import pytest
 from PIL import Image
@@ -112,6 +114,90 @@ def test_timeouts_are_retried_then_reported():
     with FakeChatServer(say("late", delay_s=1.0)) as srv:
         ans = client(srv.url, timeout_s=0.2, max_retries=1, backoff_s=0.01).complete(CONTENT)
     assert ans.error == Failure.timeout and ans.transient and ans.attempts == 2 and len(srv.requests) == 2
+
+
+class RawServer:
+    """A loopback server that answers every connection with `send(conn)`, byte by byte if it likes."""
+
+    def __init__(self, send):
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}/v1"
+        self.send, self.stop = send, threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+
+    def _serve(self):
+        self.sock.settimeout(0.2)
+        while not self.stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                continue
+            with conn:
+                conn.recv(1 << 16)
+                try:
+                    self.send(conn, self.stop)
+                except OSError:  # the client hung up
+                    pass
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(5)
+        self.sock.close()
+
+
+def _drip(text: bytes):
+    def send(conn, stop):
+        for i in range(len(text)):
+            if stop.wait(0.1):
+                return
+            conn.sendall(text[i:i + 1])
+    return send
+
+
+@pytest.mark.parametrize("where", ["headers", "body"])
+def test_a_dripping_server_holds_a_request_no_longer_than_its_deadline(where):
+    """One byte every 0.1 s is faster than any per-read timeout, yet a try ends at `timeout_s` from its start."""
+    body = json.dumps(completion("a hand opens the jar " * 20)).encode()
+    head = b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nContent-Length: " + str(len(body)).encode()
+    head += b"\r\n\r\n"
+    if where == "headers":
+        send = _drip(head + body)
+    else:
+        def send(conn, stop):
+            conn.sendall(head)
+            _drip(body)(conn, stop)
+    with RawServer(send) as srv:
+        started = time.monotonic()
+        ans = client(srv.url, timeout_s=1.0, max_retries=0).complete(CONTENT)
+        took = time.monotonic() - started
+    assert ans.error == Failure.timeout and "no whole reply within 1 s" in ans.detail, ans
+    assert took < 2.0, took
+
+
+@pytest.mark.parametrize("length", [True, False])
+def test_a_huge_reply_is_not_read_past_the_cap(length):
+    """100 MB of reply (with a Content-Length or closed-delimited): read to the cap, then a failure, not retried."""
+    from mpi_data.autolabel.server import MAX_REPLY_BYTES
+
+    size = 100 << 20
+
+    def send(conn, stop):
+        conn.sendall(b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\n"
+                     + (f"Content-Length: {size}\r\n".encode() if length else b"Connection: close\r\n") + b"\r\n")
+        chunk = b" " * (1 << 20)
+        for _ in range(size >> 20):
+            if stop.is_set():
+                return
+            conn.sendall(chunk)
+
+    with RawServer(send) as srv:
+        ans = client(srv.url, timeout_s=10.0, max_retries=2).complete(CONTENT)
+    assert ans.error == Failure.malformed_response and ans.attempts == 1
+    assert f"larger than {MAX_REPLY_BYTES:,} bytes" in ans.detail
 
 
 def test_connection_refused_is_a_connection_failure():
