@@ -195,6 +195,7 @@ class RejectReason(StrEnum):
     frame_not_decoded = "frame_not_decoded"  # the video ends before the frame, or the frame cannot be decoded
     frame_corrupt = "frame_corrupt"  # the decoder reported damage in the group of pictures a keyframe decodes from
     unsupported_rotation = "unsupported_rotation"  # the display matrix turns the video by a non-multiple of 90°
+    fps_mismatch = "fps_mismatch"  # the stream's rate differs from the annotation's enough to name another picture
     target_box_cropped = "target_box_cropped"  # the crop leaves too little of a target box visible
 
 

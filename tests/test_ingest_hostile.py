@@ -13,11 +13,13 @@ import signal
 import socket
 import subprocess
 import time
+from fractions import Fraction
 from pathlib import Path
 
 import av
 import numpy as np
 import psutil
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
@@ -331,6 +333,65 @@ def test_a_rotated_clip_is_stored_upright_and_says_so(synth, builds, tmp_path):
                 assert b.visible == pytest.approx(w.visible)
     others = [r for r, _ in stored if r.source.video_file != clip]
     assert all(r.geometry.rotation == 0 for r in others)
+    assert validate(out).ok
+
+
+# ---- frame rates that disagree -------------------------------------------------------------------------------------
+
+def remux_retimed(src: Path, dst: Path, speed: Fraction) -> None:
+    """Copy the packets of `src` into `dst` with their timestamps divided by `speed`: the same pictures, each shown
+    1/speed as long, so the stream runs at speed x its rate."""
+    with av.open(str(src)) as i, av.open(str(dst), "w") as o:
+        inp = i.streams.video[0]
+        stream = o.add_stream_from_template(inp, rate=inp.average_rate * speed)
+        unit = inp.time_base / speed  # the same timestamps, in a unit 1/speed as long
+        stream.time_base = unit
+        for packet in i.demux(inp):
+            if packet.size:
+                packet.stream = stream
+                packet.time_base = unit
+                o.mux(packet)
+
+
+def test_frame_rates_that_disagree_are_rejected_in_both_directions(synth, tmp_path):
+    """Annotations at 15 fps over a 30 fps stream, and streams at 60 and at 15 fps under annotations at 30: the
+    stored picture could be another than the annotated one, so every such record is an `fps_mismatch` reject
+    naming both rates. A clip whose stream and annotations were both moved to 15 fps agrees, and stores the
+    pictures whose barcodes are its frame numbers."""
+    root = link_root(synth, tmp_path / "root")
+    main = root / "v2/annotations/fho_main.json"
+    data = json.loads(main.read_text())
+    main.unlink()
+    videos = data["videos"]
+    clips_of = {v["video_uid"]: sorted({i["clip_uid"] for i in v["annotated_intervals"]}) for v in videos}
+    usable = [v for v in videos if len(clips_of[v["video_uid"]]) >= 2 and all(
+        (root / f"v2/clips/{c}.mp4").exists() for c in clips_of[v["video_uid"]])]
+    assert len(usable) >= 2
+    (agrees, fast), (faster, slower) = clips_of[usable[0]["video_uid"]][:2], clips_of[usable[1]["video_uid"]][:2]
+    usable[0]["video_metadata"]["fps"] = 15.0  # its clips' annotations count at 15 fps
+    main.write_text(json.dumps(data))
+    for clip, speed in ((agrees, Fraction(1, 2)), (faster, Fraction(2)), (slower, Fraction(1, 2))):
+        rel = f"v2/clips/{clip}.mp4"
+        (root / rel).unlink()
+        remux_retimed(synth.root / rel, root / rel, speed)
+    rates = {fast: (15, 30), faster: (30, 60), slower: (30, 15)}  # clip: (annotations, stream)
+    bad_clips = set(rates)
+
+    out = tmp_path / "out"
+    result = ingest(Recipe(ingest=IngestConfig(root=root, val_fraction=VAL_FRACTION)), out, workers=1)
+    assert result.annotations.items_read == result.accepted + result.rejected
+    rejects = pq.read_table(out / "rejects.parquet").to_pylist()
+    mismatched = [r for r in rejects if r["reason"] == "fps_mismatch"]
+    assert {r["clip_uid"] for r in mismatched} == bad_clips
+    for r in mismatched:
+        annotations, stream = rates[r["clip_uid"]]
+        assert f"at {annotations:g} fps, its timestamps run at {stream:g} fps" in r["detail"], r
+    stored = samples_of(out, "parquet")
+    kept = {rec.source.clip_uid for rec, _ in stored}
+    assert agrees in kept and not kept & bad_clips
+    for rec, images in stored:
+        for slot in SLOTS:
+            assert read_barcode(decode(images[slot])) == rec.frames()[slot].video_frame
     assert validate(out).ok
 
 

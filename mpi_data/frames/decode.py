@@ -120,8 +120,9 @@ class VideoInfo:
     ``fps`` is the frame rate frame numbers are counted in; ``time_base`` and ``start_pts`` are the stream's;
     ``num_frames`` is one past the highest frame number present (frame numbers ``0 .. num_frames - 1``);
     ``keyframes`` are the frame numbers of the keyframes; ``rotation`` is the counter-clockwise angle in degrees
-    (-180, 180] by which the container's display matrix turns the stored frames to show them (0: none). Decoded
-    images are the stored pixels, never turned.
+    (-180, 180] by which the container's display matrix turns the stored frames to show them (0: none);
+    ``stream_fps`` is the rate the stream's own timestamps run at (one over the median step between them; None for a
+    single frame), whatever ``fps`` says. Decoded images are the stored pixels, never turned.
     """
 
     path: str
@@ -136,6 +137,7 @@ class VideoInfo:
     codec: str
     _index: _Index = field(repr=False)
     rotation: int = 0
+    stream_fps: Fraction | None = None
 
     @property
     def duration_s(self) -> float:
@@ -252,7 +254,16 @@ def _build_info(path: str, container: Any, stream: Any, fps: float | Fraction | 
         codec=str(ctx.name),
         _index=_Index(pts_of_frame, frame_of_pts, position, keyframe_pts),
         rotation=_display_rotation(path),
+        stream_fps=_timestamp_rate(pts_list, time_base),
     )
+
+
+def _timestamp_rate(pts_list: list[int], time_base: Fraction) -> Fraction | None:
+    """The frame rate the timestamps run at: one over their median step (robust to a dropped frame or a jump)."""
+    steps = np.diff(np.unique(np.asarray(pts_list, dtype=np.int64)))
+    if not len(steps):
+        return None
+    return 1 / (int(np.median(steps)) * time_base)
 
 
 def _display_rotation(path: str) -> int:

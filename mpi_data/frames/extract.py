@@ -10,6 +10,7 @@ import os
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -106,6 +107,9 @@ def _extract(path: Path, video_file: str, records: list[TripletRecord], cfg: Fra
                                   f"{video_file}: the display matrix turns the video by {rotation} degrees; "
                                   "only multiples of 90 are applied") for r in records]
         return result
+    records, result.rejects = _same_rate(records, info, kind, video_file)
+    if not records:
+        return result
     w, h = info.width, info.height
     upright = (h, w) if rotation % 180 else (w, h)
     crop = plan_crop(*upright, cfg.crop)
@@ -129,6 +133,33 @@ def _extract(path: Path, video_file: str, records: list[TripletRecord], cfg: Fra
         else:
             result.samples.append(outcome)
     return result
+
+
+def _same_rate(records: list[TripletRecord], info, kind: str, video_file: str
+               ) -> tuple[list[TripletRecord], list[Reject]]:
+    """The records whose frames are the same pictures whichever way a frame number is read, and `fps_mismatch`
+    rejects for the others.
+
+    Frame numbers count frames at the annotation's fps and are found by presentation time (`frames.decode`). When
+    the stream's timestamps run at another rate, frame n read by time is stream frame n * stream / annotation, and
+    read by position it is stream frame n: the two readings name different pictures once
+    |1 - stream / annotation| * n reaches half a frame, and which one the annotators saw cannot be known from the
+    files. Such a record is rejected rather than stored with a picture that may be another; below that (29.97 fps
+    against 30 on the first few hundred frames) both readings are the same frame."""
+    if info.stream_fps is None:
+        return records, []
+    ratio = info.stream_fps / info.fps
+    kept, rejects = [], []
+    for rec in records:
+        last = max(rec.frames()[slot].number(kind) for slot in FRAME_SLOTS)
+        if abs(1 - ratio) * last < Fraction(1, 2):
+            kept.append(rec)
+            continue
+        rejects.append(_reject(rec, RejectReason.fps_mismatch,
+                               f"{video_file}: the annotations count frames at {float(info.fps):g} fps, its "
+                               f"timestamps run at {float(info.stream_fps):.6g} fps: frame {last} read by time is "
+                               f"stream frame {round(last * ratio)}, read by position stream frame {last}"))
+    return kept, rejects
 
 
 def _finish(rec, images, kind, crop, size, decoded_wh, rotation: int, cfg: FramesConfig):
