@@ -8,6 +8,7 @@ command is printed once, as one line (`_Commands`); anything else is a bug and k
 from __future__ import annotations
 
 import sys
+import traceback
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -28,6 +29,8 @@ class _Commands(TyperGroup):
         try:
             return super().invoke(ctx)
         except UserError as e:
+            if ctx.params.get("debug"):  # the long form: the traceback and every chained cause, then the line
+                traceback.print_exception(e)
             _fail(str(e))
 
 
@@ -54,6 +57,8 @@ def _version(value: bool) -> None:
 def main(
     version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
                                           help="print the version and exit")] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="on an error, print its traceback and causes (the long "
+                                        "form) before the one-line message")] = False,
 ) -> None:
     """Build validated, sharded keyframe-triplet datasets from Ego4D hand-object interactions, and train MPI."""
 

@@ -250,6 +250,24 @@ def test_bad_arguments_are_one_line_errors(synth, tmp_path, case, message):
     assert out.is_file() if case == "out_is_a_file" else not out.exists()
 
 
+@pytest.mark.parametrize("text", ['{"videos": [{"video_uid": "a", "x": tru }]}', '{"videos": [{"video_uid": "a",,}]}',
+                                  '{"videos": [{"video_uid": "a", "vid'])
+def test_malformed_json_is_one_line_and_debug_shows_the_long_form(tmp_path, text):
+    """The JSON parser's own message spans three lines (a context and a caret under it): one line here, naming
+    the file, the row and the context; `--debug` prints the traceback and the parser's message first."""
+    main = tmp_path / "root/v2/annotations/fho_main.json"
+    main.parent.mkdir(parents=True)
+    main.write_text(text)
+    res = runner.invoke(app, ["ingest", str(tmp_path / "root"), str(tmp_path / "out")])
+    assert res.exit_code == 1
+    line = one_line_error(res.output)
+    assert str(main) in line and "videos[0]" in line and "not valid JSON" in line, line
+    assert len([x for x in res.output.splitlines() if x.strip() and "━" not in x]) == 1, res.output
+    debug = runner.invoke(app, ["--debug", "ingest", str(tmp_path / "root"), str(tmp_path / "out2")])
+    assert debug.exit_code == 1 and "Traceback" in debug.output and debug.output.rstrip().endswith(
+        line.split("error: ", 1)[1][-40:]), debug.output
+
+
 # ---- Ctrl-C --------------------------------------------------------------------------------------------------------
 
 def _workers(proc: subprocess.Popen) -> list[psutil.Process]:

@@ -260,7 +260,17 @@ def parse_failure(e: Exception, where: str = "") -> str:
         return f"refused: {where}{e}"
     if isinstance(e, UnicodeDecodeError):
         return f"text that is not Unicode ({where}a lone surrogate escape such as \\udc80?)"
-    return f"not valid JSON ({where}truncated or corrupt): {e}"
+    return f"not valid JSON ({where}truncated or corrupt): {_one_line(str(e))}"
+
+
+def _one_line(message: str) -> str:
+    """yajl's message in one line: its first line, and the context line it draws under it as `near ...` (the
+    caret line that points into it is dropped)."""
+    lines = [ln.strip() for ln in message.strip().splitlines() if ln.strip()]
+    if len(lines) < 2:
+        return lines[0] if lines else message
+    context = lines[1].removeprefix(":").strip()
+    return f"{lines[0].rstrip('.')}, near `{context}`" if context else lines[0]
 
 
 def read_head(path: Path) -> Head:

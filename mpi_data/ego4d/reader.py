@@ -260,7 +260,7 @@ class Ego4DReader:
             except layout.PARSE_ERRORS as e:
                 where = f"{list_key}[{index + 1}]"
                 last = f"after {list_key}[{index}], " if index >= 0 else ""
-                raise AnnotationError(path, where, layout.parse_failure(e, last)) from None
+                raise AnnotationError(path, where, layout.parse_failure(e, last)) from e  # the long form for --debug
         return reader
 
     def _rel(self, path: Path) -> str:
