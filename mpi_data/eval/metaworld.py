@@ -28,6 +28,7 @@ import importlib.metadata
 import io
 import logging
 import os
+import sys
 import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -68,8 +69,14 @@ class RenderingUnavailable(UserError):
     """Meta-World cannot run or cannot render a frame here; the message says what is missing."""
 
 
+_CHOSEN_TOO_LATE = False  # mujoco was imported before any backend was chosen: it took its default (GLFW)
+
+
 def headless() -> None:
     """Choose OSMesa offscreen rendering unless the environment chose a backend; call before mujoco is imported."""
+    global _CHOSEN_TOO_LATE
+    if "MUJOCO_GL" not in os.environ and "mujoco" in sys.modules:
+        _CHOSEN_TOO_LATE = True
     os.environ.setdefault("MUJOCO_GL", "osmesa")
     if os.environ["MUJOCO_GL"] == "osmesa":
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
@@ -194,6 +201,11 @@ class TaskWorld:
 
 
 def _unavailable(err: Exception) -> RenderingUnavailable:
+    if _CHOSEN_TOO_LATE:
+        return RenderingUnavailable(f"rendering a frame failed ({type(err).__name__}: {err}): mujoco was imported "
+                                    "before mpi-data could choose headless rendering, so it took its windowed "
+                                    "default; set MUJOCO_GL=osmesa (or egl) in the environment, or import mpi_data's "
+                                    "evaluation before mujoco")
     return RenderingUnavailable(f"rendering a frame failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
                                 f"({type(err).__name__}: {err}); headless rendering needs Debian's libosmesa6 "
                                 "and PyOpenGL (pip install 'mpi-data[eval]')")

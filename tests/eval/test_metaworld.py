@@ -174,3 +174,19 @@ def test_episodes_in_lock_step_end_as_they_end_one_by_one(metaworld):
     assert together == alone
     assert any(ok for ok, _ in together) and len({n for _, n in together}) > 1  # they end at different steps
     assert seen[0] == 3 and min(seen[:150]) < 3  # finished episodes leave the batch
+
+
+def test_mujoco_imported_first_is_named_as_the_cause(metaworld):
+    """mujoco picks its GL backend when imported: imported before the evaluation chose OSMesa, it takes GLFW,
+    which cannot render here; the error says so instead of asking for a library that is installed."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import mujoco\nfrom mpi_data.eval.metaworld import RenderingUnavailable, TaskWorld\n"
+            "try:\n    TaskWorld('button-press-topdown-v3', 0, 'corner', 32)\n"
+            "except RenderingUnavailable as e:\n    print('REFUSED', e)\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert "REFUSED" in out.stdout and "mujoco was imported before" in out.stdout, out.stdout + out.stderr
+    assert "MUJOCO_GL=osmesa" in out.stdout
