@@ -18,6 +18,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from mpi_data.ego4d.text import printable
+
 SCHEMA_VERSION = "1"
 FRAME_SLOTS = ("init", "trans", "final")
 SAMPLE_ID_RE = re.compile(r"^[A-Za-z0-9_-]+$")
@@ -46,8 +48,6 @@ class _Record(BaseModel):
 
 def _printable(v: str | None) -> str | None:
     """A record's text holds no escape sequence, control or format character (`ego4d.text.printable`)."""
-    from mpi_data.ego4d.text import printable
-
     if v is not None and printable(v) != v:
         bad = sorted({f"U+{ord(c):04X}" for c in v if c not in printable(c) or c == "\x1b"})
         raise ValueError(f"text holds escape sequences or control characters ({', '.join(bad[:5])}); "

@@ -105,15 +105,17 @@ def _watched(base: type[http.client.HTTPConnection]) -> type:
     return Watched
 
 
+_WatchedHTTP, _WatchedHTTPS = _watched(http.client.HTTPConnection), _watched(http.client.HTTPSConnection)
+
+
 class _DeadlineHTTP(urllib.request.HTTPHandler):
     def http_open(self, req):
-        return self.do_open(_watched(http.client.HTTPConnection), req, deadline=req.deadline)
+        return self.do_open(_WatchedHTTP, req, deadline=req.deadline)
 
 
 class _DeadlineHTTPS(urllib.request.HTTPSHandler):
     def https_open(self, req):
-        return self.do_open(_watched(http.client.HTTPSConnection), req, context=self._context,
-                            deadline=req.deadline)
+        return self.do_open(_WatchedHTTPS, req, context=self._context, deadline=req.deadline)
 
 
 def _read_capped(f) -> bytes:

@@ -141,12 +141,12 @@ def evaluate_metaworld(cfg: MetaWorldConfig, encoders: Sequence[str], out: Path,
               "encoders": {o.name: {"tasks": {}, "cpu_s": 0.0, "wall_s": 0.0} for o in observers}}
     jobs = []
     for task in cfg.tasks:
+        folder = cache_folder(cache, task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality)
         world = TaskWorld(task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality)
         try:
-            demos = _demos(world, cfg, cache, result, progress)
+            demos = _demos(world, cfg, folder, result, progress)
         finally:
             world.close()
-        folder = cache_folder(cache, task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality)
         for observer in observers if demos else []:  # no demonstration succeeded: nothing to clone
             cpu, started = time.process_time(), time.perf_counter()
             features = demo_features(observer, demos, folder / "features", cfg)
@@ -179,17 +179,17 @@ def evaluate_metaworld(cfg: MetaWorldConfig, encoders: Sequence[str], out: Path,
                   name=lambda j: f"{j.encoder} on {j.task} (BC seed {j.seed})")
     finally:
         _close_worlds()
+        _OBSERVERS.clear()
     result["wall_s"] = time.perf_counter() - wall
     _summarise(result)
     write_outputs(result, out)
     return result
 
 
-def _demos(world: TaskWorld, cfg: MetaWorldConfig, cache: Path, result: dict, progress: Progress | None
+def _demos(world: TaskWorld, cfg: MetaWorldConfig, folder: Path, result: dict, progress: Progress | None
            ) -> list[Demo]:
     cpu, wall = time.process_time(), time.perf_counter()
     phase = f"demos {world.task}"
-    folder = cache_folder(cache, world.task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality)
     demos, recorded = load_demos(world, folder, range(cfg.demos),
                                  None if progress is None else lambda d, t: progress(phase, d, t))
     good = [d for d in demos if d.success]
@@ -285,7 +285,6 @@ def _close_worlds() -> None:
         for world in reversed(worlds):  # twins first: the first world owns the renderer
             world.close()
     _WORLDS.clear()
-    _OBSERVERS.clear()
 
 
 def _task_score(runs: list[dict], cfg: MetaWorldConfig) -> dict:
