@@ -4,9 +4,10 @@ __version__ = "0.1.0"
 
 
 def __getattr__(name: str):
-    # `mpi_data.load_encoder(checkpoint)` without importing torch when the package is imported
-    if name == "load_encoder":
-        from mpi_data.model import load_encoder
+    # `mpi_data.load_encoder(checkpoint)`, `mpi_data.load_mpi(folder, device)` (the official code's loader) without
+    # importing torch when the package is imported
+    if name in ("load_encoder", "load_mpi"):
+        import mpi_data.model
 
-        return load_encoder
+        return getattr(mpi_data.model, name)
     raise AttributeError(f"module 'mpi_data' has no attribute {name!r}")

@@ -17,14 +17,15 @@ paper       arch "paper", the paper's text: Encoder (what downstream keeps) and 
 official    arch "official", the official code's network (the released weights' state_dict keys): OfficialMPI
 
 On top:
-api         build_model (either arch), load_model, load_encoder (the frozen encoder of any checkpoint)
+api         build_model (either arch), load_model, load_encoder (the frozen encoder of any checkpoint), load_mpi
+            (the official code's loader and get_representations, for code written for it)
 """
 
-from .api import build_model, load_encoder, load_model
+from .api import build_model, load_encoder, load_model, load_mpi
 from .checkpoint import save_checkpoint
 from .config import ModelConfig, mpi_base, mpi_small, mpi_tiny
 from .official import OfficialMPI
 from .paper import Encoder, PaperMPI
 
 __all__ = ["Encoder", "ModelConfig", "OfficialMPI", "PaperMPI", "build_model", "load_encoder", "load_model",
-           "mpi_base", "mpi_small", "mpi_tiny", "save_checkpoint"]
+           "load_mpi", "mpi_base", "mpi_small", "mpi_tiny", "save_checkpoint"]

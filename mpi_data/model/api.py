@@ -5,6 +5,11 @@ encoder of any checkpoint for downstream use.
     agg, tokens = enc.encode(images)                # numpy or torch, uint8 or float in [0, 1], any size
     # agg: ṽ [B, d] (384 for ViT-S); tokens: fused tokens [B, 196, d] (392 with causality='dual-frame')
 
+Code written for the official MPI code (github.com/OpenDriveLab/MPI) keeps its two calls (docs/porting.md):
+
+    model = load_mpi("checkpoints/mpi-small", "cuda", freeze=True)       # a released folder, or RUN/last.pt
+    rep = model.get_representations(imgs, ["open the drawer"], with_lang_tokens=True)   # [B, 218, D]
+
 `encode` takes one image ([H, W, 3] or [3, H, W]), a batch ([B, H, W, 3] / [B, 3, H, W], one frame per sample,
 duplicated into both frames as the official evaluation does), pairs ([B, 2, ...]), or a list of samples of any
 sizes; RGB channel order. It applies the official evaluation preprocessing (`preprocess.eval_resize_crop`);
@@ -20,7 +25,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from .checkpoint import load_into, read_any_checkpoint
+from .checkpoint import CheckpointError, load_into, read_any_checkpoint
 from .config import FROZEN_LM_PREFIX, FROZEN_TEXT_PREFIX, ModelConfig
 from .official import OfficialMPI
 from .paper import Encoder, PaperMPI
@@ -79,3 +84,25 @@ def load_encoder(checkpoint_path: str | Path, with_text: bool = False, device: s
         load_into(encoder, state, FROZEN_TEXT_PREFIX[len(prefix):])
     encoder.requires_grad_(False)
     return encoder.to(device).eval()
+
+
+def load_mpi(root_dir: str | Path, device: str | torch.device, freeze: bool = True, *,
+             text_encoder: str | None = None) -> OfficialMPI:
+    """The official `mpi.load_mpi(root_dir, device, freeze=True)`: the whole `OfficialMPI`, whose
+    `get_representations(imgs, language, with_lang_tokens)` is the official one (`OfficialMPI.get_representations`).
+
+    `root_dir` is a released MPI folder (the first `*.pt` and `*.json` in it, as the official loader reads them) or
+    our checkpoint of arch "official" (RUN/last.pt). As the official loader does, the model is returned in eval
+    mode, and `freeze` turns every parameter's gradient off; with `freeze=False` the parameters keep the
+    trainability they were built with (the DistilBERT and the sin-cos tables stay frozen). `text_encoder`, which the
+    official function does not have, names the local DistilBERT folder when the folder's `model.language_model` is
+    not in the local Hugging Face cache (the official `hf_cache` entry is not read).
+    """
+    cfg, state, _ = read_any_checkpoint(root_dir, text_encoder)
+    if cfg.arch != "official":
+        raise CheckpointError(f"load_mpi: {root_dir} is a checkpoint of arch {cfg.arch!r}, whose features do not "
+                              "follow the official get_representations layout; load it with load_encoder")
+    model = load_official_model(cfg, state, with_text=True)
+    if freeze:
+        model.requires_grad_(False)
+    return model.to(device).eval()

@@ -413,6 +413,39 @@ class OfficialMPI(nn.Module):
             out.update(lang_tokens=lang, lang_aggregate=self.aggregate(lang, "language"))
         return out
 
+    def get_representations(self, imgs: Tensor, language: list[str] | tuple[str, ...] | None = None,
+                            with_lang_tokens: bool = True) -> Tensor:
+        """The official `MPI.get_representations` (mpi_model.py), same arguments, layout and values.
+
+        `imgs`: normalised frame pairs [B, 2, 3, S, S] (the official evaluation transform, frame duplicated for a
+        single observation); `language`: a list or tuple of B captions, or of one caption for every sample, or
+        None. Returns [B, N + 1, D] = [fused patch tokens | ṽ], or with language and `with_lang_tokens`
+        [B, N + 1 + L + 1, D] = [fused patch tokens | ṽ | language tokens | l̃] (N = 196, L = 20 for the released
+        models). As in the official code, `language=None` gives the visual layout whatever `with_lang_tokens` says,
+        and gradients flow unless the model is frozen (`load_mpi(..., freeze=True)`).
+        """
+        S = self.cfg.image_size
+        if not isinstance(imgs, Tensor) or imgs.ndim != 5 or tuple(imgs.shape[1:]) != (2, 3, S, S):
+            shape = tuple(imgs.shape) if isinstance(imgs, Tensor) else type(imgs).__name__
+            raise ValueError(f"get_representations: imgs must be a tensor [B, 2, 3, {S}, {S}] of frame pairs, got "
+                             f"{shape}")
+        if not imgs.is_floating_point():
+            raise ValueError(f"get_representations: imgs are {imgs.dtype}; pass them normalised as the official code "
+                             "takes them (ToTensor + ImageNet Normalize), or raw images to load_encoder(...).encode")
+        if language is not None and (not isinstance(language, (list, tuple))
+                                     or not all(isinstance(t, str) for t in language)):
+            raise ValueError(f"get_representations: language must be a list or tuple of strings or None, got "
+                             f"{type(language).__name__}")
+        weight = self.patch2embed.proj.weight
+        frames = imgs.to(device=weight.device, dtype=weight.dtype)
+        if language is None or not with_lang_tokens:
+            out = self.features(frames)
+            return torch.cat([out["tokens"], out["aggregate"][:, None]], dim=1)
+        ids, mask = text_inputs(list(language), frames.shape[0], self.cfg.text_max_len, self.cfg.text_encoder)
+        out = self.features(frames, ids.to(frames.device), mask.to(frames.device))
+        parts = (out["tokens"], out["aggregate"][:, None], out["lang_tokens"], out["lang_aggregate"][:, None])
+        return torch.cat(parts, dim=1)
+
     @torch.no_grad()
     def encode(self, images: Any, text: Any = None, prepared: bool = False) -> tuple[Tensor, Tensor]:
         """Frozen features, as `paper.Encoder.encode` (images in any form its docstring lists; the official

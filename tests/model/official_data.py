@@ -12,6 +12,8 @@ from PIL import Image
 
 DATA = Path(__file__).parent / "data" / "official_mpi"
 FIXTURE = json.loads((DATA / "fixture.json").read_text())
+TOKENS_ATOL = 1e-5     # float32 rounding of the official run (its float64 rerun differs by up to 4.4e-6)
+IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 
 
 def write_released_folder(root: Path, state: dict, kwargs: dict, language_model: str, name: str = "small") -> Path:
@@ -30,6 +32,21 @@ def feature_pairs() -> np.ndarray:
     """uint8 [2, 2, 224, 224, 3]: sample 0 = (img0, img0), sample 1 = (img0, img1), as `feat_imgs`."""
     images = np.load(DATA / "images_uint8.npy")
     return np.stack([np.stack([images[0], images[0]]), np.stack([images[0], images[1]])])
+
+
+def feature_inputs() -> torch.Tensor:
+    """float32 [2, 2, 3, 224, 224]: the official `feat_imgs`, rebuilt as the official evaluation transform ends
+    (ToTensor: /255; Normalize: - mean, / std), bit for bit."""
+    x = torch.from_numpy(feature_pairs()).permute(0, 1, 4, 2, 3).float().div(255)
+    return x.sub(torch.tensor(IMAGENET_MEAN).view(3, 1, 1)).div(torch.tensor(IMAGENET_STD).view(3, 1, 1))
+
+
+def official_representations(outputs: dict[str, torch.Tensor]) -> torch.Tensor:
+    """[2, 218, D]: the official `get_representations(feat_imgs, captions, with_lang_tokens=True)`, laid out as
+    [196 patch tokens | aggregated visual | 20 language tokens | aggregated language] (the fixture stores the parts);
+    its first 197 tokens are the output with `language=None`."""
+    return torch.cat([outputs["feat_patch_tokens"], outputs["feat_agg_vis"][:, None], outputs["feat_lang_tokens"],
+                      outputs["feat_agg_lang"][:, None]], dim=1)
 
 
 def pretrain_frames() -> torch.Tensor:

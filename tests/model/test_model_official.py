@@ -18,9 +18,15 @@ from mpi_data.model.checkpoint import official_config, read_any_checkpoint
 from mpi_data.model.config import ModelConfig
 from mpi_data.model.official import OfficialMPI
 from mpi_data.model.preprocess import prepare_images, preprocess
-from tests.model.official_data import DATA, FIXTURE, feature_pairs, pretrain_frames, write_released_folder
+from tests.model.official_data import (
+    DATA,
+    FIXTURE,
+    TOKENS_ATOL,
+    feature_pairs,
+    pretrain_frames,
+    write_released_folder,
+)
 
-TOKENS_ATOL = 1e-5     # float32 rounding of the official run (its float64 rerun differs by up to 4.4e-6)
 LOSS_ATOL = 1e-6
 
 
