@@ -1,6 +1,7 @@
-"""Every shell command the README shows runs as written, or is listed here with the reason it is not run.
+"""Every shell command the README and the pages of docs/ show runs as written, or is listed here with the reason
+it is not run.
 
-The README's ```bash blocks are read line by line (backslash continuations joined, comments dropped). Each command
+The ```bash blocks of README.md and docs/*.md are read line by line (backslash continuations joined, comments dropped). Each command
 must match exactly one rule below. A rule runs the command in a subprocess with its placeholders bound to small real
 things (ROOT: a synthetic Ego4D root; OUT: a fresh folder for `ingest`, a finished build elsewhere; model folders:
 tiny random models; a vLLM URL: a loopback server) and tiny settings appended where a command would run for long;
@@ -22,6 +23,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
 
 TINY_CONFIG = "pipelines/mpi-tiny.toml"
 # appended to commands that would otherwise train for minutes
@@ -80,7 +82,7 @@ def rule_for(command: str) -> Rule:
     return matches[0]
 
 
-COMMANDS = readme_commands(README.read_text())
+COMMANDS = list(dict.fromkeys(c for page in PAGES for c in readme_commands(page.read_text())))
 
 
 def test_the_readme_has_commands_and_each_has_one_rule():
@@ -182,3 +184,22 @@ def test_resume_command_continues_a_run(places, tmp_path):
     res = _run([*longer, "--resume"])
     assert res.returncode == 0, res.stderr[-3000:]
     assert "trained 2/2 steps" in " ".join(res.stderr.split())
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, punctuation dropped, spaces as hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_links_between_pages_resolve(page):
+    """Every relative link of the README and docs/ names a file that exists and, with `#`, one of its headings."""
+    for target in re.findall(r"\]\(([^)\s]+)\)", page.read_text()):
+        if re.match(r"[a-z]+://", target):
+            continue
+        file, _, anchor = target.partition("#")
+        linked = (page.parent / file).resolve() if file else page
+        assert linked.is_file(), f"{page.name}: link {target!r} names no file"
+        if anchor:
+            headings = re.findall(r"^#+ (.+)$", linked.read_text(), flags=re.M)
+            assert anchor in {_anchor(h) for h in headings}, f"{page.name}: link {target!r} names no heading"
