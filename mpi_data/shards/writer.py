@@ -4,7 +4,9 @@ Both carry the same records in the same order. A shard appears under its final n
 samples always give the same bytes (fixed tar mtime/owner/order, no timestamps in Parquet).
 
 Parquet columns: every `TripletRecord` field as a nested column, plus `init_image`, `trans_image`, `final_image`
-({bytes, path}). WebDataset members: `KEY.init.jpg`, `KEY.trans.jpg`, `KEY.final.jpg`, `KEY.json` (the record).
+({bytes, path}). WebDataset members: `KEY.init.jpg`, `KEY.trans.jpg`, `KEY.final.jpg`, `KEY.json` (the record) and
+`KEY.txt` (the record's active caption, `text.caption`, as UTF-8; empty when it has none), the caption member that
+WebDataset tools look for.
 """
 
 from __future__ import annotations
@@ -88,7 +90,7 @@ def write_wds_shard(out: Path, rel: str, split: str, samples: Sequence[Sample]) 
         # encoder=False: we hand over bytes; fixed mtime and owner make the tar reproducible
         writer = wds.TarWriter(f, encoder=False, mtime=TAR_MTIME, user="mpi-data", group="mpi-data")
         for s in samples:
-            obj = {"__key__": s.record.sample_id, "json": record_json(s.record)}
+            obj = {"__key__": s.record.sample_id, "json": record_json(s.record), "txt": caption_text(s.record)}
             for slot in FRAME_SLOTS:
                 obj[f"{slot}.{s.ext}"] = s.images[slot]
             writer.write(obj)
@@ -98,6 +100,11 @@ def write_wds_shard(out: Path, rel: str, split: str, samples: Sequence[Sample]) 
 
 def record_json(record: TripletRecord) -> bytes:
     return json.dumps(record.model_dump(mode="json"), sort_keys=True, separators=(",", ":")).encode()
+
+
+def caption_text(record: TripletRecord) -> bytes:
+    """A sample's `.txt` member: the active caption (the one the loader trains on), empty when there is none."""
+    return (record.text.caption or "").encode()
 
 
 def _finish(tmp: Path, path: Path, rel: str, fmt: str, split: str, n: int) -> ShardInfo:

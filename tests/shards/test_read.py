@@ -25,10 +25,11 @@ def _same(data: bytearray) -> list[dict]:
 def test_our_shards_read_as_webdataset_reads_them(tmp_path):
     info = write_wds_shard(tmp_path, wds_name("train", 0), "train", [_sample(i) for i in range(5)])
     data = bytearray((tmp_path / info.file).read_bytes())
-    assert len(_plain_members(data)) == 5 * 4  # the fast path takes our own shards
+    assert len(_plain_members(data)) == 5 * 5  # the fast path takes our own shards
     samples = _same(data)
     assert [s["__key__"] for s in samples] == [f"v2_s{i:04d}" for i in range(5)]
-    assert all(set(s) == {"__key__", "json", "init.png", "trans.png", "final.png"} for s in samples)
+    assert all(set(s) == {"__key__", "json", "txt", "init.png", "trans.png", "final.png"} for s in samples)
+    assert [s["txt"] for s in samples] == [f"caption {i}".encode() for i in range(5)]
 
 
 def _tar(members: list[tuple[str, bytes]], fmt: int = tarfile.USTAR_FORMAT) -> bytearray:

@@ -59,6 +59,15 @@ def test_wds_reads_with_webdataset_in_rgb(tmp_path):
         assert g["init.jpg"].shape == (224, 224, 3) and g["init.jpg"][100, 100, 0] > 0.6  # red init, in RGB
         assert g["final.jpg"][100, 100, 2] > 0.6
         assert TripletRecord.model_validate(g["json"]) == s.record
+        assert g["txt"] == s.record.text.caption == "picks a cup"  # the caption member, as webdataset decodes it
+
+
+def test_a_sample_without_caption_has_an_empty_txt_member(tmp_path):
+    s = make_sample(0)
+    rec = s.record.model_copy(update={"text": s.record.text.model_copy(update={"caption": None})})
+    info = write_wds_shard(tmp_path, wds_name("train", 0), "train", [Sample(rec, s.images)])
+    (got,) = wds.WebDataset(str(tmp_path / info.file), shardshuffle=False)
+    assert got["txt"] == b"" and TripletRecord.model_validate_json(got["json"]).text.caption is None
 
 
 def test_both_formats_hold_the_same_records_and_bytes(tmp_path):
