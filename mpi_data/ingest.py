@@ -10,7 +10,8 @@ up where it stopped and ends byte-identical to an uninterrupted one:
                 task returns the file and this process writes it)
 3. shards       samples in a seeded global order (a hash of seed and sample_id, so videos mix) cut per split into
                 `parquet/` and `wds/` shards; a shard already on disk is kept
-4. finish       `manifest.parquet`, `rejects.parquet`, `README.md` + contact sheet, and `index.json` last
+4. finish       `manifest.parquet`, `rejects.parquet`, one wids shard list per split (`train.wids.json`, ...),
+                `README.md` + contact sheet, and `index.json` last
 
 `index.json` records a build key (the recipe plus the annotation files); a rerun with the same key does nothing.
 """
@@ -41,6 +42,7 @@ from mpi_data.outputs import KEY, WORK, Product, build_at_url, building, claim
 from mpi_data.records import SCHEMA_VERSION, Recipe, Reject, TripletRecord
 from mpi_data.report.card import write_card
 from mpi_data.shards.index import INDEX, write_index
+from mpi_data.shards.shardlists import SHARD_LISTS, write_shard_lists
 from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
 from mpi_data.shards.writer import Sample, ShardInfo, parquet_name, wds_name, write_parquet_shard, write_wds_shard
 from mpi_data.storage import describe, is_url, location, resolved
@@ -48,7 +50,7 @@ from mpi_data.storage import describe, is_url, location, resolved
 MANIFEST = "manifest.parquet"
 REJECTS = "rejects.parquet"
 SPLIT_ORDER = ("train", "val", "test")
-OUTPUTS = (INDEX, MANIFEST, REJECTS, "README.md", "contact_sheet.png", "parquet", "wds")
+OUTPUTS = (INDEX, MANIFEST, REJECTS, "README.md", "contact_sheet.png", "parquet", "wds", *SHARD_LISTS)
 
 Progress = Callable[[str, int, int], None]  # (phase, done, total)
 
@@ -206,7 +208,8 @@ def _build(recipe: Recipe, out: Path, files: list[Path], notes: list[str], key: 
     if candidates != len(records) + len(frame_rejects):
         raise RuntimeError(f"accounting broken: {candidates} candidates from the annotations, {len(records)} "
                            f"accepted + {len(frame_rejects)} rejected by the frame stage")
-    index = _index(key, sources, stats, len(records), by_reason, shards, candidates, rotated)
+    lists = write_shard_lists(out, shards)
+    index = _index(key, sources, stats, len(records), by_reason, shards, candidates, rotated, lists)
     with naming(out / "README.md"):
         write_card(out, index, _sheet_samples(out, shards))
     write_index(out, index)
@@ -226,11 +229,11 @@ def _result_from_index(out: Path, index: dict) -> IngestResult:
 
 
 def _index(key, sources, stats: ReadStats, accepted: int, by_reason: dict, shards: list[ShardInfo],
-           candidates: int, rotated: dict[str, int] | None = None) -> dict:
+           candidates: int, rotated: dict[str, int] | None = None, shard_lists: dict[str, str] | None = None) -> dict:
     """The build's index. Invariants: actions_read = annotations_accepted + annotation rejects, and
     candidates (annotations_accepted x samples per action) = accepted + frame-stage rejects; for the keyframes
     variant both mean actions_read = accepted + rejected. `rotated_videos`: videos whose display matrix turns them,
-    with the angle (their images and boxes are stored upright)."""
+    with the angle (their images and boxes are stored upright). `files.shard_lists`: {split: its wids shard list}."""
     return {
         "schema_version": SCHEMA_VERSION,
         "created_by": f"mpi-data {__version__}",
@@ -248,7 +251,7 @@ def _index(key, sources, stats: ReadStats, accepted: int, by_reason: dict, shard
             "warnings": dict(sorted(stats.warnings.items())),
             "by_split": _by_split(shards),
         },
-        "files": {"manifest": MANIFEST, "rejects": REJECTS},
+        "files": {"manifest": MANIFEST, "rejects": REJECTS, "shard_lists": shard_lists or {}},
         "rotated_videos": rotated or {},
         "shards": [s.to_json() for s in shards],
     }

@@ -4,8 +4,9 @@ Checks, each reported with the items that fail it:
   index      index.json present and well-formed (`shards.index.BuildIndex`, every shard path confined to the
              build's parquet/ or wds/ folder), totals consistent (read = accepted + rejected)
   files      every listed shard present with its size, sha256 and sample count (one read per shard, hashed while
-             read); no unlisted shard files
-  schema     every row of every shard is a valid TripletRecord
+             read); no unlisted shard files; each split's wids shard list (`OUT/{split}.wids.json`, listed in the
+             index's `files.shard_lists`) names exactly that split's tars with their sample counts and sizes
+  schema     every row of every shard is a valid TripletRecord; every tar sample's `.txt` is its json's caption
   images     every image decodes, at the size the record gives
   boxes      every box lies inside its image with positive area and a visible fraction in [0, 1]
   ids        sample_ids unique within each format
@@ -31,8 +32,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mpi_data.records import FRAME_SLOTS, TripletRecord
-from mpi_data.shards.index import BadIndex, ShardEntry, Totals, read_index, shard_path
+from mpi_data.shards.index import MAX_INDEX_BYTES, BadIndex, BuildIndex, ShardEntry, Totals, read_index, shard_path
 from mpi_data.shards.read import iter_tar_samples
+from mpi_data.shards.shardlists import SUFFIX, shard_list_name, shard_lists
 from mpi_data.storage import arrow, describe, location
 
 CHECKS = ("index", "files", "schema", "images", "boxes", "ids", "formats", "manifest")
@@ -85,11 +87,23 @@ def _read_shard(report: Report, data: bytes, entry: ShardEntry):
                     report.fail("schema", f"{name} key {key}: json member does not parse: {e}")
             if rec is not None and rec.sample_id != key:
                 report.fail("ids", f"{name}: key {key} holds record {rec.sample_id}")
+            if rec is not None:
+                _check_caption_member(report, f"{name} key {key}", sample.get("txt"), rec)
             rows.append((rec, images))
     except Exception as e:  # noqa: BLE001 - a truncated or corrupt tar is a finding
         report.fail("files", f"{name}: unreadable tar: {e}")
         return None
     return rows
+
+
+def _check_caption_member(report: Report, where: str, txt: bytes | None, rec: TripletRecord) -> None:
+    from mpi_data.shards.writer import caption_text
+
+    if txt is None:
+        report.fail("schema", f"{where}: no txt member")
+    elif txt != caption_text(rec):
+        shown = txt[:80].decode(errors="replace")
+        report.fail("schema", f"{where}: txt member {shown!r} is not the json's caption {rec.text.caption!r}")
 
 
 def _record(report: Report, where: str, row: dict) -> TripletRecord | None:
@@ -192,6 +206,7 @@ def validate(out: Path | str) -> Report:
         report.not_run["formats"] = why if not by_format else f"only {next(iter(by_format))} shards to compare"
     _compare_formats(report, by_format)
     _check_manifest(report, root, by_format, totals)
+    _check_shard_lists(report, root, index)
     return report
 
 
@@ -202,6 +217,68 @@ def _names(report: Report, folder, suffix: str) -> list[str]:
     except Exception as e:  # noqa: BLE001 - a listing that fails is a finding, not a crash
         report.fail("files", f"{folder}: cannot be listed ({describe(e)})")
         return []
+
+
+def _check_shard_lists(report: Report, root, index: BuildIndex) -> None:
+    """Each split's wids shard list is the one its tars give (`shards.shardlists`); no unlisted list in OUT. A build
+    whose index has no `files.shard_lists` (made before shard lists were written) is checked for strays only."""
+    files = getattr(index, "files", None)
+    listed = files.get("shard_lists") if isinstance(files, dict) else None
+    present = _names(report, root, SUFFIX)
+    if listed is None:
+        for name in present:
+            report.fail("files", f"{name} is not listed in index.json")
+        return
+    if not isinstance(listed, dict):
+        report.fail("index", f"files.shard_lists is {type(listed).__name__}, not an object of split -> file name")
+        return
+    want = shard_lists(index.shards)
+    for split in sorted(set(listed) - set(want)):
+        report.fail("files", f"files.shard_lists lists {split}, which has no tars")
+    for name in sorted(set(present) - {listed.get(split) for split in want}):
+        report.fail("files", f"{name} is not listed in index.json as a split's shard list")
+    for split, body in want.items():
+        report.checked["files"] += 1
+        name = listed.get(split)
+        if name is None:
+            report.fail("files", f"split {split}: index.json lists no wids shard list for its tars")
+        elif name != shard_list_name(split):
+            report.fail("files", f"split {split}: shard list {name!r} is not the build's own {shard_list_name(split)}")
+        else:
+            _check_shard_list(report, root / name, name, body)
+
+
+def _check_shard_list(report: Report, path, name: str, want: dict) -> None:
+    try:
+        with path.open("rb") as f:
+            data = f.read(MAX_INDEX_BYTES + 1)
+    except Exception as e:  # noqa: BLE001 - an OSError, or an object store client's own error
+        what = "missing" if isinstance(e, FileNotFoundError) else f"unreadable ({describe(e)})"
+        report.fail("files", f"{name}: listed in index.json but {what}")
+        return
+    if len(data) > MAX_INDEX_BYTES:
+        report.fail("files", f"{name}: larger than {MAX_INDEX_BYTES >> 20} MB, which no shard list of a build is")
+        return
+    try:
+        got = json.loads(data)
+    except ValueError as e:
+        report.fail("files", f"{name}: not JSON ({type(e).__name__}: {str(e).splitlines()[0][:200]})")
+        return
+    if not isinstance(got, dict):
+        report.fail("files", f"{name}: not a wids shard list (a JSON {type(got).__name__})")
+        return
+    for key in ("__kind__", "wids_version", "name"):
+        if got.get(key) != want[key]:
+            report.fail("files", f"{name}: {key} is {got.get(key)!r}, not {want[key]!r}")
+    shards = got.get("shardlist")
+    if not isinstance(shards, list):
+        report.fail("files", f"{name}: shardlist is missing or not a list")
+        return
+    if len(shards) != len(want["shardlist"]):
+        report.fail("files", f"{name}: lists {len(shards)} shards, the index {len(want['shardlist'])}")
+    for i, (g, w) in enumerate(zip(shards, want["shardlist"], strict=False)):
+        if g != w:
+            report.fail("files", f"{name}: shardlist[{i}] is {json.dumps(g)[:200]}, the index gives {json.dumps(w)}")
 
 
 def _check_accounting(report: Report, t: Totals) -> None:

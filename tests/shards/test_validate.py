@@ -103,3 +103,67 @@ def test_manifest_drift_and_missing_shard(build):
     m = pq.read_table(build / "manifest.parquet")
     pq.write_table(m.slice(0, m.num_rows - 1), build / "manifest.parquet")
     assert "manifest" in failed(build)
+
+
+def _rewrite_first(p, suffix: str, edit):
+    """Rewrite the tar `p` with its first member named `*suffix` edited (`edit` returning None drops it)."""
+    with tarfile.open(p) as t:
+        members = [(m, t.extractfile(m).read()) for m in t.getmembers()]
+    with tarfile.open(p, "w") as t:
+        done = False
+        for m, data in members:
+            if not done and m.name.endswith(suffix):
+                data, done = edit(data), True
+                if data is None:
+                    continue
+                m.size = len(data)
+            t.addfile(m, io.BytesIO(data))
+    assert done, f"no {suffix} member in {p}"
+
+
+def errors(out, check: str) -> list[str]:
+    return validate(out).errors.get(check, [])
+
+
+def test_a_caption_member_that_is_not_the_json_caption(build):
+    _rewrite_first(shard(build, "wds"), ".txt", lambda data: b"a caption of another sample")
+    (err,) = [e for e in errors(build, "schema") if "txt" in e]
+    assert err.startswith("wds/train-000000.tar key ") and "'a caption of another sample'" in err
+    assert "is not the json's caption" in err
+
+
+def test_a_sample_without_its_caption_member(build):
+    _rewrite_first(shard(build, "wds"), ".txt", lambda data: None)
+    assert any(e.endswith(": no txt member") for e in errors(build, "schema"))
+
+
+def _shard_list(out, split="train"):
+    return out / json.loads((out / "index.json").read_text())["files"]["shard_lists"][split]
+
+
+def test_the_shard_lists_of_an_intact_build(build):
+    index = json.loads((build / "index.json").read_text())
+    assert index["files"]["shard_lists"] == {"train": "train.wids.json", "val": "val.wids.json"}
+    body = json.loads(_shard_list(build).read_text())
+    tars = [s for s in index["shards"] if s["format"] == "wds" and s["split"] == "train"]
+    assert body == {"__kind__": "wids-shard-index-v1", "wids_version": 1, "name": "train",
+                    "shardlist": [{"url": s["file"], "nsamples": s["samples"], "filesize": s["bytes"]} for s in tars]}
+
+
+def test_a_shard_list_with_a_wrong_count(build):
+    p = _shard_list(build)
+    body = json.loads(p.read_text())
+    body["shardlist"][0]["nsamples"] += 1
+    p.write_text(json.dumps(body))
+    (err,) = errors(build, "files")
+    assert err.startswith("train.wids.json: shardlist[0] is ") and "the index gives" in err
+
+
+def test_a_missing_a_damaged_and_a_stray_shard_list(build):
+    _shard_list(build, "val").unlink()
+    _shard_list(build, "train").write_text("{")
+    (build / "test.wids.json").write_text("{}")
+    errs = errors(build, "files")
+    assert "val.wids.json: listed in index.json but missing" in errs
+    assert any(e.startswith("train.wids.json: not JSON") for e in errs)
+    assert "test.wids.json is not listed in index.json as a split's shard list" in errs
