@@ -1,19 +1,21 @@
-"""The Meta-World result as a Markdown table and a bar chart (drawn with OpenCV, as the loss curve is).
+"""The Meta-World result as a Markdown table and a bar chart (matplotlib, Agg canvas).
 
 Table: one row per encoder, one column per task plus the pooled mean and the row's CPU time; a cell is the
-success rate, its 95% Wilson interval and the counts. Chart: per task (and the mean) one bar per encoder with its
-interval as a whisker.
+success rate, its 95% Wilson interval and the counts. Chart (`success_figure`): per task (and the mean) one bar per
+encoder with its rate printed on it and its interval as a whisker.
 """
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
-
-import cv2
-import numpy as np
+from typing import TYPE_CHECKING
 
 from mpi_data.eval.metaworld import POSITIONS
 from mpi_data.io import write_bytes_atomic
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 PROTOCOL = (
     "Protocol (the paper follows R3M's): frozen encoder, ṽ of the current frame + proprioception (hand xyz, "
@@ -24,10 +26,9 @@ PROTOCOL = (
     "last policy scored instead of the best of periodic evaluations, {steps} Adam steps instead of 20000, the "
     "frame's features without frame stacking."
 )
-COLOURS = [(60, 60, 60), (150, 150, 150), (200, 120, 30), (40, 150, 40), (40, 40, 210), (170, 60, 170),
-           (30, 170, 200), (120, 80, 40)]
-"""BGR, one per encoder in the order given."""
-FONT = cv2.FONT_HERSHEY_SIMPLEX
+CHART_COLOURS = ["#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c"]
+"""One per encoder in the order given (seaborn's "deep" palette), repeating after 8."""
+DPI = 150
 
 
 def _cell(s: dict | None) -> str:
@@ -73,51 +74,87 @@ def render_table(result: dict) -> str:
     return "\n".join(["# Meta-World success", "", *lines, *notes, *paired]) + "\n"
 
 
-def draw_success_chart(result: dict, path: Path) -> Path:
-    """Grouped bars of success rate with Wilson whiskers, one group per task plus the mean; a PNG at `path`."""
-    names = list(result["encoders"])
-    groups = list(result["demos"]) + ["mean"]
-    left, right, y0, y1 = 60, 20, 40, 300
-    labels = [group.removesuffix("-v3") for group in groups]
-    group_w = max(60, 18 * len(names) + 20, *(cv2.getTextSize(label, FONT, 0.4, 1)[0][0] + 12 for label in labels))
-    legend_w = max(cv2.getTextSize(name, FONT, 0.45, 1)[0][0] for name in names) + 22
-    width = left + right + max(group_w * len(groups), legend_w)
-    height = y1 + 40 + 22 * len(names)
-    img = np.full((height, width, 3), 255, np.uint8)
-    cv2.putText(img, "Meta-World success rate", (left, 25), FONT, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
-    for tick in np.linspace(0, 1, 6):
-        y = int(round(y1 - tick * (y1 - y0)))
-        cv2.line(img, (left, y), (left + group_w * len(groups), y), (225, 225, 225), 1)
-        cv2.putText(img, f"{tick:.1f}", (20, y + 5), FONT, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
-    bar_w = (group_w - 20) // max(1, len(names))
-    for g, group in enumerate(groups):
-        gx = left + g * group_w + 10
-        for i, name in enumerate(names):
-            row = result["encoders"][name]
-            s = row.get("mean") if group == "mean" else row["tasks"].get(group)
-            if s is None:
-                continue
-            x = gx + i * bar_w
-            colour = COLOURS[i % len(COLOURS)]
-            top_y = int(round(y1 - s["rate"] * (y1 - y0)))
-            cv2.rectangle(img, (x + 1, top_y), (x + bar_w - 2, y1), colour, -1)
-            lo, hi = (int(round(y1 - s[k] * (y1 - y0))) for k in ("ci_low", "ci_high"))
-            mid = x + bar_w // 2
-            cv2.line(img, (mid, lo), (mid, hi), (0, 0, 0), 1, cv2.LINE_AA)
-            for y in (lo, hi):
-                cv2.line(img, (mid - 3, y), (mid + 3, y), (0, 0, 0), 1, cv2.LINE_AA)
-        label = labels[g]
-        (tw, _), _ = cv2.getTextSize(label, FONT, 0.4, 1)
-        cv2.putText(img, label, (left + g * group_w + (group_w - tw) // 2, y1 + 18), FONT, 0.4, (0, 0, 0), 1,
-                    cv2.LINE_AA)
-    x1 = left + group_w * len(groups)
-    cv2.rectangle(img, (left, y0), (x1, y1), (0, 0, 0), 1)
+def success_figure(result: dict) -> Figure:
+    """The success chart of `evaluate_metaworld`'s result as a matplotlib Figure (Agg canvas, no pyplot state).
+
+    One group per task in the result's order plus the pooled mean (shaded), one bar per encoder in the order given,
+    each bar's rate printed above its Wilson whisker. A rate of 0 gets a thick line over the baseline in its colour,
+    so the bar is seen; a task none of whose demonstrations succeeded is marked "not evaluated", an encoder not
+    scored on a task that others were scored on "n/a". Bars are a third of an inch wide or more whatever their
+    number (the figure widens), so their labels stay horizontal.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    names, tasks = list(result["encoders"]), list(result["demos"])
+    groups = [*tasks, "mean"]
+    n = max(1, len(names))
+    bar = 0.8 / n
+    cfg = result["config"]
+    seeds = f"{cfg['seeds']} BC seed{'s' * (cfg['seeds'] != 1)}"
+    title = (f"Meta-World success rate, {result['confidence']:.0%} Wilson intervals",
+             f"{cfg['episodes']} held-out episodes × {seeds} per task and encoder, {cfg['demos']} demonstrations per "
+             "task")
+    # the legend goes below in up to 3 columns, fewer when its names (paths, often) are long; the figure is as wide
+    # as the bars, the legend or the title need (a legend wider than the figure would leave the axes no room)
+    bars_width = _BARS_LEFT + len(groups) * (0.42 * n + 0.5)
+    columns = min(n, 3)
+    while columns > 1 and _legend_width(names, columns) > bars_width:
+        columns -= 1
+    width = max(bars_width, _legend_width(names, columns) + 0.4, max(map(len, title)) * _CHAR_INCHES * 10 + 0.4)
+    fig = Figure(figsize=(width, 4.8), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.axvspan(len(tasks) - 0.5, len(tasks) + 0.5, color="0.93", zorder=0)
     for i, name in enumerate(names):
-        y = y1 + 45 + 22 * i
-        cv2.rectangle(img, (left, y - 10), (left + 14, y + 2), COLOURS[i % len(COLOURS)], -1)
-        cv2.putText(img, name, (left + 22, y), FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    ok, data = cv2.imencode(".png", img)
-    if not ok:
-        raise RuntimeError("PNG encoding of the success chart failed")
-    write_bytes_atomic(path, data.tobytes())
+        row, colour = result["encoders"][name], CHART_COLOURS[i % len(CHART_COLOURS)]
+        label = name   # on the encoder's first bar only: one legend entry each
+        for g, group in enumerate(groups):
+            s = row.get("mean") if group == "mean" else row["tasks"].get(group)
+            x = g - 0.4 + bar * (i + 0.5)
+            if s is None:   # not scored (yet) for this encoder: said so, not left to look like a rate of 0
+                if group != "mean" and any(group in other["tasks"] for other in result["encoders"].values()):
+                    ax.text(x, 0.02, "n/a", ha="center", va="bottom", fontsize=7, color="0.4", rotation=90)
+                continue
+            ax.bar(x, s["rate"], bar * 0.92, color=colour, label=label, zorder=2)
+            label = None
+            if s["rate"] == 0:   # a bar of height 0: a thick line in its colour over the baseline
+                ax.hlines(0, x - bar * 0.46, x + bar * 0.46, colors=colour, linewidth=5, clip_on=False, zorder=3)
+            ax.errorbar(x, s["rate"], yerr=[[s["rate"] - s["ci_low"]], [s["ci_high"] - s["rate"]]], fmt="none",
+                        ecolor="black", elinewidth=1, capsize=min(4.0, 40 * bar), zorder=4)
+            ax.text(x, s["ci_high"] + 0.015, f"{s['rate']:.2f}", ha="center", va="bottom", fontsize=7, zorder=5)
+    for g, task in enumerate(tasks):
+        if not any(task in result["encoders"][name]["tasks"] for name in names):
+            ax.text(g, 0.5, "not evaluated", ha="center", va="center", rotation=90, fontsize=8, color="0.4")
+    ax.set_xticks(range(len(groups)), [group.removesuffix("-v3") for group in tasks] + ["mean (pooled)"])
+    ax.set_xlim(-0.5, len(groups) - 0.5)
+    ax.set_ylim(0, 1.18)
+    ax.set_yticks([0, 0.2, 0.4, 0.6, 0.8, 1.0])
+    ax.grid(axis="y", color="0.85", zorder=1)
+    ax.set_axisbelow(True)
+    ax.set_xlabel("Meta-World task (v3)")
+    ax.set_ylabel("success rate")
+    ax.set_title("\n".join(title), fontsize=10)
+    fig.legend(title="encoder", loc="outside lower center", ncols=columns, fontsize=8, title_fontsize=8,
+               frameon=False)
+    return fig
+
+
+_BARS_LEFT = 1.6
+"""Inches the figure needs besides its bars (axis label, ticks, margins)."""
+_CHAR_INCHES = 0.0085
+"""About the width of one character of DejaVu Sans, in inches per point of font size."""
+
+
+def _legend_width(names: list[str], columns: int) -> float:
+    """About how many inches a fontsize-8 legend of `names` in `columns` columns takes (swatch + text per column)."""
+    rows = [names[i::columns] for i in range(columns)]   # matplotlib fills the columns in turn
+    return sum(0.45 + 8 * _CHAR_INCHES * max(len(name) for name in column) for column in rows if column)
+
+
+def draw_success_chart(result: dict, path: Path) -> Path:
+    """`success_figure(result)` as a PNG at `path` (written atomically)."""
+    buf = io.BytesIO()
+    success_figure(result).savefig(buf, format="png")
+    write_bytes_atomic(path, buf.getvalue())
     return path

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
+from PIL import Image
 from pydantic import ValidationError
 
-from mpi_data.eval.report import COLOURS, draw_success_chart, render_table
-from mpi_data.eval.runner import MetaWorldConfig, score, wilson
+from mpi_data.eval.report import CHART_COLOURS, draw_success_chart, render_table, success_figure
+from mpi_data.eval.runner import MetaWorldConfig, _task_score, score, wilson
 
 
 @pytest.mark.parametrize(("k", "n", "low", "high"), [(0, 10, 0.0, 0.2775), (5, 10, 0.2366, 0.7634),
@@ -50,16 +50,72 @@ def test_the_table_has_a_row_per_encoder_with_rates_intervals_and_counts():
     assert "held-out positions 40-49" in text and "Wilson" in text and "assembly-v3 0/5 (not evaluated)" in text
 
 
-def test_the_chart_draws_each_bar_to_its_rate(tmp_path):
-    path = draw_success_chart(_result(), tmp_path / "chart.png")
-    img = cv2.imread(str(path))
-    assert img is not None and img.shape[1] > 200
+def test_the_chart_has_a_labelled_bar_and_whisker_per_encoder_and_group(tmp_path):
+    from matplotlib.colors import to_hex
+    from matplotlib.container import BarContainer, ErrorbarContainer
 
-    def bar_height(colour) -> int:
-        mask = np.all(img == colour, axis=2)
-        mask[-60:] = False  # the legend's swatches
-        cols = np.nonzero(mask.any(axis=0))[0]
-        return int(mask[:, cols].sum(axis=0).max()) if len(cols) else 0
+    result = _result()
+    fig = success_figure(result)
+    ax = fig.axes[0]
+    bars = [c.patches[0] for c in ax.containers if isinstance(c, BarContainer)]
+    whiskers = [c.lines[2][0].get_segments()[0] for c in ax.containers if isinstance(c, ErrorbarContainer)]
+    # state then pixels, each over hammer, drawer-open and the mean (assembly: not evaluated, no bar)
+    scores = [s for row in result["encoders"].values() for s in (*row["tasks"].values(), row["mean"])]
+    assert [b.get_height() for b in bars] == pytest.approx([s["rate"] for s in scores])
+    assert np.asarray(whiskers)[:, :, 1] == pytest.approx(np.array([(s["ci_low"], s["ci_high"]) for s in scores]))
+    assert [to_hex(b.get_facecolor()) for b in bars] == [CHART_COLOURS[0]] * 3 + [CHART_COLOURS[1]] * 3
+    values = [t for t in ax.texts if t.get_text() != "not evaluated"]
+    assert [t.get_text() for t in values] == ["1.00", "0.60", "0.80", "0.00", "0.30", "0.15"]
+    for bar, s, text in zip(bars, scores, values, strict=True):   # every bar's value, just above its whisker
+        x, y = text.get_position()
+        assert x == pytest.approx(bar.get_x() + bar.get_width() / 2) and s["ci_high"] < y < s["ci_high"] + 0.05
+    assert len(ax.texts) == len(values) + 1                        # + assembly's "not evaluated"
+    # pixels' 0/10 on hammer: a thick line in its colour over the baseline where the bar has no height
+    zero = bars[3]
+    stubs = [c for c in ax.collections if c.get_linewidth()[0] >= 4]
+    assert len(stubs) == 1 and to_hex(stubs[0].get_color()[0]) == CHART_COLOURS[1]
+    (x0, y0), (x1, y1) = stubs[0].get_segments()[0]
+    assert y0 == y1 == 0 and x0 < zero.get_x() + zero.get_width() / 2 < x1
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["hammer", "drawer-open", "assembly", "mean (pooled)"]
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == ["state", "pixels"]
+    assert ax.get_ylabel() == "success rate" and ax.get_xlabel().startswith("Meta-World task")
+    assert "95% Wilson" in ax.get_title() and "10 held-out episodes × 1 BC seed per task" in ax.get_title()
 
-    full, empty = bar_height(COLOURS[0]), bar_height(COLOURS[1])
-    assert full > 200 and empty < 0.35 * full  # state's 1.0 bar is full height; pixels' best is 0.3
+    path = draw_success_chart(result, tmp_path / "chart.png")
+    with Image.open(path) as png:
+        assert png.format == "PNG" and png.width > 800 and png.height > 500
+        rgb = np.asarray(png.convert("RGB"))
+    state = np.all(rgb == tuple(int(CHART_COLOURS[0][i:i + 2], 16) for i in (1, 3, 5)), axis=2)
+    assert state.sum(axis=0).max() > 0.5 * rgb.shape[0]     # state's bar of 1.0 spans most of the height
+
+
+def test_long_encoder_names_widen_the_chart_instead_of_squeezing_it(tmp_path, recwarn):
+    result = _result()
+    long = "random:/tmp/pytest-of-someone/pytest-1234/test_a_rather_long_test_name_of_the_suite0/recipes/tiny.toml"
+    result["encoders"] = {"state": result["encoders"]["state"], long: result["encoders"]["pixels"]}
+    short = success_figure(_result()).get_size_inches()[0]
+    fig = success_figure(result)
+    assert fig.get_size_inches()[0] > short
+    draw_success_chart(result, tmp_path / "chart.png")
+    assert not [w for w in recwarn if "constrained_layout" in str(w.message)]
+    legend = fig.legends[0].get_window_extent(fig.canvas.get_renderer())
+    assert 0 <= legend.x0 and legend.x1 <= fig.bbox.width
+
+
+def test_an_encoder_not_scored_on_a_task_is_marked_not_applicable():
+    result = _result()
+    result["encoders"]["partial"] = {"tasks": {"hammer-v3": score(4, 10)}, "cpu_s": 1.0, "wall_s": 1.0,
+                                     "mean": score(4, 10)}
+    ax = success_figure(result).axes[0]
+    texts = [t.get_text() for t in ax.texts]
+    assert texts.count("n/a") == 1 and texts.count("0.40") == 2
+
+
+def test_a_task_score_lists_its_evaluation_positions_one_by_one():
+    cfg = MetaWorldConfig(tasks=("hammer-v3",), demos=5, episodes=3, seeds=2)
+    runs = [{"won": won, "steps": [10, 20, 30], "feature_dim": 8, "train_pairs": 100, "cpu_s": 1.0, "wall_s": 1.0}
+            for won in ([True, False, True], [False, False, True])]
+    task = _task_score(runs, cfg)
+    assert task["positions"] == [47, 48, 49]                       # outcomes[seed][i] is position positions[i]
+    assert task["outcomes"] == [[True, False, True], [False, False, True]]
+    assert (task["successes"], task["trials"], task["per_seed"]) == (3, 6, [2, 1])
