@@ -14,11 +14,16 @@ by the image size, so it bounds an evaluation. Policies (task x encoder x seed) 
 encoder sees one batch per step (about 1.3 ms a frame for the tiny model at 25 frames, 5 ms one at a time) and
 the episodes share one renderer (`TaskWorld.twin`).
 
-Writes OUT/metaworld.json (config, every count, CPU and wall time), OUT/metaworld.md (the table) and
-OUT/metaworld.png (bars with their intervals), rewritten as each task's policies finish so a long run shows its
-progress. A row's `cpu_s` and `wall_s` are the CPU and wall seconds of its work (features, training, rollouts with
-rendering) summed over the processes that did it, so with W workers a row takes about wall_s / W of the clock;
-recording demonstrations is counted apart, per task, and `wall_s` of the result is the whole evaluation's clock.
+Writes OUT/metaworld.json (config, every count, every episode's outcome, CPU and wall time), OUT/metaworld.md (the
+table) and OUT/metaworld.png (bars with their intervals), rewritten as each task's policies finish so a long run
+shows its progress. A row's `cpu_s` and `wall_s` are the CPU and wall seconds of its work (features, training,
+rollouts with rendering) summed over the processes that did it, so with W workers a row takes about wall_s / W of
+the clock; recording demonstrations is counted apart, per task, and `wall_s` of the result is the whole evaluation's
+clock.
+
+Start positions are listed one by one, in order: an encoder's task has `positions` (every evaluation position) and
+`outcomes` (per seed, one success flag per position: `outcomes[seed][i]` is the episode from `positions[i]`); a
+task's `demos` entry has `positions` (every position demonstrated) and `failed_positions` (those that failed).
 """
 
 from __future__ import annotations
@@ -194,7 +199,7 @@ def _demos(world: TaskWorld, cfg: MetaWorldConfig, folder: Path, result: dict, p
                                  None if progress is None else lambda d, t: progress(phase, d, t))
     good = [d for d in demos if d.success]
     result["demos"][world.task] = {
-        "positions": [0, cfg.demos - 1], "succeeded": len(good), "recorded": recorded,
+        "positions": list(range(cfg.demos)), "succeeded": len(good), "recorded": recorded,
         "cached": len(demos) - recorded, "failed_positions": [d.position for d in demos if not d.success],
         "mean_steps": float(np.mean([len(d.actions) for d in good])) if good else None,
         "cpu_s": time.process_time() - cpu, "wall_s": time.perf_counter() - wall}
@@ -291,7 +296,7 @@ def _task_score(runs: list[dict], cfg: MetaWorldConfig) -> dict:
     """A task's score from its seeds' runs (in seed order)."""
     per_seed = [sum(r["won"]) for r in runs]
     return {**score(sum(per_seed), cfg.seeds * cfg.episodes), "per_seed": per_seed,
-            "outcomes": [r["won"] for r in runs], "positions": [POSITIONS - cfg.episodes, POSITIONS - 1],
+            "outcomes": [r["won"] for r in runs], "positions": list(range(POSITIONS - cfg.episodes, POSITIONS)),
             "mean_steps": float(np.mean([n for r in runs for n in r["steps"]])),
             "feature_dim": runs[0]["feature_dim"], "train_pairs": runs[0]["train_pairs"],
             "cpu_s": sum(r["cpu_s"] for r in runs), "wall_s": sum(r["wall_s"] for r in runs)}

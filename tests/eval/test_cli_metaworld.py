@@ -24,8 +24,10 @@ def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, 
     assert result.exit_code == 0, result.output
     data = json.loads((out / "metaworld.json").read_text())
     assert data["demos"][TASK]["recorded"] == 5 and data["demos"][TASK]["succeeded"] == 5
+    assert data["demos"][TASK]["positions"] == [0, 1, 2, 3, 4]
     state = data["encoders"]["state"]["tasks"][TASK]
     assert state["trials"] == 5 and state["successes"] >= 3, state
+    assert state["positions"] == [45, 46, 47, 48, 49] and [len(won) for won in state["outcomes"]] == [5]
     visual = data["encoders"][f"random:{recipe}"]["tasks"][TASK]
     assert visual["trials"] == 5 and visual["feature_dim"] == 64 + 4 and visual["cpu_s"] > 0
     table = (out / "metaworld.md").read_text()
