@@ -47,7 +47,8 @@ from mpi_data.train.probe import ProbeConfig, ProbeResult, probe
 logger = logging.getLogger(__name__)
 
 DONE = "done.json"
-UNRECORDED = ("device", "threads", "log_every", "checkpoint_every")
+UNRECORDED = ("device", "threads", "log_every", "checkpoint_every", "loggers", "val_every", "val_split",
+              "val_batches")
 """Config fields that do not change a run's outcome: a finished run still counts when only these differ."""
 TABLE = "ablations.md"
 RUN_NAME_RE = re.compile(r"^[A-Za-z0-9_.=-]+$")
@@ -224,6 +225,8 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
             _notify(on_run, run.name, index, len(configs), "missing data")
             continue
         _notify(on_run, run.name, index, len(configs), "training")
+        if "jsonl" not in cfg.loggers:  # the table's final losses are read from metrics.jsonl
+            cfg = cfg.model_copy(update={"loggers": ("jsonl", *cfg.loggers)})
         result = train(cfg, data, run_dir, resume=(run_dir / LAST).exists(), on_step=on_step)
         if not master:
             continue

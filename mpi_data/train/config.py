@@ -17,6 +17,7 @@ flag names next to ordinary overrides, so the command line exposes every ablatio
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -31,6 +32,7 @@ from mpi_data.model.config import ModelConfig, mpi_base, mpi_small, mpi_tiny
 PRESETS = {"tiny": mpi_tiny, "small": mpi_small, "base": mpi_base}
 Preset = Literal["tiny", "small", "base"]
 Frames = Literal["keyframes", "sequential"]
+Logger = Literal["jsonl", "tensorboard", "wandb"]
 LR_REFERENCE_BATCH = 256
 """The learning rate is `base_lr * effective_batch / 256` (the MAE / MPI scaling rule)."""
 
@@ -78,6 +80,17 @@ class TrainConfig(BaseModel):
                                   "optimiser steps (and always at the end)")
     log_every: int = Field(10, ge=1, le=1 << 31, description="log metrics every this many optimiser steps")
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: cuda when available, else cpu")
+    loggers: tuple[Logger, ...] = Field(("jsonl",), min_length=1, description="where the logged metrics go, any of: "
+                                        "jsonl (RUN_DIR/metrics.jsonl; ablate and a resumed run's plot read it back), "
+                                        "tensorboard (RUN_DIR/tensorboard), wandb (Weights & Biases, under "
+                                        "RUN_DIR/wandb; WANDB_MODE and WANDB_PROJECT are honoured); the last two "
+                                        "need the track extra")
+    val_every: int = Field(1000, ge=0, le=1 << 31, description="mean losses on the val_split every this many "
+                           "optimiser steps and at the end (0: never); they do not change the training")
+    val_split: str = Field("val", min_length=1, description="split of the build the validation losses are taken on "
+                           "(skipped, with a note, when the build has none)")
+    val_batches: int | None = Field(None, ge=1, le=1 << 31, description="batches per process in each validation "
+                                    "(the same ones each time); none: the whole split")
 
     @model_validator(mode="before")
     @classmethod
@@ -118,6 +131,8 @@ class TrainConfig(BaseModel):
             raise ValueError(f"effective_batch={self.effective_batch} is not a multiple of loader.batch_size="
                              f"{self.loader.batch_size}; pick an effective batch of batch_size x ranks x "
                              "accumulation steps")
+        if len(set(self.loggers)) != len(self.loggers):
+            raise ValueError(f"loggers={list(self.loggers)} names a logger twice; give each once")
         if self.min_lr > self.peak_lr:
             raise ValueError(f"min_lr={self.min_lr} is above the peak lr {self.peak_lr:.3g} (base_lr x "
                              f"effective_batch / {LR_REFERENCE_BATCH}); lower min_lr or raise base_lr")
@@ -136,6 +151,17 @@ class TrainConfig(BaseModel):
                              f"{self.loader.batch_size} x {world_size} = {per_step}; change effective_batch, "
                              "loader.batch_size or the number of processes")
         return self.effective_batch // per_step
+
+
+def describe_config(cfg: TrainConfig) -> str:
+    """The resolved config in one line per part: top-level fields, then `[model]` and `[loader]` (TOML-like)."""
+    data = cfg.model_dump(mode="json")
+
+    def pairs(d: dict) -> str:
+        return " ".join(f"{k}={json.dumps(v)}" for k, v in d.items())
+
+    parts = {k: data.pop(k) for k in ("model", "loader")}
+    return "\n".join([pairs(data), *(f"  [{k}] {pairs(v)}" for k, v in parts.items())])
 
 
 # ---- ablations -----------------------------------------------------------------------------------------------------

@@ -17,8 +17,11 @@ What a run writes under `run_dir` (rank 0 only):
 
     config.json           the TrainConfig of the run
     metrics.jsonl         one line per logged step: step, epoch, lr, loss and each loss term, samples_per_s
-                          (and corrupt_skipped, the samples skipped so far, with loader.on_corrupt = "skip")
-    loss.png              the loss curves
+                          (and corrupt_skipped, the samples skipped so far, with loader.on_corrupt = "skip");
+                          on validation steps val_loss, val_loss_pred, ... (with loggers = jsonl, the default)
+    tensorboard/          TensorBoard events of the same numbers (loggers = tensorboard)
+    wandb/, wandb-run-id  the Weights & Biases run (loggers = wandb); see `mpi_data.train.track`
+    loss.png              the loss curves, validation losses and learning rate
     ckpt-{step:07d}.pt    every `checkpoint_every` steps and at the end, written atomically
     last.pt               a copy of the newest checkpoint: what `resume=True` continues from, and what
                           `mpi_data.model.load_encoder` reads
@@ -27,6 +30,15 @@ A checkpoint is `mpi_data.model.checkpoint.checkpoint_dict(model, ...)` plus `op
 TripletLoader position), `rng` (per rank: torch CPU/CUDA, python, numpy), `config`, `world_size` and `schedule`;
 all of it loads with `torch.load(weights_only=True)`. Resuming rebuilds everything from it and continues exactly:
 the learning rate is a pure function of the step (`lr_at`) and the loader resumes mid-epoch at the same batch.
+A resume whose max_steps / epochs give another schedule length than the checkpoint's `schedule` is refused, unless
+`extend_schedule=True`: then from the resume step on the learning rate follows the new schedule (warm-up and
+cosine over the new total, evaluated at the step reached, so the rate may jump), and the change is logged and
+kept in the checkpoint's `schedule_changes` (one entry per extension: step, old and new total steps).
+
+Validation (`val_every`): every `val_every` steps and at the end, the mean loss terms over the `val_split` split
+(at most `val_batches` batches per rank, the same batches each time: the loader's randomness is a function of the
+seed, epoch 0 and the sample) in eval mode without gradients, averaged over ranks by sample count. It uses its own
+loader and restores every RNG state afterwards, so a run with validation trains exactly as one without.
 
 Steps per epoch are the same on every rank: ranks' shares of the split differ by at most one sample, so their
 loaders may differ by one batch; each epoch every rank takes `steps_per_epoch x accumulation` batches, with
@@ -38,6 +50,7 @@ waits for a collective the others never reach.
 from __future__ import annotations
 
 import copy
+import itertools
 import json
 import logging
 import math
@@ -63,8 +76,9 @@ from mpi_data.model.checkpoint import checkpoint_dict, load_checkpoint, load_int
 from mpi_data.model.text import load_tokenizer
 from mpi_data.shards.index import read_index
 from mpi_data.storage import normalize
-from mpi_data.train.config import TrainConfig, TrainError
+from mpi_data.train.config import TrainConfig, TrainError, describe_config
 from mpi_data.train.plot import draw_loss_curve
+from mpi_data.train.track import check_loggers, open_loggers
 
 logger = logging.getLogger(__name__)
 
@@ -258,6 +272,7 @@ def _check_resumable(cfg: TrainConfig, ckpt: dict, world_size: int, path: Path) 
 # ---- metrics --------------------------------------------------------------------------------------------------------
 
 def read_metrics(path: Path) -> list[dict]:
+    """The records of a metrics.jsonl ([] when there is none)."""
     if not path.exists():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
@@ -275,6 +290,7 @@ class TrainResult:
     world_size: int
     resumed_from: int | None
     last: dict = field(default_factory=dict)
+    schedule_changes: list[dict] = field(default_factory=list)  # --extend-schedule: step, from_total, to_total
     checkpoint: Path | None = None
     metrics: Path | None = None
     plot: Path | None = None
@@ -285,7 +301,8 @@ class TrainResult:
 # ---- the loop -------------------------------------------------------------------------------------------------------
 
 def train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool = False, on_step: OnStep | None = None, *,
-          on_batch: Callable[[dict], None] | None = None, init_from: Path | None = None) -> TrainResult:
+          on_batch: Callable[[dict], None] | None = None, init_from: Path | None = None,
+          extend_schedule: bool = False) -> TrainResult:
     """Pre-train MPI on the `cfg.split` split of the build `shards`, writing to `run_dir`; see the module docstring.
 
     `resume=True` continues from `run_dir/last.pt` (and fails when there is none); without it an existing run in
@@ -293,7 +310,8 @@ def train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool = False, o
     optimiser step (metrics hold step, epoch and lr, plus the loss terms and samples_per_s on logged steps);
     `on_batch(batch)` sees every micro-batch on every rank before it goes to the device (for audits and tests).
     `init_from` starts a new run from the weights of a checkpoint of ours or of a released official folder (same
-    architecture as `cfg.model`; optimiser, schedule and data start afresh).
+    architecture as `cfg.model`; optimiser, schedule and data start afresh). `extend_schedule=True` lets a resume
+    change the schedule's length (see the module docstring); without it such a resume is refused.
     """
     shards, run_dir = normalize(shards), Path(run_dir)
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
@@ -303,7 +321,7 @@ def train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool = False, o
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     try:
-        return _train(cfg, shards, run_dir, resume, on_step, on_batch, procs, init_from)
+        return _train(cfg, shards, run_dir, resume, on_step, on_batch, procs, init_from, extend_schedule)
     finally:
         torch.set_num_threads(threads)
         if procs.owns_group and dist.is_initialized():
@@ -311,10 +329,14 @@ def train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool = False, o
 
 
 def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step: OnStep | None,
-           on_batch: Callable[[dict], None] | None, procs: Processes, init_from: Path | None = None) -> TrainResult:
+           on_batch: Callable[[dict], None] | None, procs: Processes, init_from: Path | None = None,
+           extend_schedule: bool = False) -> TrainResult:
     rank, world, device = procs.rank, procs.world_size, procs.device
     if resume and init_from is not None:
         raise TrainError("--init-from starts a new run and --resume continues one: pass only one of them")
+    if extend_schedule and not resume:
+        raise TrainError("--extend-schedule changes the schedule of a resumed run: pass it with --resume")
+    check_loggers(cfg.loggers)  # on every rank, before any work: a missing package stops all of them
     accumulation = cfg.accumulation_steps(world)
     last_path = run_dir / LAST
     if resume and not last_path.exists():
@@ -339,6 +361,7 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
     loader = TripletLoader(stream, num_workers=cfg.num_workers)
     spe = steps_per_epoch(stream, accumulation)
     schedule = make_schedule(cfg, spe)
+    val_loader = _val_loader(cfg, shards, tokenizer, procs)
 
     # model and optimiser
     init_state, init_has_text = read_init_weights(init_from, cfg.model) if init_from is not None else (None, False)
@@ -348,10 +371,11 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
         logger.info("initialised from %s", init_from)
         del init_state
     optimizer = raw.configure_optimizer(lr=schedule.peak_lr, weight_decay=cfg.weight_decay, betas=cfg.betas)
-    step, resumed_from = 0, None
+    step, resumed_from, changes = 0, None, []
     if resume:
         ckpt = read_run_checkpoint(last_path)
         _check_resumable(cfg, ckpt, world, last_path)
+        changes = _check_schedule(ckpt, schedule, extend_schedule, last_path, procs.master)
         load_into(raw, ckpt["model"], raw.frozen_text_prefix)
         optimizer.load_state_dict(ckpt["optimizer"])
         loader.load_state_dict(ckpt["loader"])
@@ -367,19 +391,22 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
                 else nullcontext())
 
     history: list[dict] = []
+    loggers = None
     if procs.master:
         run_dir.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(run_dir / CONFIG, json.dumps(cfg.model_dump(mode="json"), indent=2) + "\n")
+        config = cfg.model_dump(mode="json")
+        write_text_atomic(run_dir / CONFIG, json.dumps(config, indent=2) + "\n")
         history = [r for r in read_metrics(run_dir / METRICS) if r["step"] <= step] if resume else []
-        write_text_atomic(run_dir / METRICS, "".join(json.dumps(r) + "\n" for r in history))
+        logger.info("config: %s", describe_config(cfg))
         logger.info("%d process(es) x %d micro-batches x %d samples = %d samples per step; %d steps per epoch, "
                     "%d steps, peak lr %.3g%s", world, accumulation, cfg.loader.batch_size,
                     world * accumulation * cfg.loader.batch_size, spe, schedule.total_steps, schedule.peak_lr,
                     f", resumed at step {step}" if resume else "")
+        loggers = open_loggers(cfg.loggers, run_dir, config, history, step, resume)
 
     result = TrainResult(run_dir, step, schedule.total_steps, spe, accumulation, world, resumed_from,
-                         last=history[-1] if history else {}, metrics=run_dir / METRICS)
-    metrics_file = open(run_dir / METRICS, "a") if procs.master else None
+                         last=history[-1] if history else {},
+                         metrics=run_dir / METRICS if "jsonl" in cfg.loggers else None, schedule_changes=changes)
     window_start, window_samples = time.perf_counter(), 0
     try:
         model.train()
@@ -402,22 +429,29 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
                     step += 1
 
                     record: dict[str, Any] = {"step": step, "epoch": step / spe, "lr": lr}
-                    if step % cfg.log_every == 0 or step == schedule.total_steps:
+                    logged = step % cfg.log_every == 0 or step == schedule.total_steps
+                    if logged:
                         record.update(_reduce_losses(sums, procs))
                         now = time.perf_counter()
                         record["samples_per_s"] = window_samples / max(now - window_start, 1e-9)
                         if cfg.loader.on_corrupt == "skip":
                             record["corrupt_skipped"] = len(loader.corrupt)
                         window_start, window_samples = now, 0
-                        if procs.master:
-                            history.append(record)
-                            metrics_file.write(json.dumps(record) + "\n")
-                            metrics_file.flush()
-                            result.last = record
+                    val: dict[str, float] = {}
+                    if val_loader is not None and (step % cfg.val_every == 0 or step == schedule.total_steps):
+                        started = time.perf_counter()
+                        val = _validate(raw, val_loader, sorted(sums), cfg.val_batches, procs, autocast)
+                        record.update(val)
+                        window_start += time.perf_counter() - started  # validation time is not training time
+                    if procs.master and (logged or val):
+                        history.append(record)
+                        loggers.log(record)
+                        result.last = record
                     if step % cfg.checkpoint_every == 0 or step == schedule.total_steps:
-                        result.checkpoint = _checkpoint(raw, optimizer, loader, cfg, schedule, step, procs, run_dir)
+                        result.checkpoint = _checkpoint(raw, optimizer, loader, cfg, schedule, step, procs, run_dir,
+                                                        changes)
                         if procs.master:
-                            draw_loss_curve(history, run_dir / PLOT)
+                            draw_loss_curve(history, run_dir / PLOT, title=run_dir.resolve().name)
                     if procs.master and on_step is not None:
                         on_step(step, schedule.total_steps, record)
             finally:
@@ -425,11 +459,11 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
                 if close is not None:
                     close()  # stops DataLoader workers of an epoch cut short
     finally:
-        if metrics_file is not None:
-            metrics_file.close()
+        if loggers is not None:
+            loggers.close()
 
     if procs.master:
-        result.plot = draw_loss_curve(history, run_dir / PLOT)
+        result.plot = draw_loss_curve(history, run_dir / PLOT, title=run_dir.resolve().name)
         result.checkpoint = result.checkpoint or (last_path if last_path.exists() else None)
     if procs.distributed:
         dist.barrier()
@@ -484,7 +518,7 @@ def _reduce_losses(sums: dict[str, torch.Tensor], procs: Processes) -> dict[str,
 
 
 def _checkpoint(raw: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: TripletLoader, cfg: TrainConfig,
-                schedule: Schedule, step: int, procs: Processes, run_dir: Path) -> Path | None:
+                schedule: Schedule, step: int, procs: Processes, run_dir: Path, changes: list[dict]) -> Path | None:
     """Write `ckpt-{step:07d}.pt` and `last.pt` on rank 0 (every rank takes part in gathering the RNG states)."""
     states = [rng_state()]
     if procs.distributed:
@@ -494,10 +528,82 @@ def _checkpoint(raw: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: 
         return None
     ckpt = checkpoint_dict(raw, optimizer=optimizer.state_dict(), step=step, loader=loader.state_dict(), rng=states,
                            config=cfg.model_dump(mode="json"), world_size=procs.world_size,
-                           schedule=asdict(schedule))
+                           schedule=asdict(schedule), schedule_changes=changes)
     path = run_dir / f"ckpt-{step:07d}.pt"
     with atomic_path(path) as tmp:
         torch.save(ckpt, tmp)
     copy_atomic(path, run_dir / LAST)
     logger.info("checkpoint %s", path)
     return path
+
+
+# ---- resuming on another schedule ----------------------------------------------------------------------------------
+
+def _check_schedule(ckpt: dict, schedule: Schedule, extend: bool, path: Path, master: bool) -> list[dict]:
+    """Refuse a resume whose schedule length differs from the checkpoint's, unless `extend`; the schedule changes
+    of the run so far, this one included."""
+    changes = [dict(c) for c in ckpt.get("schedule_changes") or []]
+    saved, step = ckpt.get("schedule"), int(ckpt["step"])
+    if not saved or int(saved["total_steps"]) == schedule.total_steps:
+        if extend and master:
+            logger.info("--extend-schedule: the schedule keeps its %d steps, nothing to extend", schedule.total_steps)
+        return changes
+    old = Schedule(**saved)
+    if not extend:
+        raise TrainError(f"{path} was trained on a {old.total_steps}-step schedule, this run asks for "
+                         f"{schedule.total_steps} steps (max_steps / epochs changed); resume with the run's own "
+                         f"max_steps / epochs to continue exactly, or pass --extend-schedule to follow the "
+                         f"{schedule.total_steps}-step schedule from step {step} on")
+    if master:
+        logger.info("--extend-schedule: %d -> %d total steps; from step %d on the lr follows the %d-step schedule "
+                    "(lr %.3g at step %d, %.3g on the old one)", old.total_steps, schedule.total_steps, step,
+                    schedule.total_steps, lr_at(step, schedule), step, lr_at(step, old))
+    return [*changes, {"step": step, "from_total": old.total_steps, "to_total": schedule.total_steps}]
+
+
+# ---- validation -----------------------------------------------------------------------------------------------------
+
+def _val_loader(cfg: TrainConfig, shards: Path, tokenizer, procs: Processes) -> TripletLoader | None:
+    """This rank's loader of the validation split, or None when validation is off or the build has no such split."""
+    if not cfg.val_every:
+        return None
+    if cfg.val_split not in {s.split for s in read_index(shards).shards}:
+        if procs.master:
+            logger.info("no %r split in %s: validation losses skipped", cfg.val_split, shards)
+        return None
+    # every sample once, in shard order; alpha and crops stay a function of (seed, epoch 0, sample)
+    val_cfg = cfg.loader.model_copy(update={"shuffle_buffer": 1, "drop_last": False, "data_fraction": 1.0})
+    stream = TripletStream(shards, cfg.val_split, val_cfg, tokenizer, rank=procs.rank, world_size=procs.world_size)
+    return TripletLoader(stream, num_workers=cfg.num_workers)
+
+
+def _validate(raw: torch.nn.Module, loader: TripletLoader, terms: list[str], max_batches: int | None,
+              procs: Processes, autocast) -> dict[str, float]:
+    """`val_<term>` for each loss term: the mean over this validation's samples on all ranks (a collective)."""
+    rng = rng_state()  # DataLoader iterators draw a seed from the global RNG: training must not see that draw
+    loader.load_state_dict({"epoch": 0, "consumed": 0})  # the same batches every time
+    sums = torch.zeros(len(terms) + 1, dtype=torch.float64, device=procs.device)
+    was_training = raw.training
+    raw.eval()
+    batches = iter(loader)
+    try:
+        with torch.no_grad():
+            for batch in itertools.islice(batches, max_batches):
+                n = len(batch["sample_id"])
+                with autocast:
+                    out = raw(_to_device(batch, procs.device))
+                for i, term in enumerate(terms):
+                    sums[i] += out[term].detach().double() * n
+                sums[-1] += n
+    finally:
+        batches.close()
+        raw.train(was_training)
+        set_rng_state(rng)
+    if procs.distributed:
+        dist.all_reduce(sums)
+    total = float(sums[-1])
+    if total == 0:
+        if procs.master:
+            logger.warning("the validation split gave no batch: no validation losses at this step")
+        return {}
+    return {f"val_{term}": float(v) / total for term, v in zip(terms, sums[:-1].tolist())}

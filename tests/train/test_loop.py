@@ -117,7 +117,7 @@ def test_the_loss_falls_on_the_toy_task(tiny_train, toy_build, tmp_path):
 # mid-epoch, on an epoch boundary (6 steps per epoch), and mid-epoch with two DataLoader workers
 @pytest.mark.parametrize("stop, steps, workers", [(3, 8, 0), (6, 8, 0), (4, 8, 2)])
 def test_resume_continues_exactly(tiny_train, toy_build, tmp_path, stop, steps, workers):
-    cfg = tiny_train(max_steps=steps, checkpoint_every=stop, num_workers=workers)
+    cfg = tiny_train(max_steps=steps, checkpoint_every=stop, num_workers=workers, val_every=2)
     straight = train(cfg, toy_build, tmp_path / "straight")
     assert straight.steps_per_epoch == 6
     with pytest.raises(Stop):
@@ -131,8 +131,52 @@ def test_resume_continues_exactly(tiny_train, toy_build, tmp_path, stop, steps, 
     for x, y in zip(a, b):
         for term in ("lr", "loss", "loss_pred", "loss_det", "loss_con"):
             assert abs(x[term] - y[term]) <= 1e-6, (x["step"], term)
+        assert x.keys() == y.keys() and ("val_loss" in x) == (x["step"] % 2 == 0 or x["step"] == steps)
+        if "val_loss" in x:
+            assert abs(x["val_loss"] - y["val_loss"]) <= 1e-6, x["step"]
     for (name, p), q in zip(straight.model.state_dict().items(), again.model.state_dict().values()):
         torch.testing.assert_close(p, q, rtol=0, atol=1e-6, msg=name)
+
+
+# ---- validation ------------------------------------------------------------------------------------------------------
+
+def test_validation_losses_leave_the_training_unchanged(tiny_train, toy_build, tmp_path):
+    """Validation every 2 steps (with DataLoader workers) against none: every training number and weight bit for bit."""
+    plain = train(tiny_train(max_steps=5, val_every=0, num_workers=2), toy_build, tmp_path / "plain")
+    checked = train(tiny_train(max_steps=5, val_every=2, num_workers=2), toy_build, tmp_path / "val")
+    a, b = read_metrics(tmp_path / "plain" / "metrics.jsonl"), read_metrics(tmp_path / "val" / "metrics.jsonl")
+    assert [r["step"] for r in a] == [r["step"] for r in b] == [1, 2, 3, 4, 5]
+    assert not any(k.startswith("val_") for r in a for k in r)
+    for x, y in zip(a, b):
+        assert {k: v for k, v in x.items() if k != "samples_per_s"} == \
+            {k: v for k, v in y.items() if not k.startswith("val_") and k != "samples_per_s"}
+    assert [r["step"] for r in b if "val_loss" in r] == [2, 4, 5]
+    for r in b:
+        if "val_loss" in r:
+            assert {"val_loss", "val_loss_pred", "val_loss_det", "val_loss_con"} <= r.keys()
+            assert r["val_loss"] == pytest.approx(r["val_loss_pred"] + r["val_loss_det"] + r["val_loss_con"],
+                                                  rel=1e-5)
+    for (name, p), q in zip(plain.model.state_dict().items(), checked.model.state_dict().values()):
+        assert torch.equal(p, q), name
+
+
+def test_validation_takes_the_same_batches_each_time(tiny_train, toy_build, tmp_path):
+    """The val losses at step 4 do not depend on how often the run validated before; val_batches bounds them."""
+    every2 = read_metrics(train(tiny_train(max_steps=4, val_every=2), toy_build, tmp_path / "a").metrics)
+    every4 = read_metrics(train(tiny_train(max_steps=4, val_every=4), toy_build, tmp_path / "b").metrics)
+    one = read_metrics(train(tiny_train(max_steps=4, val_every=4, val_batches=1), toy_build, tmp_path / "c").metrics)
+    assert every2[3]["val_loss"] == every4[3]["val_loss"]
+    assert "val_loss" not in every4[1] and "val_loss" in every2[1]
+    assert one[3]["val_loss"] != every4[3]["val_loss"]  # one batch of 4 of the 16 val samples, not all of them
+    assert one[3]["loss"] == every4[3]["loss"]
+
+
+def test_a_build_without_the_val_split_trains_without_validation_and_says_so(tiny_train, tmp_path, caplog):
+    shards = make_build(tmp_path / "b", n_train=24, n_val=0, size=32)
+    with caplog.at_level("INFO", logger="mpi_data.train.loop"):
+        result = train(tiny_train(max_steps=2, val_every=1), shards, tmp_path / "run")
+    assert "no 'val' split in" in caplog.text and "validation losses skipped" in caplog.text
+    assert result.step == 2 and not any(k.startswith("val_") for k in result.last)
 
 
 def test_a_seed_and_a_thread_count_make_one_run(tiny_train, toy_build, tmp_path):
@@ -158,8 +202,33 @@ def test_existing_runs_are_not_overwritten_and_resume_checks_the_config(tiny_tra
         train(tiny_train(max_steps=1), toy_build, run)
     with pytest.raises(ValueError, match="'loader'"):
         train(tiny_train(max_steps=2, loader={"batch_size": 2}), toy_build, run, resume=True)
-    result = train(tiny_train(max_steps=2), toy_build, run, resume=True)  # a longer run of the same config
-    assert (result.resumed_from, result.step) == (1, 2)
+    with pytest.raises(TrainError, match="1-step schedule, this run asks for 2 steps.*--extend-schedule"):
+        train(tiny_train(max_steps=2), toy_build, run, resume=True)  # a longer run is no silent re-stretch
+    result = train(tiny_train(max_steps=1, log_every=5), toy_build, run, resume=True)  # logging may change
+    assert (result.resumed_from, result.step) == (1, 1)
+
+
+def test_extend_schedule_follows_the_new_schedule_from_the_resume_step(tiny_train, toy_build, tmp_path, caplog):
+    run = tmp_path / "run"
+    short = tiny_train(max_steps=3, checkpoint_every=3)
+    first = train(short, toy_build, run)
+    with pytest.raises(TrainError, match="--resume"):
+        train(short, toy_build, tmp_path / "other", extend_schedule=True)
+    longer = tiny_train(max_steps=6, checkpoint_every=3)
+    with caplog.at_level("INFO", logger="mpi_data.train.loop"):
+        result = train(longer, toy_build, run, resume=True, extend_schedule=True)
+    assert "--extend-schedule: 3 -> 6 total steps; from step 3 on" in caplog.text
+    assert result.step == 6 and result.schedule_changes == [{"step": 3, "from_total": 3, "to_total": 6}]
+    new = make_schedule(longer, first.steps_per_epoch)
+    records = read_metrics(run / "metrics.jsonl")
+    assert [r["step"] for r in records] == list(range(1, 7))
+    assert [r["lr"] for r in records[3:]] == [lr_at(s, new) for s in (3, 4, 5)]  # the new schedule from step 3
+    assert [r["lr"] for r in records[:3]] == [lr_at(s, make_schedule(short, first.steps_per_epoch)) for s in (0, 1, 2)]
+    ckpt = torch.load(run / "last.pt", weights_only=True)
+    assert ckpt["schedule"]["total_steps"] == 6 and ckpt["schedule_changes"] == result.schedule_changes
+    # the extended run resumes as it is now, without the flag
+    again = train(tiny_train(max_steps=6, checkpoint_every=3), toy_build, run, resume=True)
+    assert again.step == 6 and again.schedule_changes == result.schedule_changes
 
 
 def test_tiny_recipe_trains_end_to_end(toy_build, tmp_path):
@@ -265,6 +334,8 @@ def _records_of(build, name):
 
 
 def test_resume_may_change_what_to_do_with_corrupt_samples(tiny_train, toy_build, tmp_path):
-    train(tiny_train(max_steps=1), toy_build, tmp_path / "run")
-    result = train(tiny_train(max_steps=2, loader={"on_corrupt": "skip"}), toy_build, tmp_path / "run", resume=True)
+    with pytest.raises(Stop):
+        train(tiny_train(max_steps=2, checkpoint_every=1), toy_build, tmp_path / "run", on_step=stop_at(1))
+    result = train(tiny_train(max_steps=2, checkpoint_every=1, loader={"on_corrupt": "skip"}), toy_build,
+                   tmp_path / "run", resume=True)
     assert (result.resumed_from, result.step, result.corrupt) == (1, 2, [])
