@@ -10,8 +10,9 @@ Phases, each safe to kill and rerun (the run resumes when OUT holds an unfinishe
             and boxes are never dropped.
 3. shards   the parent's shards, same names, splits, order and images, with the updated records; a shard already
             on disk is kept.
-4. finish   `manifest.parquet`, `rejects.parquet` (copied), `autolabel_failures.jsonl`, `README.md`, and
-            `index.json` last: the parent's index with the new shards and a `lineage` entry.
+4. finish   `manifest.parquet`, `rejects.parquet` (copied), `autolabel_failures.jsonl`, a wids shard list per split,
+            `README.md` (with the Hub header of `report.card`), and `index.json` last: the parent's index with the
+            new shards and shard lists and a `lineage` entry.
 
 The same parent and config give the same bytes, whether the run was interrupted or not.
 
@@ -54,8 +55,10 @@ from mpi_data.autolabel.images import image_ext
 from mpi_data.io import copy_atomic, sha256_file, write_bytes_atomic, write_json_atomic
 from mpi_data.outputs import KEY, WORK, Product, build_at_url, building, claim
 from mpi_data.records import TripletRecord, in_fraction
+from mpi_data.report.card import citation_lines, front_matter, terms_lines
 from mpi_data.shards.index import INDEX, CorruptShard, ShardEntry, read_index_bytes, write_index
 from mpi_data.shards.read import read_samples
+from mpi_data.shards.shardlists import SHARD_LISTS, write_shard_lists
 from mpi_data.shards.tables import read_records, write_records
 from mpi_data.shards.writer import Sample, ShardInfo, write_parquet_shard, write_wds_shard
 from mpi_data.storage import is_url, location, normalize
@@ -65,7 +68,7 @@ REJECTS = "rejects.parquet"
 README = "README.md"
 FAILURES = "autolabel_failures.jsonl"
 CACHE = "cache"
-OUTPUTS = (INDEX, MANIFEST, REJECTS, README, FAILURES, "contact_sheet.png", "parquet", "wds")
+OUTPUTS = (INDEX, MANIFEST, REJECTS, README, FAILURES, "contact_sheet.png", "parquet", "wds", *SHARD_LISTS)
 
 Progress = Callable[[int, int], None]  # (done, total) answers, cached ones included
 
@@ -173,7 +176,7 @@ def _run(cfg: AutolabelConfig, src, out: Path, parent: dict, parent_sha: str, te
         "counts": counts,
         "parent_lineage": parent.get("lineage"),
     }
-    index = _index(parent, key, shards, lineage)
+    index = _index(parent, key, shards, lineage, write_shard_lists(out, shards))
     write_bytes_atomic(out / README, _readme(index, cfg).encode())
     write_index(out, index)
     for name in (KEY, "labels.done"):
@@ -475,13 +478,13 @@ def _phase_shards(src: Path, out: Path, groups: list[_Group], updated: dict[str,
 
 # ---- phase 4: finish -----------------------------------------------------------------------------------------------
 
-def _index(parent: dict, key: dict, shards: list[ShardInfo], lineage: dict) -> dict:
+def _index(parent: dict, key: dict, shards: list[ShardInfo], lineage: dict, shard_lists: dict[str, str]) -> dict:
     index = copy.deepcopy(parent)
     index["created_by"] = f"mpi-data {__version__} autolabel"
     index["build_key"] = {"parent": parent.get("build_key"), "autolabel": key}
     index["shards"] = [s.to_json() for s in shards]
     index["files"] = {**parent.get("files", {}), "manifest": MANIFEST, "rejects": REJECTS,
-                      "autolabel_failures": FAILURES}
+                      "autolabel_failures": FAILURES, "shard_lists": shard_lists}
     index["lineage"] = lineage
     return index
 
@@ -505,7 +508,8 @@ def _readme(index: dict, cfg: AutolabelConfig) -> str:
     if fails:
         lines += ["", "| failure | count |", "|---|---|"] + [f"| {k} | {v} |" for k, v in fails.items()]
     lines += ["", f"Every failure is listed in `{FAILURES}`; the config fingerprint is `lineage` in `{INDEX}`.", ""]
-    return "\n".join(lines)
+    lines += [*terms_lines(), "", *citation_lines(), ""]
+    return front_matter(index) + "\n".join(lines)
 
 
 def _result(out: Path | str, up_to_date: bool, lineage: dict, failures: list[LabelFailure], shards: list[ShardInfo],

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from huggingface_hub import DatasetCard
 
 from mpi_data.autolabel import AutolabelConfig, autolabel, in_fraction
 from mpi_data.autolabel.backend import Answer, CaptionRequest
@@ -101,6 +102,10 @@ def test_modes_fraction_provenance_and_cached_answers(source, tiny_vlm, tmp_path
     assert out_index["totals"] == src_index["totals"] and out_index["recipe"] == src_index["recipe"]
     assert (out / "rejects.parquet").read_bytes() == (source / "rejects.parquet").read_bytes()
     assert "tiny-llava" in (out / "README.md").read_text()
+    card = DatasetCard.load(out / "README.md").data  # the Hub header, with the child's own shards and size
+    assert card.license == "other" and card.size_categories == ["n<1K"] and card.configs[0]["data_files"]
+    splits = out_index["totals"]["by_split"]
+    assert out_index["files"]["shard_lists"] == {split: f"{split}.wids.json" for split in splits}
 
     # add: same answers from the cache, stored as auto_caption; the human caption stays active
     batches.clear()
