@@ -124,7 +124,7 @@ def success_figure(result: dict) -> Figure:
                         ecolor="black", elinewidth=1, capsize=min(4.0, 40 * bar), zorder=4)
             ax.text(x, s["ci_high"] + 0.015, f"{s['rate']:.2f}", ha="center", va="bottom", fontsize=7, zorder=5)
     for g, task in enumerate(tasks):
-        if not any(task in result["encoders"][name]["tasks"] for name in names):
+        if result["demos"][task]["succeeded"] == 0:
             ax.text(g, 0.5, "not evaluated", ha="center", va="center", rotation=90, fontsize=8, color="0.4")
     ax.set_xticks(range(len(groups)), [group.removesuffix("-v3") for group in tasks] + ["mean (pooled)"])
     ax.set_xlim(-0.5, len(groups) - 0.5)
@@ -135,8 +135,9 @@ def success_figure(result: dict) -> Figure:
     ax.set_xlabel("Meta-World task (v3)")
     ax.set_ylabel("success rate")
     ax.set_title("\n".join(title), fontsize=10)
-    fig.legend(title="encoder", loc="outside lower center", ncols=columns, fontsize=8, title_fontsize=8,
-               frameon=False)
+    if ax.get_legend_handles_labels()[0]:   # none before the first task is scored (the chart is drawn as tasks end)
+        fig.legend(title="encoder", loc="outside lower center", ncols=columns, fontsize=8, title_fontsize=8,
+                   frameon=False)
     return fig
 
 

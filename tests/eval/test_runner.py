@@ -102,6 +102,17 @@ def test_long_encoder_names_widen_the_chart_instead_of_squeezing_it(tmp_path, re
     assert 0 <= legend.x0 and legend.x1 <= fig.bbox.width
 
 
+def test_a_chart_before_any_score_is_drawn_without_warnings(tmp_path, recwarn):
+    result = _result()
+    for row in result["encoders"].values():
+        row["tasks"], row["mean"] = {}, None
+    fig = success_figure(result)
+    assert not fig.legends and not fig.axes[0].containers
+    assert [t.get_text() for t in fig.axes[0].texts] == ["not evaluated"]    # assembly; the others are pending
+    draw_success_chart(result, tmp_path / "chart.png")
+    assert not recwarn.list and (tmp_path / "chart.png").stat().st_size > 0
+
+
 def test_an_encoder_not_scored_on_a_task_is_marked_not_applicable():
     result = _result()
     result["encoders"]["partial"] = {"tasks": {"hammer-v3": score(4, 10)}, "cpu_s": 1.0, "wall_s": 1.0,
