@@ -7,13 +7,15 @@ command is printed once, as one line (`_Commands`); anything else is a bug and k
 
 from __future__ import annotations
 
+import os
 import sys
 import traceback
 from pathlib import Path
 from typing import Annotated, Literal
 
+import click
 import typer
-from typer.core import TyperGroup
+from typer.core import TyperGroup, TyperOption
 
 from mpi_data.autolabel.config import AutolabelConfig
 from mpi_data.config import load_config
@@ -22,8 +24,32 @@ from mpi_data.records import Recipe
 from mpi_data.report.terminal import Bars, console, error
 
 
+class _PlainDefault(TyperOption):
+    """An option whose text default (`show_default="clips"`) shows as `[default: clips]`; Click would write
+    `[default: (clips)]`, its mark for a description rather than a value."""
+
+    def _get_default_string(self, *, ctx, show_default_is_str, default_value):
+        if show_default_is_str:
+            return str(self.show_default)
+        return super()._get_default_string(ctx=ctx, show_default_is_str=False, default_value=default_value)
+
+
+def _plain_defaults(command: click.Command) -> None:
+    """Make every option of `command` and of its subcommands a `_PlainDefault` (typer builds them as TyperOption)."""
+    for param in command.params:
+        if type(param) is TyperOption:
+            param.__class__ = _PlainDefault
+    for sub in getattr(command, "commands", {}).values():
+        _plain_defaults(sub)
+
+
 class _Commands(TyperGroup):
-    """Every command runs here: a `UserError` ends as `error: <message>` and exit status 1."""
+    """Every command runs here: a `UserError` ends as `error: <message>` and exit status 1. Text defaults show as
+    plain values in every command's help (`_PlainDefault`)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        _plain_defaults(self)
 
     def invoke(self, ctx):
         try:
@@ -59,8 +85,15 @@ def main(
                                           help="print the version and exit")] = False,
     debug: Annotated[bool, typer.Option("--debug", help="on an error, print its traceback and causes (the long "
                                         "form) before the one-line message")] = False,
+    progress_every: Annotated[float, typer.Option(
+        min=0, envvar="MPI_DATA_PROGRESS_EVERY", metavar="SECONDS",
+        help="when the output is not a terminal (a log file, a pipe), print a plain progress line per stage at "
+             "most every this many seconds (0: on every update) instead of progress bars")] = 10.0,
 ) -> None:
     """Build validated, sharded keyframe-triplet datasets from Ego4D hand-object interactions, and train MPI."""
+    from mpi_data.report import terminal
+
+    terminal.PROGRESS_EVERY = progress_every
 
 
 def _fail(message: str) -> None:
@@ -276,24 +309,39 @@ def autolabel(
     autolabel_summary(out, result)
 
 
-def _train_opt(name: str, help: str | None = None):
+def _train_opt(name: str, help: str | None = None, flags: tuple[str, ...] = (), note: str = ""):
     from mpi_data.train.config import ABLATIONS, TrainConfig
 
     if name in ABLATIONS:
         return _opt(TrainConfig, ABLATIONS[name].target, help=ABLATIONS[name].help,
                     shown="on" if name == "language" else None)
-    return _opt(TrainConfig, name, help=help)
+    return _opt(TrainConfig, name, *flags, help=help, note=note)
+
+
+def _format_last(record: dict) -> str:
+    """A metrics record as `step 40, epoch 6.667, lr 1.25e-05, loss 0.8123, ...` (3-4 significant digits)."""
+    from mpi_data.report.terminal import format_number
+
+    return ", ".join(f"{k} {format_number(v, 3 if k == 'lr' else 4)}" for k, v in record.items()
+                     if isinstance(v, (int, float)))
 
 
 @app.command()
 def train(
     shards: Annotated[str, typer.Option(help="a finished mpi-data build to train on: folder or URL (s3://bucket/prefix)")],
-    config: Annotated[Path | None, typer.Option(help="TOML training recipe (pipelines/mpi-tiny.toml, "
-                                                      "mpi-small.toml, mpi-base.toml); options override it")] = None,
+    config: Annotated[Path | None, typer.Option(
+        help="TOML training recipe (pipelines/mpi-tiny.toml, mpi-small.toml, mpi-base.toml); options override "
+             "it. Without it the defaults of the `small` preset are used (ViT-S/16, 200 epochs, effective batch "
+             "1024): pass pipelines/mpi-tiny.toml for a short CPU run", show_default="none: the small preset")] = None,
     # not `--run`: torchrun would read that as an abbreviation of its own `--run-path` and stop
     run: Annotated[Path, typer.Option("--run-dir", help="run folder for checkpoints, metrics.jsonl and loss.png")] = Path(
         "runs/mpi"),
-    resume: Annotated[bool, typer.Option(help="continue from RUN_DIR/last.pt exactly")] = False,
+    resume: Annotated[bool, typer.Option(help="continue from RUN_DIR/last.pt exactly (a changed --max-steps or "
+                                              "--epochs is refused: see --extend-schedule)")] = False,
+    extend_schedule: Annotated[bool, typer.Option(
+        help="with --resume and a new --max-steps / --epochs: from the resume step on, the lr follows the schedule "
+             "of the new length (warm-up and cosine over the new total, so it may jump); the change is printed "
+             "and kept in the checkpoint")] = False,
     init_from: Annotated[Path | None, typer.Option(help="start a new run from these weights: a checkpoint of ours, "
                                                         "or a released MPI folder (checkpoints/mpi-small) with "
                                                         "--config pipelines/mpi-small.toml")] = None,
@@ -313,22 +361,33 @@ def train(
     device: Annotated[str | None, _train_opt("device")] = None,
     seed: Annotated[int | None, _train_opt("seed")] = None,
     checkpoint_every: Annotated[int | None, _train_opt("checkpoint_every")] = None,
+    log_every: Annotated[int | None, _train_opt("log_every")] = None,
+    loggers: Annotated[str | None, _train_opt("loggers", flags=("--logger",), note="; comma separated")] = None,
+    val_every: Annotated[int | None, _train_opt("val_every")] = None,
+    val_batches: Annotated[int | None, _train_opt("val_batches")] = None,
     on_corrupt: Annotated[Literal["stop", "skip"] | None, _train_opt("loader.on_corrupt")] = None,
 ) -> None:
     """Pre-train MPI on a build's shards; each ablation of the paper is one flag. Multi-GPU: torchrun -m cli train."""
     args = dict(locals())
+    from mpi_data.report.terminal import log_to_console
     from mpi_data.train.config import ABLATIONS, TrainConfig, load_train_config
     from mpi_data.train.loop import train as run_train
 
     flags = {k: v for k, v in args.items() if k in ABLATIONS}
+    args["loggers"] = [name.strip() for name in loggers.split(",")] if loggers else None
     cfg = load_train_config(config, {**_settings(TrainConfig, args), **flags, "loader.batch_size": batch_size,
                                      "loader.on_corrupt": on_corrupt})
-    with Bars() as bars:
-        result = run_train(cfg, shards, run, resume=resume, on_step=lambda s, t, m: bars.update("train", s, t),
-                           init_from=init_from)
-    last = {k: round(v, 4) for k, v in result.last.items() if isinstance(v, float)}
+    master = os.environ.get("RANK", "0") == "0"  # under torchrun every rank runs this command
+    if master:
+        console.print(f"recipe: {config}" if config else "recipe: none given (--config): the defaults of the "
+                      "small preset", markup=False, highlight=False)
+    with log_to_console("mpi_data.train"), Bars() as bars:
+        result = run_train(cfg, shards, run, resume=resume, init_from=init_from, extend_schedule=extend_schedule,
+                           on_step=lambda s, t, m: bars.update("train", s, t, m))
+    if not master:
+        return
     console.print(f"trained {result.step}/{result.total_steps} steps → {result.checkpoint}")
-    console.print(f"last logged: {last}")
+    console.print(f"last logged: {_format_last(result.last)}", markup=False, highlight=False)
     if result.corrupt:
         console.print(f"[yellow]skipped {len(result.corrupt)} corrupt sample(s)[/] (first: {result.corrupt[0]})",
                       soft_wrap=True, highlight=False)

@@ -114,3 +114,50 @@ def test_damaged_builds_and_files_are_one_line_errors(tmp_path):
     for cmd in (["inspect", str(out)], ["probe", "--checkpoint", str(tmp_path / "last.pt"), "--shards", str(out)]):
         res = runner.invoke(app, cmd)
         assert res.exit_code == 1 and "not a plain name" in _error_line(res.output)
+
+
+# ---- progress a person can follow (output to a file: plain lines, not bars) ---------------------------------------
+
+def _lines(output: str, prefix: str) -> list[str]:
+    return [line for line in output.splitlines() if line.startswith(prefix)]
+
+
+def test_train_prints_its_recipe_config_progress_and_refuses_a_silent_reschedule(tmp_path):
+    from tests.train.helpers import make_build
+
+    shards = make_build(tmp_path / "b", n_train=48, n_val=16, size=32)
+    run = tmp_path / "run"
+    base = ["--progress-every", "0", "train", "--shards", str(shards), "--config", "pipelines/mpi-tiny.toml",
+            "--run-dir", str(run), "--val-every", "2", "--log-every", "1"]
+    res = runner.invoke(app, [*base, "--max-steps", "3"])
+    assert res.exit_code == 0, res.output
+    out = res.output
+    assert "recipe: pipelines/mpi-tiny.toml" in out
+    assert 'config: preset="tiny"' in out and "max_steps=3" in out and "[model] arch=" in out and "[loader]" in out
+    steps = _lines(out, "training ")
+    assert [line.split()[1] for line in steps] == ["1/3", "2/3", "3/3"]  # a line per step at interval 0
+    assert all(" loss " in line and " samples/s " in line and " lr " in line for line in steps)
+    assert " ETA " in steps[1] and " val_loss " in steps[1] and " val_loss " not in steps[0]
+    last = _lines(out, "last logged: ")[0]
+    lr = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])["lr"]
+    assert f"lr {lr:.3g}," in last and "val_loss " in last  # not rounded to `lr 0.0`
+
+    res = runner.invoke(app, [*base, "--max-steps", "5", "--resume"])
+    assert res.exit_code == 1
+    text = " ".join(res.output.split())
+    assert "3-step schedule, this run asks for 5 steps" in text and "--extend-schedule" in text
+    res = runner.invoke(app, [*base, "--max-steps", "5", "--resume", "--extend-schedule"])
+    assert res.exit_code == 0, res.output
+    assert "--extend-schedule: 3 -> 5 total steps; from step 3 on the lr follows the 5-step schedule" in res.output
+    assert [line.split()[1] for line in _lines(res.output, "training ")] == ["4/5", "5/5"]
+
+
+def test_ingest_prints_progress_lines_while_it_runs(synth, tmp_path):
+    res = runner.invoke(app, ["--progress-every", "0", "ingest", str(synth.root), str(tmp_path / "b")])
+    assert res.exit_code == 0, res.output
+    videos = [int(line.split()[2].split("/")[0]) for line in _lines(res.output, "decoding videos ")]
+    assert len(videos) >= 3 and videos == sorted(videos), res.output[:2000]  # a line as each video is done
+    for label in ("reading annotations", "decoding videos", "writing shards"):
+        got = _lines(res.output, label + " ")
+        done, total = got[-1].split()[2].split("/")
+        assert done == total and "(100%) elapsed" in got[-1], (label, got)

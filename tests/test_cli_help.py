@@ -47,8 +47,24 @@ def test_ingest_help_shows_every_recipe_default():
     for name, value in shown.items():
         flag = "--format" if name == "formats" else "--" + name.replace("_", "-")
         after = text.split(f" {flag} ", 1)[1]
-        assert after.split(" --", 1)[0].endswith(f"[default: ({value})]"), (flag, after[:200])
-    assert "[default: (one per core)]" in text
+        assert after.split(" --", 1)[0].endswith(f"[default: {value}]"), (flag, after[:200])
+    assert "[default: one per core]" in text
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_defaults_show_as_plain_values(command):
+    """Click wraps a text default in parentheses (`[default: (clips)]`); every option here shows the value."""
+    text = " ".join(runner.invoke(app, [*command.split(), "-h"], terminal_width=200).output.split())
+    assert "[default: (" not in text, text[text.index("[default: ("):][:80]
+    if command == "train":
+        for shown in ("[default: jsonl]", "[default: 1000]", "[default: none]", "[default: none: the small preset]"):
+            assert shown in text, shown
+        assert "the defaults of the `small` preset are used" in text
+
+
+def test_progress_interval_is_a_global_option():
+    text = " ".join(runner.invoke(app, ["-h"], terminal_width=200).output.split())
+    assert "--progress-every SECONDS" in text and "[env var: MPI_DATA_PROGRESS_EVERY; default: 10.0; x>=0]" in text
 
 
 def test_log_lines_are_not_cut_at_80_columns(tmp_path):
@@ -65,7 +81,7 @@ def test_a_build_without_val_says_so(synth, tmp_path):
     assert "warning: no val split" in " ".join(res.output.split())
 
 
-def test_probe_says_loudly_when_it_scores_train_samples(tiny_train, tmp_path):
+def test_probe_says_loudly_when_it_scores_train_samples(tiny_train, tmp_path):  # noqa: F811
     from mpi_data.train.loop import train
     from tests.train.helpers import make_build
 

@@ -1,10 +1,16 @@
 """What the command line prints: progress bars, and the summary tables of ingest, validate and autolabel.
 
-Rendering only; every number comes from the stage's own result. Messages are text: brackets in them
-("mpi-data[s3]", "[Errno 2]", a JSON path) are escaped before they reach rich.
+Rendering only; every number comes from the stage's own result. Progress is a rich bar on a terminal and a plain
+line every few seconds otherwise (`Bars`), so a log file shows how far a stage got while it runs. Messages are
+text: brackets in them ("mpi-data[s3]", "[Errno 2]", a JSON path) are escaped before they reach rich.
 """
 
 from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 from rich.console import Console
 from rich.markup import escape
@@ -26,27 +32,142 @@ def error(message: str) -> None:
     console.print(f"[bold red]error:[/] {escape(redact(message))}", soft_wrap=True, markup=True, highlight=False)
 
 
-class Bars:
-    """One rich progress bar per phase; `update(phase, done, total)` is every stage's progress callback."""
+PROGRESS_EVERY = 10.0
+"""Seconds between the plain progress lines of a phase when the console is not a terminal (`mpi-data
+--progress-every`, or MPI_DATA_PROGRESS_EVERY); 0: a line on every update."""
 
-    def __init__(self):
+METRIC_NAMES = {"samples_per_s": "samples/s", "corrupt_skipped": "corrupt skipped"}
+HIDDEN = ("step", "epoch")
+
+
+def format_number(value: float, digits: int = 4) -> str:
+    """`value` with `digits` significant digits: 1.25e-05, 0.3127, 812.4, 12."""
+    return f"{value:.{digits}g}" if isinstance(value, float) else str(value)
+
+
+def _metric_order(key: str) -> int:
+    return 0 if key == "loss" else 1 if key.startswith("loss") else 2 if key.startswith("val_") else \
+        3 if key == "lr" else 4 if key == "samples_per_s" else 5
+
+
+def format_metrics(metrics: dict) -> str:
+    """`loss 1.234 loss_pred 0.4567 val_loss 1.301 lr 0.00125 samples/s 812.4`: the training losses, the validation
+    losses, lr (3 significant digits), throughput, anything else; numbers with 4 significant digits."""
+    keys = sorted((k for k, v in metrics.items() if k not in HIDDEN and isinstance(v, (int, float))),
+                  key=_metric_order)
+    return " ".join(f"{METRIC_NAMES.get(k, k)} {format_number(metrics[k], 3 if k == 'lr' else 4)}" for k in keys)
+
+
+def _clock(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+
+
+class _Phase:
+    """What a plain progress line of one phase needs: when and where it started, and what was printed last."""
+
+    def __init__(self, done: int, now: float):
+        self.start, self.start_done = now, done
+        self.printed_at: float | None = None
+        self.printed: tuple | None = None
+        self.state: tuple = (done, 0)
+        self.metrics: dict = {}
+
+    def line(self, label: str, now: float) -> str:
+        done, total = self.state
+        pct = f" ({100 * done / total:.0f}%)" if total else ""
+        text = f"{label} {done}/{total}{pct}"
+        if self.metrics:
+            text += " " + format_metrics(self.metrics)
+        elapsed = now - self.start
+        text += f" elapsed {_clock(elapsed)}"
+        moved = done - self.start_done
+        if total and moved > 0 and done < total:
+            text += f" ETA {_clock(elapsed / moved * (total - done))}"
+        return text
+
+
+class Bars:
+    """Every stage's progress callback: `update(phase, done, total, metrics=None)`.
+
+    On a terminal, one rich progress bar per phase (with the latest `metrics`, e.g. train's loss and samples/s).
+    Otherwise (output sent to a file or a pipe) a plain line per phase at its first update, then at most every
+    `every` seconds (default `PROGRESS_EVERY`), and at its end: done/total, the latest metrics, elapsed time and ETA.
+    """
+
+    def __init__(self, every: float | None = None, clock: Callable[[], float] = time.monotonic):
+        self.every, self.clock = (PROGRESS_EVERY if every is None else every), clock
+        self.plain = not console.is_terminal
         self.progress = Progress(TextColumn("{task.description:<20}"), BarColumn(), MofNCompleteColumn(),
-                                 TimeRemainingColumn(), console=console, transient=False)
+                                 TimeRemainingColumn(), TextColumn("{task.fields[info]}"), console=console,
+                                 transient=False)
         self.tasks: dict[str, int] = {}
+        self.phases: dict[str, _Phase] = {}
+        self.metrics: dict[str, dict] = {}
 
     def __enter__(self):
         return self  # the display starts with the first bar, so an early error prints alone
 
     def __exit__(self, *exc):
-        if self.tasks:
+        if self.plain:
+            now = self.clock()
+            for phase, state in self.phases.items():
+                if state.printed != state.state:  # the last state, unless it was just printed
+                    self._print(phase, state, now)
+        elif self.tasks:
             self.progress.stop()
 
-    def update(self, phase: str, done: int, total: int) -> None:
+    def update(self, phase: str, done: int, total: int, metrics: dict | None = None) -> None:
+        if self.plain:
+            self._plain(phase, done, total, metrics)
+            return
         if not self.tasks:
             self.progress.start()
+        latest = self.metrics.setdefault(phase, {})
+        latest.update(metrics or {})  # a loss logged every few steps stays on the bar in between
+        info = format_metrics(latest)
         if phase not in self.tasks:
-            self.tasks[phase] = self.progress.add_task(LABELS.get(phase, phase), total=total)
-        self.progress.update(self.tasks[phase], completed=done, total=total)
+            self.tasks[phase] = self.progress.add_task(LABELS.get(phase, phase), total=total, info=info)
+        self.progress.update(self.tasks[phase], completed=done, total=total, info=info)
+
+    def _plain(self, phase: str, done: int, total: int, metrics: dict | None) -> None:
+        now = self.clock()
+        state = self.phases.get(phase)
+        if state is None:
+            state = self.phases[phase] = _Phase(done, now)
+        state.state = (done, total)
+        if metrics:
+            state.metrics.update(metrics)
+        due = state.printed_at is None or now - state.printed_at >= self.every or (total and done >= total)
+        if due and state.printed != state.state:
+            self._print(phase, state, now)
+
+    def _print(self, phase: str, state: _Phase, now: float) -> None:
+        console.print(state.line(LABELS.get(phase, phase), now), markup=False, highlight=False, soft_wrap=True)
+        state.printed_at, state.printed = now, state.state
+
+
+class _ConsoleHandler(logging.Handler):
+    """Log records as console lines (above any progress bar): the message, warnings prefixed `warning:`."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        message = record.getMessage()
+        prefix = "" if record.levelno < logging.WARNING else f"{record.levelname.lower()}: "
+        console.print(prefix + message, markup=False, highlight=False, soft_wrap=True)
+
+
+@contextmanager
+def log_to_console(name: str, level: int = logging.INFO) -> Iterator[None]:
+    """Show the records of logger `name` (and its children) at `level` and above on the console while inside."""
+    log = logging.getLogger(name)
+    handler, previous = _ConsoleHandler(level), log.level
+    log.addHandler(handler)
+    log.setLevel(level)
+    try:
+        yield
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(previous)
 
 
 def ingest_summary(result) -> None:
