@@ -10,6 +10,7 @@ calls and the function is cheap enough to run at every checkpoint.
 from __future__ import annotations
 
 import io
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -27,12 +28,22 @@ def _series(records: Sequence[dict], key: str) -> tuple[list[float], list[float]
     return [s for s, _ in points], [v for _, v in points]
 
 
-def _plain_ticks(axis) -> None:
-    """Tick labels as plain numbers (0.5, 2, 1e-05) rather than powers of ten, major and minor alike."""
+def _log_ticks(axis) -> None:
+    """Log-axis labels as plain numbers (0.5, 2, 0.001) rather than powers of ten; minor ticks are labelled only
+    where the axis spans at most two decades (all of them under 0.6 decades, else 2 and 5), so labels
+    never pile up."""
     from matplotlib.ticker import FuncFormatter
 
-    axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.3g}"))
-    axis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:.2g}"))
+    def minor(value: float, _pos) -> str:
+        lo, hi = sorted(axis.get_view_interval())
+        decades = math.log10(hi / lo) if lo > 0 else math.inf
+        mantissa = round(value / 10 ** math.floor(math.log10(value) + 1e-9))
+        if decades > 2 or (decades > 0.6 and mantissa not in (2, 5)):
+            return ""
+        return f"{value:.3g}"
+
+    axis.set_major_formatter(FuncFormatter(lambda value, _pos: f"{value:.3g}"))
+    axis.set_minor_formatter(FuncFormatter(minor))
 
 
 def draw_loss_curve(records: Sequence[dict], path: Path, title: str = "training loss") -> Path:
@@ -43,9 +54,9 @@ def draw_loss_curve(records: Sequence[dict], path: Path, title: str = "training 
 
     fig = Figure(figsize=SIZE, dpi=DPI)
     FigureCanvasAgg(fig)
-    fig.subplots_adjust(left=0.08, right=0.64, top=0.92, bottom=0.11)  # the legend sits right of the lr axis
+    fig.subplots_adjust(left=0.09, right=0.64, top=0.92, bottom=0.11)  # the legend sits right of the lr axis
     ax = fig.add_subplot()
-    ax.set_title(title)
+    ax.set_title(f"{title}: losses and learning rate")
     ax.set_xlabel("optimiser step")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.grid(True, which="major", alpha=0.3)
@@ -64,7 +75,7 @@ def draw_loss_curve(records: Sequence[dict], path: Path, title: str = "training 
     if handles:
         ax.set_yscale("log")
         ax.set_ylabel("loss (log scale)")
-        _plain_ticks(ax.yaxis)
+        _log_ticks(ax.yaxis)
     steps, lrs = _series(records, "lr")
     if steps:
         lr_ax = ax.twinx()
@@ -72,9 +83,9 @@ def draw_loss_curve(records: Sequence[dict], path: Path, title: str = "training 
         log_lr = max(lrs) / min(lrs) > 10
         if log_lr:
             lr_ax.set_yscale("log")
+            _log_ticks(lr_ax.yaxis)
         lr_ax.set_ylabel("learning rate" + (" (log scale)" if log_lr else ""), color="dimgrey")
         lr_ax.tick_params(axis="y", which="both", colors="dimgrey")
-        _plain_ticks(lr_ax.yaxis)
     if handles:
         fig.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.73, 0.92), fontsize="small",
                    frameon=False, title="solid: train, dashed: val", title_fontsize="small", alignment="left")
