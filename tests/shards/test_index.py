@@ -146,7 +146,13 @@ def test_a_folder_that_is_not_a_build_runs_no_check(tmp_path):
 
 
 def test_a_single_format_build_says_formats_were_not_compared(build):
-    edit_index(build, lambda ix: ix.update(shards=[s for s in ix["shards"] if s["format"] == "parquet"]))
+    def parquet_only(ix):  # as a build of formats = ["parquet"] is: no tars, so no wids shard lists
+        ix.update(shards=[s for s in ix["shards"] if s["format"] == "parquet"])
+        for name in ix["files"].pop("shard_lists").values():
+            (build / name).unlink()
+        ix["files"]["shard_lists"] = {}
+
+    edit_index(build, parquet_only)
     shutil.rmtree(build / "wds")
     report = validate(build)
     assert report.ok, dict(report.errors)
