@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import re
 import shlex
+import shutil
 import socket
 import subprocess
 import sys
@@ -69,6 +70,12 @@ RULES = [
     Rule(r"mpi-data autolabel .*"),
     Rule(r"mpi-data train --shards .*"),
     Rule(r"mpi-data train \.\.\. --resume", skip="run by test_resume_command_continues_a_run, after the run it resumes"),
+    Rule(r"mpi-data train \.\.\. --resume --max-steps \d+ --extend-schedule",
+         skip="run by test_resume_command_continues_a_run, after the run it extends"),
+    Rule(r"tensorboard --logdir .*", skip="starts a web server; tests/train/test_track.py reads the event files back "
+                                         "with TensorBoard's EventAccumulator"),
+    Rule(r"wandb sync .*", skip="uploads to the W&B server; tests/train/test_track.py reads back the offline run "
+                                "it would upload"),
     Rule(r"mpi-data train \.\.\. .*--init-from .*",
          skip="needs a released MPI folder; tests/train/test_init_from.py starts from one in the released layout"),
     Rule(r"torchrun .* -m cli train .*"),
@@ -175,15 +182,24 @@ def test_readme_command_runs_as_written(command, places, hf_cache, tmp_path, req
 
 
 def test_resume_command_continues_a_run(places, tmp_path):
-    """`mpi-data train ... --resume`: the `...` is the command that started the run."""
+    """`mpi-data train ... --resume`: the `...` is the command that started the run, here cut short after step 1
+    (its step-1 checkpoint made last.pt again); `... --resume --max-steps N --extend-schedule` then trains on."""
     start = next(c for c in COMMANDS if c.startswith("mpi-data train") and "mpi-tiny" in c)
     assert any(c.startswith("mpi-data train ...") and c.endswith("--resume") for c in COMMANDS)
+    extend = next(c for c in COMMANDS if c.startswith("mpi-data train ...") and c.endswith("--extend-schedule"))
     args = _bind(start, places, tmp_path) + TINY_TRAIN
-    assert _run(args).returncode == 0
-    longer = [*args[:-len(TINY_TRAIN)], *TINY_TRAIN[:1], "2", *TINY_TRAIN[2:]]
-    res = _run([*longer, "--resume"])
+    two = [*args[:-len(TINY_TRAIN)], *TINY_TRAIN[:1], "2", *TINY_TRAIN[2:]]
+    assert _run(two).returncode == 0
+    run = Path(two[two.index("--run-dir") + 1])
+    shutil.copy(run / "ckpt-0000001.pt", run / "last.pt")
+    res = _run([*two, "--resume"])
     assert res.returncode == 0, res.stderr[-3000:]
     assert "trained 2/2 steps" in " ".join(res.stderr.split())
+    flags = shlex.split(extend)[3:]  # --resume --max-steps N --extend-schedule, N cut to 3 steps here
+    res = _run([*two, *flags[:2], "3", *flags[3:]])
+    assert res.returncode == 0, res.stderr[-3000:]
+    text = " ".join(res.stderr.split())
+    assert "--extend-schedule: 2 -> 3 total steps" in text and "trained 3/3 steps" in text
 
 
 def _anchor(heading: str) -> str:
