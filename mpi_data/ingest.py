@@ -44,7 +44,15 @@ from mpi_data.report.card import write_card
 from mpi_data.shards.index import INDEX, write_index
 from mpi_data.shards.shardlists import SHARD_LISTS, write_shard_lists
 from mpi_data.shards.tables import ParquetRecordWriter, read_records, write_records
-from mpi_data.shards.writer import Sample, ShardInfo, parquet_name, wds_name, write_parquet_shard, write_wds_shard
+from mpi_data.shards.writer import (
+    BUILD_LAYOUT,
+    Sample,
+    ShardInfo,
+    parquet_name,
+    wds_name,
+    write_parquet_shard,
+    write_wds_shard,
+)
 from mpi_data.storage import describe, is_url, location, resolved
 
 MANIFEST = "manifest.parquet"
@@ -92,8 +100,8 @@ def annotation_files(recipe: Recipe) -> tuple[list[Path], list[str]]:
 
 def build_key(recipe: Recipe, files: list[Path], manifest_only: bool) -> dict:
     """What makes two builds the same: the recipe without paths, each annotation file by its name in the build
-    (`layout.annotation_name`: relative to ROOT, or name and content hash) and size, and the manifest-only flag;
-    so the same inputs at another path, or ROOT moved, are the same build."""
+    (`layout.annotation_name`: relative to ROOT, or name and content hash) and size, the manifest-only flag and the
+    build layout; so the same inputs at another path, or ROOT moved, are the same build."""
     root = resolved(location(recipe.ingest.root))
     names = []
     for p in files:
@@ -101,7 +109,8 @@ def build_key(recipe: Recipe, files: list[Path], manifest_only: bool) -> dict:
         exists = p.exists()
         names.append({"file": annotation_name(p, root) if exists else p.name, "bytes": p.stat().st_size if exists
                       else None})
-    return {"recipe": recipe.fingerprint(), "annotations": names, "manifest_only": manifest_only}
+    return {"recipe": recipe.fingerprint(), "annotations": names, "manifest_only": manifest_only,
+            "layout": BUILD_LAYOUT}
 
 
 INGEST = Product(OUTPUTS, "recipe or other annotations", lambda index: index.get("build_key"))

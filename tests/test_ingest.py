@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -140,6 +141,21 @@ def test_rerun_does_nothing_and_other_recipe_is_refused(synth, builds, tmp_path)
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     with pytest.raises(OutputExists, match="not empty"):
         ingest(Recipe(ingest=IngestConfig(root=synth.root)), tmp_path / "mine")
+
+
+def test_a_build_of_an_earlier_layout_is_not_up_to_date(synth, builds, tmp_path):
+    """An OUT written before the build held .txt members and shard lists is another build: a rerun refuses it
+    rather than calling it finished, and --overwrite rebuilds it."""
+    old = tmp_path / "old"
+    shutil.copytree(builds("clips"), old)
+    index = json.loads((old / "index.json").read_text())
+    del index["build_key"]["layout"]
+    (old / "index.json").write_text(json.dumps(index))
+    recipe = Recipe(ingest=IngestConfig(root=synth.root, videos="clips", val_fraction=VAL_FRACTION))
+    with pytest.raises(OutputExists, match="--overwrite"):
+        ingest(recipe, old)
+    assert not ingest(recipe, old, overwrite=True).up_to_date
+    assert tree_digest(old) == tree_digest(builds("clips"))
 
 
 def _cli(*args: str) -> list[str]:

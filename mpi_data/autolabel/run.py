@@ -60,7 +60,7 @@ from mpi_data.shards.index import INDEX, CorruptShard, ShardEntry, read_index_by
 from mpi_data.shards.read import read_samples
 from mpi_data.shards.shardlists import SHARD_LISTS, write_shard_lists
 from mpi_data.shards.tables import read_records, write_records
-from mpi_data.shards.writer import Sample, ShardInfo, write_parquet_shard, write_wds_shard
+from mpi_data.shards.writer import BUILD_LAYOUT, Sample, ShardInfo, write_parquet_shard, write_wds_shard
 from mpi_data.storage import is_url, location, normalize
 
 MANIFEST = "manifest.parquet"
@@ -124,7 +124,7 @@ def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> Autolab
     _check_paths(src, out)
     template = load_template(cfg.prompt_path())
     fingerprint = cfg.fingerprint(template.sha256)
-    key = {"parent_index_sha256": parent_sha, "autolabel": fingerprint}
+    key = {"parent_index_sha256": parent_sha, "autolabel": fingerprint, "layout": BUILD_LAYOUT}
     if is_url(out):
         def build(local: Path, replace: bool) -> AutolabelResult:
             result = autolabel(cfg.model_copy(update={"out": local, "overwrite": replace}), progress)
@@ -170,6 +170,7 @@ def _run(cfg: AutolabelConfig, src, out: Path, parent: dict, parent_sha: str, te
         "parent": src.rstrip("/") if is_url(src) else str(src.resolve()),
         "parent_index_sha256": parent_sha,
         "autolabel": fingerprint,
+        "layout": BUILD_LAYOUT,
         "prompt_sha256": template.sha256,
         "caption_source": cap_tag if plan.caption_targets else None,
         "box_source": box_tag,
@@ -213,7 +214,8 @@ def _check_paths(src: Path | str, out: Path | str) -> None:
 def _lineage_key(index: dict) -> dict:
     """The key (parent index sha256, config fingerprint) of the run that wrote a finished index."""
     lineage = index.get("lineage") or {}
-    return {"parent_index_sha256": lineage.get("parent_index_sha256"), "autolabel": lineage.get("autolabel")}
+    return {"parent_index_sha256": lineage.get("parent_index_sha256"), "autolabel": lineage.get("autolabel"),
+            "layout": lineage.get("layout")}
 
 
 # a replace keeps the answer caches: they are keyed by what decides the answers, so still valid

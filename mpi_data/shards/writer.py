@@ -27,6 +27,10 @@ from mpi_data.shards.tables import arrow_schema, image_column
 
 ROWS_PER_GROUP = 100  # bounded row groups: ~100 samples of three 224 JPEGs is a few MB
 TAR_MTIME = 0  # an int: a float mtime makes tarfile add a PAX header to every member
+BUILD_LAYOUT = 2
+"""What files a build holds and what is in them, part of every build's key; raised when that changes (2: a `.txt`
+caption member per tar sample and a wids shard list per split), so an OUT written before is not taken as up to
+date by a rerun of ingest or autolabel."""
 
 
 @dataclass(frozen=True)

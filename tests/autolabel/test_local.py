@@ -175,7 +175,8 @@ def test_resume_after_kill_recomputes_only_the_rest(source, tiny_vlm, tmp_path):
 
     # killed while writing shards: labels complete, some shards on disk, no index yet
     lineage = json.loads((out / "index.json").read_text())["lineage"]
-    key = {"parent_index_sha256": lineage["parent_index_sha256"], "autolabel": lineage["autolabel"]}
+    key = {"parent_index_sha256": lineage["parent_index_sha256"], "autolabel": lineage["autolabel"],
+           "layout": lineage["layout"]}
     (out / ".work" / "key.json").write_text(json.dumps(key))
     (out / ".work" / "labels.done").write_text("{}")
     for name in ("index.json", "manifest.parquet", "wds/train-000001.tar", "parquet/val-00000-of-00001.parquet"):
