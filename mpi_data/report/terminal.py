@@ -8,6 +8,7 @@ text: brackets in them ("mpi-data[s3]", "[Errno 2]", a JSON path) are escaped be
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -93,6 +94,8 @@ class Bars:
     On a terminal, one rich progress bar per phase (with the latest `metrics`, e.g. train's loss and samples/s).
     Otherwise (output sent to a file or a pipe) a plain line per phase at its first update, then at most every
     `every` seconds (default `PROGRESS_EVERY`), and at its end: done/total, the latest metrics, elapsed time and ETA.
+    While a phase waits for its next update (an evaluation job taking minutes), a background thread repeats its
+    line every `every` seconds, so the log shows the stage is alive.
     """
 
     def __init__(self, every: float | None = None, clock: Callable[[], float] = time.monotonic):
@@ -104,12 +107,19 @@ class Bars:
         self.tasks: dict[str, int] = {}
         self.phases: dict[str, _Phase] = {}
         self.metrics: dict[str, dict] = {}
+        self.current: str | None = None  # the phase updated last: the one the heartbeat repeats
+        self.lock = threading.Lock()
+        self.stopped = threading.Event()
+        self.heartbeat: threading.Thread | None = None
 
     def __enter__(self):
         return self  # the display starts with the first bar, so an early error prints alone
 
     def __exit__(self, *exc):
         if self.plain:
+            self.stopped.set()
+            if self.heartbeat is not None:
+                self.heartbeat.join()
             now = self.clock()
             for phase, state in self.phases.items():
                 if state.printed != state.state:  # the last state, unless it was just printed
@@ -119,7 +129,8 @@ class Bars:
 
     def update(self, phase: str, done: int, total: int, metrics: dict | None = None) -> None:
         if self.plain:
-            self._plain(phase, done, total, metrics)
+            with self.lock:
+                self._plain(phase, done, total, metrics)
             return
         if not self.tasks:
             self.progress.start()
@@ -136,11 +147,24 @@ class Bars:
         if state is None:
             state = self.phases[phase] = _Phase(done, now)
         state.state = (done, total)
+        self.current = phase
         if metrics:
             state.metrics.update(metrics)
         due = state.printed_at is None or now - state.printed_at >= self.every or (total and done >= total)
         if due and state.printed != state.state:
             self._print(phase, state, now)
+        if self.heartbeat is None and self.every > 0:
+            self.heartbeat = threading.Thread(target=self._beat, name="progress-lines", daemon=True)
+            self.heartbeat.start()
+
+    def _beat(self) -> None:
+        while not self.stopped.wait(self.every):
+            with self.lock:
+                state = self.phases[self.current]
+                done, total = state.state
+                now = self.clock()
+                if not (total and done >= total) and now - state.printed_at >= self.every:
+                    self._print(self.current, state, now)
 
     def _print(self, phase: str, state: _Phase, now: float) -> None:
         console.print(state.line(LABELS.get(phase, phase), now), markup=False, highlight=False, soft_wrap=True)

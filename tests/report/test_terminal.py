@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from mpi_data.report import terminal
@@ -90,3 +92,16 @@ def test_on_a_terminal_the_train_bar_shows_the_loss_and_throughput(monkeypatch):
         bars.update("train", 3, 4, {"step": 3, "lr": 3e-3})  # the loss of step 2 stays until the next one
     final = screen.getvalue().rsplit("training", 1)[-1]
     assert "3/4" in final and "loss 1.234" in final and "samples/s 812.3" in final and "lr 0.003" in final
+
+
+def test_a_phase_waiting_for_its_next_update_repeats_its_line(capsys):
+    """An evaluation job may take minutes between updates: the line comes again every interval meanwhile."""
+    with Bars(every=0.2) as bars:
+        bars.update("policies", 1, 4)
+        time.sleep(0.9)
+        bars.update("policies", 4, 4)
+        time.sleep(0.5)  # a finished phase is not repeated
+    got = lines(capsys)
+    assert got[0] == "policies 1/4 (25%) elapsed 0:00:00" and got[-1].startswith("policies 4/4 (100%)")
+    assert len([line for line in got if line.startswith("policies 1/4")]) >= 3
+    assert len([line for line in got if line.startswith("policies 4/4")]) == 1
