@@ -100,12 +100,16 @@ def test_wandb_offline_run_holds_the_logged_history(tiny_train, toy_build, tmp_p
     monkeypatch.delenv("WANDB_PROJECT", raising=False)
     run = tmp_path / "run"
     seen = []
-    cfg = tiny_train(max_steps=3, log_every=1, val_every=3, loggers=("wandb",))
-    train(cfg, toy_build, run, on_step=lambda s, t, m: seen.append(dict(m)))
-    assert not (run / "metrics.jsonl").exists()  # jsonl was not chosen
+    cfg = tiny_train(max_steps=3, log_every=1, val_every=3, checkpoint_every=2, loggers=("wandb",))
+    with pytest.raises(Stop):
+        train(cfg, toy_build, run, on_step=lambda s, t, m: seen.append(dict(m)) or stop_at(2)(s, t, m))
     run_id = (run / "wandb-run-id").read_text().strip()
-    (offline,) = (run / "wandb").glob(f"offline-run-*-{run_id}")
-    history = wandb_history(offline / f"run-{run_id}.wandb")
+    (first,) = (run / "wandb").glob(f"offline-run-*-{run_id}")
+    train(cfg, toy_build, run, resume=True, on_step=lambda s, t, m: seen.append(dict(m)))
+    assert not (run / "metrics.jsonl").exists()  # jsonl was not chosen
+    assert (run / "wandb-run-id").read_text().strip() == run_id  # the resume continues the same W&B run
+    (offline,) = set((run / "wandb").glob(f"offline-run-*-{run_id}")) - {first}
+    history = wandb_history(first / f"run-{run_id}.wandb") + wandb_history(offline / f"run-{run_id}.wandb")
     assert [row["train/step"] for row in history] == [1, 2, 3]
     for row, record in zip(history, seen):
         assert row["train/loss"] == pytest.approx(record["loss"], rel=1e-9)
