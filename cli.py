@@ -361,6 +361,10 @@ def train(
     device: Annotated[str | None, _train_opt("device")] = None,
     seed: Annotated[int | None, _train_opt("seed")] = None,
     checkpoint_every: Annotated[int | None, _train_opt("checkpoint_every")] = None,
+    keep_last: Annotated[int | None, _train_opt("retention.keep_last")] = None,
+    keep_every: Annotated[int | None, _train_opt("retention.keep_every")] = None,
+    keep_best: Annotated[bool | None, _train_opt("retention.keep_best", flags=("--keep-best/--no-keep-best",))] = None,
+    precision: Annotated[Literal["fp32", "bf16"] | None, _train_opt("precision")] = None,
     log_every: Annotated[int | None, _train_opt("log_every")] = None,
     loggers: Annotated[str | None, _train_opt("loggers", flags=("--logger",), note="; comma separated")] = None,
     val_every: Annotated[int | None, _train_opt("val_every")] = None,
@@ -376,7 +380,8 @@ def train(
     flags = {k: v for k, v in args.items() if k in ABLATIONS}
     args["loggers"] = [name.strip() for name in loggers.split(",")] if loggers else None
     cfg = load_train_config(config, {**_settings(TrainConfig, args), **flags, "loader.batch_size": batch_size,
-                                     "loader.on_corrupt": on_corrupt})
+                                     "loader.on_corrupt": on_corrupt, "retention.keep_last": keep_last,
+                                     "retention.keep_every": keep_every, "retention.keep_best": keep_best})
     master = os.environ.get("RANK", "0") == "0"  # under torchrun every rank runs this command
     if master:
         console.print(f"recipe: {config}" if config else "recipe: none given (--config): the defaults of the "

@@ -22,6 +22,13 @@ BoxFormat = Literal["cxcywh", "xyxy"]
 MAX_LOGIT_SCALE = 100.0
 
 
+def full_precision(like: Tensor) -> torch.autocast:
+    """Autocast switched off on `like`'s device, around the losses: under bf16 training (`precision = "bf16"`)
+    the forward's activations are bfloat16, and the losses take them as float32 and compute in float32 (the
+    official arch's float64 parts stay float64). Without autocast it changes nothing."""
+    return torch.autocast(device_type=like.device.type, enabled=False)
+
+
 def patchify(images: Tensor, patch_size: int) -> Tensor:
     """[B, C, H, W] -> [B, (H/p)*(W/p), p*p*C], patches in raster order, pixels in (row, column, channel) order."""
     B, C, H, W = images.shape

@@ -42,7 +42,7 @@ from torch import Tensor, nn
 
 from .config import FROZEN_LM_PREFIX, ModelConfig
 from .layers import init_weights_mae, sincos_2d_position_embedding
-from .losses import box_cxcywh_to_xyxy, patchify
+from .losses import box_cxcywh_to_xyxy, full_precision, patchify
 from .optim import adamw
 from .preprocess import prepare_images, preprocess, text_inputs
 
@@ -505,17 +505,19 @@ class OfficialMPI(nn.Module):
     def losses(self, enc: dict[str, Tensor], reconstructions: Tensor, boxes: Tensor, target: Tensor,
                box_target: Tensor) -> dict[str, Tensor]:
         """The official losses: target normalised [B, 3, S, S]; box_target [B, 4] in the official convention."""
-        targets = patchify(target, self.cfg.patch_size)
-        mu, var = targets.mean(dim=-1, keepdim=True), targets.var(dim=-1, unbiased=True, keepdim=True)
-        rec = ((reconstructions - (targets - mu) / (var + 1e-6) ** 0.5) ** 2).mean()
-        box_target = box_target.to(boxes.device).unsqueeze(0).expand_as(boxes)
-        giou = giou_loss(box_cxcywh_to_xyxy(boxes).float(), box_cxcywh_to_xyxy(box_target).float()).mean()
-        l1 = F.l1_loss(boxes, box_target)
-        _, _, logits = self.contrastive(enc["aggregate"], enc["lang_aggregate"])
-        labels = torch.arange(logits.shape[0], device=logits.device)
-        con = (F.cross_entropy(logits, labels, reduction="none")
-               + F.cross_entropy(logits.T, labels, reduction="none")).div(2).mean()
-        det = giou + l1
+        with full_precision(boxes):
+            reconstructions, boxes = reconstructions.float(), boxes.float()
+            targets = patchify(target, self.cfg.patch_size)
+            mu, var = targets.mean(dim=-1, keepdim=True), targets.var(dim=-1, unbiased=True, keepdim=True)
+            rec = ((reconstructions - (targets - mu) / (var + 1e-6) ** 0.5) ** 2).mean()
+            box_target = box_target.to(boxes.device).unsqueeze(0).expand_as(boxes)
+            giou = giou_loss(box_cxcywh_to_xyxy(boxes).float(), box_cxcywh_to_xyxy(box_target).float()).mean()
+            l1 = F.l1_loss(boxes, box_target)
+            _, _, logits = self.contrastive(enc["aggregate"].float(), enc["lang_aggregate"].float())
+            labels = torch.arange(logits.shape[0], device=logits.device)
+            con = (F.cross_entropy(logits, labels, reduction="none")
+                   + F.cross_entropy(logits.T, labels, reduction="none")).div(2).mean()
+            det = giou + l1
         return {"loss": rec + det + con, "loss_pred": rec, "loss_det": det, "loss_con": con,
                 "loss_det_giou": giou, "loss_det_l1": l1}
 

@@ -41,7 +41,7 @@ from .config import FROZEN_TEXT_PREFIX, ModelConfig
 from .decoders import BoxHead, MLPDecoder, PixelHead, PredictionTransformer
 from .encoder import VisionTransformer
 from .layers import init_weights_mae
-from .losses import detection_loss, info_nce, patch_mse, patchify, unpatchify
+from .losses import detection_loss, full_precision, info_nce, patch_mse, patchify, unpatchify
 from .optim import adamw
 from .preprocess import TextInput, prepare_images, preprocess, text_inputs
 from .text import TextEncoder
@@ -174,15 +174,16 @@ class PaperMPI(nn.Module):
     def compute_losses(self, batch: dict[str, Tensor], enc: dict[str, Tensor | None], out: dict[str, Tensor]
                        ) -> dict[str, Tensor]:
         losses = {}
-        if "pred_patches" in out:
-            target = patchify(self.preprocess(batch["target"]), self.cfg.patch_size)
-            losses["loss_pred"] = patch_mse(out["pred_patches"], target)
-        if "boxes" in out:
-            losses["loss_det"] = detection_loss(out["boxes"], batch["box"])
-        if self.cfg.language:
-            losses["loss_con"] = info_nce(self.vision_proj(enc["aggregate"]),
-                                          self.language_proj(enc["lang_aggregate"]), self.logit_scale)
-        losses["loss"] = sum(losses.values())
+        with full_precision(enc["aggregate"]):
+            if "pred_patches" in out:
+                target = patchify(self.preprocess(batch["target"]), self.cfg.patch_size)
+                losses["loss_pred"] = patch_mse(out["pred_patches"].float(), target)
+            if "boxes" in out:
+                losses["loss_det"] = detection_loss(out["boxes"].float(), batch["box"])
+            if self.cfg.language:
+                losses["loss_con"] = info_nce(self.vision_proj(enc["aggregate"].float()),
+                                              self.language_proj(enc["lang_aggregate"].float()), self.logit_scale)
+            losses["loss"] = sum(losses.values())
         return losses
 
     def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:

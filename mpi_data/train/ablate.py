@@ -47,7 +47,7 @@ from mpi_data.train.probe import ProbeConfig, ProbeResult, probe
 logger = logging.getLogger(__name__)
 
 DONE = "done.json"
-UNRECORDED = ("device", "threads", "log_every", "checkpoint_every", "loggers", "val_every", "val_split",
+UNRECORDED = ("device", "threads", "log_every", "checkpoint_every", "retention", "loggers", "val_every", "val_split",
               "val_batches")
 """Config fields that do not change a run's outcome: a finished run still counts when only these differ."""
 TABLE = "ablations.md"

@@ -28,6 +28,7 @@ from mpi_data.config import ConfigError, load_config, validated
 from mpi_data.errors import UserError
 from mpi_data.loader.dataset import LoaderConfig
 from mpi_data.model.config import ModelConfig, mpi_base, mpi_small, mpi_tiny
+from mpi_data.train.retention import Retention
 
 PRESETS = {"tiny": mpi_tiny, "small": mpi_small, "base": mpi_base}
 Preset = Literal["tiny", "small", "base"]
@@ -78,6 +79,10 @@ class TrainConfig(BaseModel):
     seed: int = Field(21, ge=0, le=2**31 - 1, description="base seed; rank r seeds torch and python with seed + r")
     checkpoint_every: int = Field(1000, ge=1, le=1 << 31, description="write a checkpoint every this many "
                                   "optimiser steps (and always at the end)")
+    retention: Retention = Field(default_factory=Retention, description="which ckpt-*.pt to keep (last.pt is "
+                                 "always kept); the default keeps all")
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="fp32, or bf16: the forward under "
+                                               "torch.autocast(bfloat16) on CUDA and CPU, the losses in float32")
     log_every: int = Field(10, ge=1, le=1 << 31, description="log metrics every this many optimiser steps")
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: cuda when available, else cpu")
     loggers: tuple[Logger, ...] = Field(("jsonl",), min_length=1, description="where the logged metrics go, any of: "

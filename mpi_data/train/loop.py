@@ -22,12 +22,14 @@ What a run writes under `run_dir` (rank 0 only):
     tensorboard/          TensorBoard events of the same numbers (loggers = tensorboard)
     wandb/, wandb-run-id  the Weights & Biases run (loggers = wandb); see `mpi_data.train.track`
     loss.png              the loss curves, validation losses and learning rate
-    ckpt-{step:07d}.pt    every `checkpoint_every` steps and at the end, written atomically
+    ckpt-{step:07d}.pt    every `checkpoint_every` steps and at the end, written atomically; those `retention`
+                          no longer keeps are deleted after each save (`mpi_data.train.retention`)
     last.pt               a copy of the newest checkpoint: what `resume=True` continues from, and what
                           `mpi_data.model.load_encoder` reads
 
 A checkpoint is `mpi_data.model.checkpoint.checkpoint_dict(model, ...)` plus `optimizer`, `step`, `loader` (the
-TripletLoader position), `rng` (per rank: torch CPU/CUDA, python, numpy), `config`, `world_size` and `schedule`;
+TripletLoader position), `rng` (per rank: torch CPU/CUDA, python, numpy), `config`, `world_size`, `schedule` and
+`best` (the checkpoint step of the lowest validation loss so far, which `retention.keep_best` keeps);
 all of it loads with `torch.load(weights_only=True)`. Resuming rebuilds everything from it and continues exactly:
 the learning rate is a pure function of the step (`lr_at`) and the loader resumes mid-epoch at the same batch.
 A resume whose max_steps / epochs give another schedule length than the checkpoint's `schedule` is refused, unless
@@ -78,6 +80,7 @@ from mpi_data.shards.index import read_index
 from mpi_data.storage import normalize
 from mpi_data.train.config import TrainConfig, TrainError, describe_config
 from mpi_data.train.plot import draw_loss_curve
+from mpi_data.train.retention import checkpoint_name, saved_steps, stale
 from mpi_data.train.track import check_loggers, open_loggers
 
 logger = logging.getLogger(__name__)
@@ -371,7 +374,7 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
         logger.info("initialised from %s", init_from)
         del init_state
     optimizer = raw.configure_optimizer(lr=schedule.peak_lr, weight_decay=cfg.weight_decay, betas=cfg.betas)
-    step, resumed_from, changes = 0, None, []
+    step, resumed_from, changes, best = 0, None, [], None
     if resume:
         ckpt = read_run_checkpoint(last_path)
         _check_resumable(cfg, ckpt, world, last_path)
@@ -380,6 +383,7 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
         optimizer.load_state_dict(ckpt["optimizer"])
         loader.load_state_dict(ckpt["loader"])
         step = resumed_from = int(ckpt["step"])
+        best = ckpt.get("best")
         states = ckpt.get("rng") or []
         if len(states) == world:
             set_rng_state(states[rank])
@@ -387,8 +391,7 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
     model = raw
     if procs.distributed:
         model = DistributedDataParallel(raw, device_ids=[device.index] if device.type == "cuda" else None)
-    autocast = (torch.autocast(device_type="cuda", dtype=torch.bfloat16) if device.type == "cuda"
-                else nullcontext())
+    autocast = precision_context(cfg.precision, device)
 
     history: list[dict] = []
     loggers = None
@@ -448,8 +451,10 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
                         loggers.log(record)
                         result.last = record
                     if step % cfg.checkpoint_every == 0 or step == schedule.total_steps:
+                        if "val_loss" in val and (best is None or val["val_loss"] < best["val_loss"]):
+                            best = {"step": step, "val_loss": val["val_loss"]}
                         result.checkpoint = _checkpoint(raw, optimizer, loader, cfg, schedule, step, procs, run_dir,
-                                                        changes)
+                                                        changes, best)
                         if procs.master:
                             draw_loss_curve(history, run_dir / PLOT, title=run_dir.resolve().name)
                     if procs.master and on_step is not None:
@@ -517,9 +522,20 @@ def _reduce_losses(sums: dict[str, torch.Tensor], procs: Processes) -> dict[str,
     return dict(zip(names, values.tolist()))  # .tolist() waits for the device: done on logged steps only
 
 
+def precision_context(precision: str, device: torch.device):
+    """What the forward runs under: bf16 autocast on the device (CUDA or CPU), or nothing for fp32. The models
+    compute their losses in float32 either way (`mpi_data.model.losses.full_precision`)."""
+    if precision == "bf16":
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    return nullcontext()
+
+
 def _checkpoint(raw: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: TripletLoader, cfg: TrainConfig,
-                schedule: Schedule, step: int, procs: Processes, run_dir: Path, changes: list[dict]) -> Path | None:
-    """Write `ckpt-{step:07d}.pt` and `last.pt` on rank 0 (every rank takes part in gathering the RNG states)."""
+                schedule: Schedule, step: int, procs: Processes, run_dir: Path, changes: list[dict],
+                best: dict | None) -> Path | None:
+    """Write `ckpt-{step:07d}.pt` and `last.pt` on rank 0 (every rank takes part in gathering the RNG states), then
+    delete the checkpoints `cfg.retention` no longer keeps: only once both files are committed, and planned from
+    the files on disk, so a kill at any point leaves a whole `last.pt` and the next save finishes the deletions."""
     states = [rng_state()]
     if procs.distributed:
         states = [None] * procs.world_size
@@ -528,12 +544,14 @@ def _checkpoint(raw: torch.nn.Module, optimizer: torch.optim.Optimizer, loader: 
         return None
     ckpt = checkpoint_dict(raw, optimizer=optimizer.state_dict(), step=step, loader=loader.state_dict(), rng=states,
                            config=cfg.model_dump(mode="json"), world_size=procs.world_size,
-                           schedule=asdict(schedule), schedule_changes=changes)
-    path = run_dir / f"ckpt-{step:07d}.pt"
+                           schedule=asdict(schedule), schedule_changes=changes, best=best)
+    path = run_dir / checkpoint_name(step)
     with atomic_path(path) as tmp:
         torch.save(ckpt, tmp)
     copy_atomic(path, run_dir / LAST)
     logger.info("checkpoint %s", path)
+    for old in stale(saved_steps(run_dir), step, cfg.retention, best["step"] if best else None):
+        (run_dir / checkpoint_name(old)).unlink(missing_ok=True)
     return path
 
 

@@ -19,7 +19,7 @@ files on disk, which is what makes retention safe against a kill (HF Trainer's `
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -40,8 +40,9 @@ class Retention(BaseModel):
                                   "(ckpt-*.pt); none: keep all")
     keep_every: int | None = Field(None, ge=1, le=1 << 31, description="also keep, for good, every checkpoint "
                                    "whose step is a multiple of this")
-    keep_best: bool = Field(False, description="also keep the checkpoint with the lowest validation loss (needs "
-                            "validation at checkpoint steps)")
+    keep_best: bool = Field(False, description="also keep the checkpoint with the lowest validation loss, among "
+                            "those written at a validation step (every one when val_every divides "
+                            "checkpoint_every)")
 
 
 def saved_steps(run_dir: Path) -> list[int]:
@@ -49,14 +50,9 @@ def saved_steps(run_dir: Path) -> list[int]:
     return sorted(int(m.group(1)) for p in run_dir.iterdir() if (m := CHECKPOINT.fullmatch(p.name)))
 
 
-def best_step(steps: Iterable[int], val_loss: Mapping[int, float]) -> int | None:
-    """The step among `steps` with the lowest validation loss; the earliest of equals; None when none has one."""
-    scored = [(val_loss[s], s) for s in steps if s in val_loss]
-    return min(scored)[1] if scored else None
-
-
-def stale(steps: Iterable[int], newest: int, val_loss: Mapping[int, float], rule: Retention) -> list[int]:
-    """The checkpoint steps to delete once the checkpoint of step `newest` is committed.
+def stale(steps: Iterable[int], newest: int, rule: Retention, best: int | None = None) -> list[int]:
+    """The checkpoint steps to delete once the checkpoint of step `newest` is committed; `best` is the step of the
+    lowest validation loss so far (kept when `rule.keep_best`).
 
     Steps past `newest` are left over from a run resumed at an earlier step: that future was discarded, so they go.
     """
@@ -66,8 +62,6 @@ def stale(steps: Iterable[int], newest: int, val_loss: Mapping[int, float], rule
     keep.update(past if rule.keep_last is None else past[-rule.keep_last:])
     if rule.keep_every is not None:
         keep.update(s for s in past if s % rule.keep_every == 0)
-    if rule.keep_best:
-        best = best_step(past, val_loss)
-        if best is not None:
-            keep.add(best)
+    if rule.keep_best and best is not None:
+        keep.add(best)
     return [s for s in steps if s not in keep]

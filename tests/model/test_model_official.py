@@ -266,3 +266,21 @@ def test_bad_checkpoints_and_configs_are_refused(released, tmp_path):
 def _write(path: Path, obj: dict) -> Path:
     path.write_text(json.dumps(obj))
     return path
+
+
+def test_bf16_autocast_keeps_the_losses_in_their_precision(official, inputs):
+    """Under precision = "bf16" the forward runs in bfloat16; the losses are taken in float32 (the L1 term and the
+    sum in float64, as the official code has them) and stay near the fp32 values."""
+    frames, flag, target = pretrain_frames(), inputs["pre_task_flag"], inputs["pre_box_target"]
+    seen = torch.where(flag, 1, 2)
+    batch = {"inputs": frames[:, :2], "seen_slot": seen, "target": frames[:, 2], "target_slot": 3 - seen,
+             "box": torch.cat([1 - target[:, :1], target[:, 1:]], dim=1), "input_ids": inputs["pre_lang"][:, 0],
+             "attention_mask": inputs["pre_lang_mask"][:, 0]}
+    with torch.no_grad():
+        fp32 = official(batch)
+        with torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+            bf16 = official(batch)
+    assert bf16["pred_patches"].dtype == torch.bfloat16  # autocast ran
+    assert bf16["loss"].dtype == torch.float64 and bf16["loss_pred"].dtype == torch.float32
+    for term in ("loss", "loss_pred", "loss_det", "loss_con"):
+        assert bf16[term].item() == pytest.approx(fp32[term].item(), rel=0.05), term

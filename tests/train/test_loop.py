@@ -339,3 +339,22 @@ def test_resume_may_change_what_to_do_with_corrupt_samples(tiny_train, toy_build
     result = train(tiny_train(max_steps=2, checkpoint_every=1, loader={"on_corrupt": "skip"}), toy_build,
                    tmp_path / "run", resume=True)
     assert (result.resumed_from, result.step, result.corrupt) == (1, 2, [])
+
+
+# ---- precision -------------------------------------------------------------------------------------------------------
+
+def test_bf16_trains_the_tiny_recipe_to_the_fp32_losses(tiny_train, toy_build, tmp_path):
+    """bf16 autocast on the CPU, 24 steps: the total loss within 3 % of fp32's at every logged step and each term
+    within 8 % (measured: 1.6 % and 4.7 % at most), not bit-identical (autocast ran), and learning as fp32 does."""
+    runs = {}
+    for precision in ("fp32", "bf16"):
+        train(tiny_train(max_steps=24, log_every=4, precision=precision), toy_build, tmp_path / precision)
+        runs[precision] = read_metrics(tmp_path / precision / "metrics.jsonl")
+    terms = ("loss", "loss_pred", "loss_det", "loss_con")
+    for a, b in zip(runs["fp32"], runs["bf16"]):
+        assert b["loss"] == pytest.approx(a["loss"], rel=0.03), a["step"]
+        for term in terms[1:]:
+            assert b[term] == pytest.approx(a[term], rel=0.08), (a["step"], term)
+    assert any(a[t] != b[t] for a, b in zip(runs["fp32"], runs["bf16"]) for t in terms)
+    assert runs["bf16"][-1]["loss"] < 0.9 * runs["bf16"][0]["loss"]
+
