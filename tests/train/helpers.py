@@ -70,3 +70,16 @@ def make_build(out: Path, n_train: int = 48, n_val: int = 16, size: int = 32, sh
     index = {"recipe": {"frames": frames}, **index_of(shards)}
     (out / "index.json").write_text(json.dumps(index))
     return out
+
+
+class Stop(Exception):
+    """Raised by `stop_at`: a run cut short after a step, as a kill would leave it."""
+
+
+def stop_at(n: int):
+    """An `on_step` that stops the run once step `n` is done."""
+    def on_step(step, total, metrics):
+        if step == n:
+            raise Stop
+
+    return on_step

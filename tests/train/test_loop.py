@@ -22,21 +22,9 @@ from mpi_data.train.loop import (
     steps_per_epoch,
     train,
 )
-from tests.train.helpers import make_build
+from tests.train.helpers import Stop, make_build, stop_at
 
 PIPELINES = Path(__file__).resolve().parents[2] / "pipelines"
-
-
-class Stop(Exception):
-    pass
-
-
-def stop_at(n: int):
-    def on_step(step, total, metrics):
-        if step == n:
-            raise Stop
-
-    return on_step
 
 
 # ---- schedule --------------------------------------------------------------------------------------------------------

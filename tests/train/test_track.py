@@ -11,21 +11,10 @@ import pytest
 from mpi_data.train.config import TrainError
 from mpi_data.train.loop import read_metrics, train
 from mpi_data.train.track import scalar_name, scalars
+from tests.train.helpers import Stop, stop_at
 
 BLOCK = 32768  # the W&B transaction log is a LevelDB log: 32 KiB blocks of (crc32c, length, type) chunks
 HEADER = 7
-
-
-class Stop(Exception):
-    pass
-
-
-def stop_at(n: int):
-    def on_step(step, total, metrics):
-        if step == n:
-            raise Stop
-
-    return on_step
 
 
 def tensorboard_scalars(folder, tag: str) -> list[tuple[int, float]]:
