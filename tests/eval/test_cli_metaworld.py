@@ -1,4 +1,5 @@
-"""`mpi-data eval metaworld` end to end on one task (the CI smoke run): it runs, and the state policy succeeds."""
+"""`mpi-data eval metaworld` end to end on one task (the CI smoke run): it runs, prints its progress, and the state
+policy succeeds."""
 
 from __future__ import annotations
 
@@ -19,9 +20,16 @@ def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, 
     recipe.write_text(f'preset = "tiny"\n[model]\nimage_size = 32\npatch_size = 8\n'
                       f'text_encoder = "{tiny_text_encoder}"\n')
     out, cache = tmp_path / "out", tmp_path / "demos"
-    result = CliRunner().invoke(app, ["eval", "metaworld", "--encoder", "state", "--encoder", f"random:{recipe}",
-                                      *SMALL, "--out", str(out), "--cache", str(cache), "--workers", "2"])
+    result = CliRunner().invoke(app, ["--progress-every", "0", "eval", "metaworld", "--encoder", "state",
+                                      "--encoder", f"random:{recipe}", *SMALL, "--out", str(out), "--cache",
+                                      str(cache), "--workers", "2"])
     assert result.exit_code == 0, result.output
+    # output to a file (not a terminal): plain progress lines while it runs, for the demonstrations and policies
+    lines = result.output.splitlines()
+    demos = [line for line in lines if line.startswith(f"demos {TASK} ")]
+    policies = [line for line in lines if line.startswith("policies ")]
+    assert len(demos) >= 2 and demos[-1].startswith(f"demos {TASK} 5/5 (100%)"), result.output
+    assert len(policies) >= 2 and policies[-1].startswith("policies 2/2 (100%)"), result.output
     data = json.loads((out / "metaworld.json").read_text())
     assert data["demos"][TASK]["recorded"] == 5 and data["demos"][TASK]["succeeded"] == 5
     assert data["demos"][TASK]["positions"] == [0, 1, 2, 3, 4]
