@@ -177,9 +177,12 @@ def test_plain_rows_are_decoded_into_structs(tmp_path, monkeypatch):
 
 
 def _digest(out: Path) -> str:
-    """Content of the outputs, independent of the pyarrow version that wrote them."""
+    """Content of the outputs, independent of the pyarrow version that wrote them, and of the files the build holds
+    beside what the reader gives (the build layout in the key, the wids shard lists)."""
     index = json.loads((out / "index.json").read_text())
     index.pop("created_by")
+    index["build_key"].pop("layout")
+    index["files"].pop("shard_lists")
     rows = [pq.read_table(out / name).to_pylist() for name in OUTPUTS[:2]]
     return hashlib.sha256(json.dumps([rows, index], sort_keys=True).encode()).hexdigest()[:16]
 

@@ -237,7 +237,7 @@ def test_10000_char_uid_gets_a_capped_id_that_tar_extracts(synth, tmp_path):
         with tarfile.open(tar) as t:
             t.extractall(tmp_path / "x", filter="data")
     assert sorted(p.name for p in (tmp_path / "x").iterdir()) == [f"{sid}.{k}" for k in
-                                                                  ("final.jpg", "init.jpg", "json", "trans.jpg")]
+                                                                  ("final.jpg", "init.jpg", "json", "trans.jpg", "txt")]
 
 
 # ---- keyframes ----------------------------------------------------------------------------------------------------
