@@ -50,6 +50,9 @@ DONE = "done.json"
 UNRECORDED = ("device", "threads", "log_every", "checkpoint_every", "retention", "loggers", "val_every", "val_split",
               "val_batches")
 """Config fields that do not change a run's outcome: a finished run still counts when only these differ."""
+RECORDED_BEFORE = {"precision": "fp32"}
+"""Fields that change the outcome but came after runs were recorded, with the value such a run had (the grids
+train on CPU, which had no autocast)."""
 TABLE = "ablations.md"
 RUN_NAME_RE = re.compile(r"^[A-Za-z0-9_.=-]+$")
 OnRun = Callable[[str, int, int, str], None]
@@ -203,7 +206,7 @@ def ablate(shards: Path, grid: Path, run_root: Path, base_config: Path | None = 
                "config": cfg.model_dump(mode="json", exclude=set(UNRECORDED))}
         if done.exists():
             recorded = json.loads(done.read_text())
-            if recorded.get("config") != row["config"]:
+            if {**RECORDED_BEFORE, **recorded.get("config", {})} != row["config"]:
                 raise TrainError(f"{done} was written for another config than the grid's run {run.name!r}; "
                                  "delete that run folder to retrain it, or give the run a new name")
             if evaluate and master and recorded.get("metaworld", {}).get("config") != eval_settings:

@@ -75,6 +75,12 @@ def test_grid_trains_probes_and_tabulates_every_run(grid, toy_build, tmp_path, m
 
     monkeypatch.setattr(ablate_module, "train", no_training)
     assert ablate(toy_build, grid, root).read_text() == text
+    # runs recorded before `precision` existed trained in fp32, as this grid does: they still count
+    for done_file in root.glob("*/done.json"):
+        recorded = json.loads(done_file.read_text())
+        del recorded["config"]["precision"]
+        done_file.write_text(json.dumps(recorded))
+    assert ablate(toy_build, grid, root).read_text() == text
 
 
 def test_a_cut_short_run_resumes_and_a_changed_run_is_refused(grid, toy_build, tmp_path, monkeypatch):
