@@ -456,7 +456,7 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
                         result.checkpoint = _checkpoint(raw, optimizer, loader, cfg, schedule, step, procs, run_dir,
                                                         changes, best)
                         if procs.master:
-                            draw_loss_curve(history, run_dir / PLOT, title=run_dir.resolve().name)
+                            draw_loss_curve(history, run_dir / PLOT, title=_plot_title(run_dir))
                     if procs.master and on_step is not None:
                         on_step(step, schedule.total_steps, record)
             finally:
@@ -468,7 +468,7 @@ def _train(cfg: TrainConfig, shards: Path, run_dir: Path, resume: bool, on_step:
             loggers.close()
 
     if procs.master:
-        result.plot = draw_loss_curve(history, run_dir / PLOT, title=run_dir.resolve().name)
+        result.plot = draw_loss_curve(history, run_dir / PLOT, title=_plot_title(run_dir))
         result.checkpoint = result.checkpoint or (last_path if last_path.exists() else None)
     if procs.distributed:
         dist.barrier()
@@ -520,6 +520,12 @@ def _reduce_losses(sums: dict[str, torch.Tensor], procs: Processes) -> dict[str,
         dist.all_reduce(values)  # SUM: gloo has no AVG
         values /= procs.world_size
     return dict(zip(names, values.tolist()))  # .tolist() waits for the device: done on logged steps only
+
+
+def _plot_title(run_dir: Path) -> str:
+    """The run folder with its parent (`demo/run`, `runs/tiny`): the folder alone is often just `run`."""
+    folder = run_dir.resolve()
+    return f"{folder.parent.name}/{folder.name}" if folder.parent.name else folder.name
 
 
 def precision_context(precision: str, device: torch.device):

@@ -1,8 +1,11 @@
 """The loss-curve picture of a run (`loss.png`), drawn with matplotlib's Agg backend (no display needed).
 
 `draw_loss_curve(records, path, title)` plots every training loss term of the metrics records against the step as
-solid lines and the validation losses (`val_loss`, `val_loss_pred`, ...) as dashed lines with markers in the same
-colour, on a log-scaled loss axis; the learning rate is a grey line on a second, log-scaled axis at the right.
+solid lines and the validation losses (`val_loss`, `val_loss_pred`, ...) as dashed lines in the same colour (with
+markers while there are few), on a log-scaled loss axis; the learning rate is a grey line on a second, log-scaled
+axis at the right. A long run's per-step losses are noisy: past `SMOOTH_FROM` points each training term is drawn
+faint as logged with its running mean over a window of about 2 % of the points on top, and the loss axis spans
+the running means and validation losses, so a single spike does not squash the curves.
 The PNG is written atomically. A `Figure` is made directly (not through pyplot), so nothing stays open between
 calls and the function is cheap enough to run at every checkpoint.
 """
@@ -21,6 +24,19 @@ COLOURS = {"loss": "black", "loss_pred": "tab:blue", "loss_det": "tab:green", "l
 LABELS = {"loss": "loss (total)", "loss_pred": "loss_pred (frame prediction)",
           "loss_det": "loss_det (box detection)", "loss_con": "loss_con (contrastive)"}
 SIZE, DPI = (9.0, 5.4), 100  # 900 x 540 pixels
+SMOOTH_FROM = 100  # logged points of a term past which it is drawn smoothed
+MARKERS_UP_TO = 30  # validation points up to which each one gets a marker
+
+
+def _running_mean(values: list[float], window: int) -> list[float]:
+    """Mean of the last `window` values at each point (fewer at the start)."""
+    out, total = [], 0.0
+    for i, v in enumerate(values):
+        total += v
+        if i >= window:
+            total -= values[i - window]
+        out.append(total / min(i + 1, window))
+    return out
 
 
 def _series(records: Sequence[dict], key: str) -> tuple[list[float], list[float]]:
@@ -60,21 +76,32 @@ def draw_loss_curve(records: Sequence[dict], path: Path, title: str = "training 
     ax.set_xlabel("optimiser step")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.grid(True, which="major", alpha=0.3)
-    handles = []
+    handles, shown = [], []
+    smoothed = False
     for term in TERMS:
         steps, values = _series(records, term)
-        if steps:
-            handles += ax.plot(steps, values, color=COLOURS[term], linewidth=2 if term == "loss" else 1.2,
-                               label=f"train {LABELS[term]}")
+        if not steps:
+            continue
+        width = 2 if term == "loss" else 1.2
+        label = f"train {LABELS[term]}"
+        if len(steps) > SMOOTH_FROM:
+            smoothed = True
+            ax.plot(steps, values, color=COLOURS[term], linewidth=0.6, alpha=0.25)
+            values = _running_mean(values, max(2, len(values) // 50))
+        handles += ax.plot(steps, values, color=COLOURS[term], linewidth=width, label=label)
+        shown += values
     for term in TERMS:
         steps, values = _series(records, f"val_{term}")
         if steps:
-            handles += ax.plot(steps, values, color=COLOURS[term], linestyle="--", marker="o", markersize=4,
-                               linewidth=1.2, label=f"val {term}")
+            marker = "o" if len(steps) <= MARKERS_UP_TO else None
+            handles += ax.plot(steps, values, color=COLOURS[term], linestyle="--", marker=marker, markersize=4,
+                               linewidth=1.6, label=f"val {term}")
+            shown += values
     ax.set_ylabel("loss")
     if handles:
         ax.set_yscale("log")
         ax.set_ylabel("loss (log scale)")
+        ax.set_ylim(min(shown) / 1.3, max(shown) * 1.3)
         _log_ticks(ax.yaxis)
     steps, lrs = _series(records, "lr")
     if steps:
@@ -87,8 +114,9 @@ def draw_loss_curve(records: Sequence[dict], path: Path, title: str = "training 
         lr_ax.set_ylabel("learning rate" + (" (log scale)" if log_lr else ""), color="dimgrey")
         lr_ax.tick_params(axis="y", which="both", colors="dimgrey")
     if handles:
+        key = "solid: train" + (" (running mean; faint: as logged)" if smoothed else "") + ", dashed: val"
         fig.legend(handles=handles, loc="upper left", bbox_to_anchor=(0.73, 0.92), fontsize="small",
-                   frameon=False, title="solid: train, dashed: val", title_fontsize="small", alignment="left")
+                   frameon=False, title=key.replace("; ", ";\n"), title_fontsize="small", alignment="left")
     else:
         ax.text(0.5, 0.5, "no logged steps yet", transform=ax.transAxes, ha="center", va="center", color="grey")
     buffer = io.BytesIO()
