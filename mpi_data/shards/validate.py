@@ -32,7 +32,16 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mpi_data.records import FRAME_SLOTS, TripletRecord
-from mpi_data.shards.index import MAX_INDEX_BYTES, BadIndex, BuildIndex, ShardEntry, Totals, read_index, shard_path
+from mpi_data.shards.index import (
+    BadIndex,
+    BuildIndex,
+    ShardEntry,
+    Totals,
+    index_bytes,
+    index_json,
+    read_index,
+    shard_path,
+)
 from mpi_data.shards.read import iter_tar_samples
 from mpi_data.shards.shardlists import SUFFIX, shard_list_name, shard_lists
 from mpi_data.storage import arrow, describe, location
@@ -249,20 +258,15 @@ def _check_shard_lists(report: Report, root, index: BuildIndex) -> None:
 
 
 def _check_shard_list(report: Report, path, name: str, want: dict) -> None:
+    """A shard list is read as an index is (`index_bytes`, `index_json`): bounded in size and nesting."""
     try:
-        with path.open("rb") as f:
-            data = f.read(MAX_INDEX_BYTES + 1)
+        got = index_json(index_bytes(path), name)
+    except BadIndex as e:
+        report.fail("files", str(e).replace(str(path), name, 1))
+        return
     except Exception as e:  # noqa: BLE001 - an OSError, or an object store client's own error
         what = "missing" if isinstance(e, FileNotFoundError) else f"unreadable ({describe(e)})"
         report.fail("files", f"{name}: listed in index.json but {what}")
-        return
-    if len(data) > MAX_INDEX_BYTES:
-        report.fail("files", f"{name}: larger than {MAX_INDEX_BYTES >> 20} MB, which no shard list of a build is")
-        return
-    try:
-        got = json.loads(data)
-    except ValueError as e:
-        report.fail("files", f"{name}: not JSON ({type(e).__name__}: {str(e).splitlines()[0][:200]})")
         return
     if not isinstance(got, dict):
         report.fail("files", f"{name}: not a wids shard list (a JSON {type(got).__name__})")
