@@ -6,7 +6,9 @@
     PATH             the frozen encoder of a checkpoint (`mpi_data.load_encoder`), + proprioception
 
 Proprioception is hand position and gripper opening (`metaworld.PROPRIO`), as R3M's Meta-World protocol adds it.
-Encoder features are ṽ, the aggregated token of one frame (duplicated into both frame slots by the feature API).
+An encoder's features (`Features`) are the two downstream representations the paper names, of one frame
+(duplicated into both frame slots by the feature API): `aggregate`, ṽ, the aggregated token [d]; or `tokens`, the
+fused patch tokens flattened [patches x d] (196 x 384 for MPI-Small, 64 x 64 for the 64-pixel tiny robot model).
 
 `frozen_encoder` is the one place that calls the feature API: it loads the encoder (ours or a released MPI folder)
 and turns uint8 frames [N, H, W, 3] into features [N, d] with the API's official evaluation preprocessing (shorter
@@ -19,6 +21,7 @@ import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -30,6 +33,7 @@ REFERENCE = ("state", "pixels")
 PIXELS_SIZE = 32
 ENCODE_BATCH = 64
 Encode = Callable[[np.ndarray], np.ndarray]
+Features = Literal["aggregate", "tokens"]
 
 
 @dataclass(frozen=True)
@@ -45,14 +49,17 @@ class Observer:
     files) otherwise; cached features are looked up by it."""
 
 
-def frozen_encoder(checkpoint: str | Path, device: str = "cpu") -> Encode:
-    """The feature API's frozen encoder as frames uint8 [N, H, W, 3] -> ṽ float32 [N, d]."""
+def frozen_encoder(checkpoint: str | Path, device: str = "cpu", features: Features = "aggregate") -> Encode:
+    """The feature API's frozen encoder as frames uint8 [N, H, W, 3] -> features float32 [N, D]: ṽ [N, d], or the
+    fused tokens flattened [N, patches * d] (see the module docstring)."""
     from mpi_data import load_encoder
 
     encoder = load_encoder(checkpoint, device=device)
+    pick = 0 if features == "aggregate" else 1
 
     def encode(frames: np.ndarray) -> np.ndarray:
-        out = [encoder.encode(frames[i:i + ENCODE_BATCH])[0] for i in range(0, len(frames), ENCODE_BATCH)]
+        out = [encoder.encode(frames[i:i + ENCODE_BATCH])[pick].flatten(1)
+               for i in range(0, len(frames), ENCODE_BATCH)]
         return torch.cat(out).float().cpu().numpy()
 
     return encode
@@ -73,8 +80,9 @@ def random_checkpoint(recipe: Path, folder: Path) -> Path:
     return path
 
 
-def make_observer(spec: str, work: Path, device: str = "cpu") -> Observer:
-    """The observer of an encoder spec (see the module docstring); `work` holds random-init checkpoints.
+def make_observer(spec: str, work: Path, device: str = "cpu", features: Features = "aggregate") -> Observer:
+    """The observer of an encoder spec (see the module docstring); `work` holds random-init checkpoints; `features`
+    says which representation an encoder gives (the reference rows have theirs).
 
     Raises `EvalError` naming the spec when it cannot be loaded.
     """
@@ -93,11 +101,11 @@ def make_observer(spec: str, work: Path, device: str = "cpu") -> Observer:
             raise EvalError(f"encoder {spec!r}: no such checkpoint; give a checkpoint file, "
                             f"{' or '.join(REFERENCE)}, or random:RECIPE.toml")
     try:
-        encode = frozen_encoder(checkpoint, device)
+        encode = frozen_encoder(checkpoint, device, features)
     except (ValueError, OSError, RuntimeError) as err:
         raise EvalError(f"encoder {spec!r} cannot be loaded: {err}") from err
     return Observer(spec, True, lambda frames, states: np.concatenate([encode(frames), _proprio(states)], axis=1),
-                    f"encoder-{_digest(checkpoint)}")
+                    f"encoder-{_digest(checkpoint)}" + ("" if features == "aggregate" else f"-{features}"))
 
 
 def _digest(path: Path) -> str:

@@ -18,7 +18,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 PROTOCOL = (
-    "Protocol (the paper follows R3M's): frozen encoder, ṽ of the current frame + proprioception (hand xyz, "
+    "Protocol (the paper follows R3M's): frozen encoder, {features} of the current frame + proprioception (hand xyz, "
     "gripper) -> BatchNorm -> MLP with 2 hidden layers of 256 + ReLU -> action, MSE behaviour cloning with Adam "
     "(lr 1e-3, batch 32) on scripted demonstrations; success = Meta-World's `success` at any step of an episode. "
     "Different from the paper: demonstrations from Meta-World v3's scripted policies instead of R3M's recorded "
@@ -26,6 +26,7 @@ PROTOCOL = (
     "last policy scored instead of the best of periodic evaluations, {steps} Adam steps instead of 20000, the "
     "frame's features without frame stacking."
 )
+FEATURES = {"aggregate": "ṽ", "tokens": "the fused patch tokens (flattened)"}
 CHART_COLOURS = ["#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c"]
 """One per encoder in the order given (seaborn's "deep" palette), repeating after 8."""
 DPI = 150
@@ -59,7 +60,8 @@ def render_table(result: dict) -> str:
         "all tasks pooled. CPU s: process CPU seconds of the row (features, training, rollouts with rendering); "
         "demonstrations are recorded once and shared by all rows.",
         f"Scripted demonstrations that succeeded: {demos}.",
-        PROTOCOL.format(camera=cfg["camera"], size=cfg["image_size"], quality=cfg["quality"], steps=cfg["bc"]["steps"]),
+        PROTOCOL.format(camera=cfg["camera"], size=cfg["image_size"], quality=cfg["quality"], steps=cfg["bc"]["steps"],
+                        features=FEATURES[cfg.get("features", "aggregate")]),
     ]
     paired = []
     if result.get("paired"):

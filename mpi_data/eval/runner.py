@@ -55,7 +55,7 @@ from mpi_data.eval.metaworld import (
     metaworld_version,
     rollouts,
 )
-from mpi_data.eval.observations import Observer, make_observer
+from mpi_data.eval.observations import Features, Observer, make_observer
 from mpi_data.eval.stats import paired_difference
 from mpi_data.io import write_bytes_atomic
 
@@ -86,6 +86,9 @@ class MetaWorldConfig(BaseModel):
     benchmark_seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of MT1's 50 start positions per task: 0 "
                                 "for reported results; tune any setting (BC steps, learning rate, feature layer) on "
                                 "another seed, whose positions are all different, never on 0")
+    features: Features = Field("aggregate", description="what a frozen encoder gives the policy: aggregate (ṽ, "
+                               "the paper's downstream representation) or tokens (its fused patch tokens, "
+                               "flattened); state and pixels have their own")
     bc: BCConfig = Field(default_factory=BCConfig, description="policy head and its training")
     device: str = Field("cpu", min_length=1, description="torch device of the frozen encoders")
 
@@ -140,7 +143,7 @@ def evaluate_metaworld(cfg: MetaWorldConfig, encoders: Sequence[str], out: Path,
     import_metaworld()
     check_tasks(cfg.tasks)
     wall = time.perf_counter()
-    observers = [make_observer(spec, out / "encoders", cfg.device) for spec in encoders]
+    observers = [make_observer(spec, out / "encoders", cfg.device, cfg.features) for spec in encoders]
     result = {"config": cfg.model_dump(mode="json"), "metaworld": metaworld_version(), "confidence": CONFIDENCE,
               "demos": {}, "workers": workers or os.cpu_count() or 1,
               "encoders": {o.name: {"tasks": {}, "cpu_s": 0.0, "wall_s": 0.0} for o in observers}}
@@ -247,7 +250,7 @@ def _run_policy(job: _Policy) -> dict:
         with np.load(job.features) as data:
             features, actions = data["features"], data["actions"]
         policy = train_bc(features, actions, cfg.bc, job.seed)
-        observer = _observer(job.encoder, Path(job.work), cfg.device)
+        observer = _observer(job.encoder, Path(job.work), cfg)
         positions = list(range(POSITIONS - cfg.episodes, POSITIONS))
         worlds = _worlds(job.task, cfg, len(positions))
 
@@ -262,15 +265,16 @@ def _run_policy(job: _Policy) -> dict:
             "cpu_s": time.process_time() - cpu, "wall_s": time.perf_counter() - wall}
 
 
-_OBSERVERS: dict[tuple[str, str], Observer] = {}
+_OBSERVERS: dict[tuple[str, str, str], Observer] = {}
 _WORLDS: dict[tuple, list[TaskWorld]] = {}
 
 
-def _observer(spec: str, work: Path, device: str) -> Observer:
+def _observer(spec: str, work: Path, cfg: MetaWorldConfig) -> Observer:
     """The process's observer of a spec, loaded once."""
-    if (spec, device) not in _OBSERVERS:
-        _OBSERVERS[(spec, device)] = make_observer(spec, work, device)
-    return _OBSERVERS[(spec, device)]
+    key = (spec, cfg.device, cfg.features)
+    if key not in _OBSERVERS:
+        _OBSERVERS[key] = make_observer(spec, work, cfg.device, cfg.features)
+    return _OBSERVERS[key]
 
 
 def _worlds(task: str, cfg: MetaWorldConfig, n: int) -> list[TaskWorld]:

@@ -47,6 +47,20 @@ def test_a_checkpoint_gives_the_feature_api_features_plus_proprio(checkpoint, fr
     np.testing.assert_allclose(observer.encode(frames[1:2], states[1:2])[0], features[1], rtol=1e-5, atol=1e-5)
 
 
+def test_tokens_are_the_fused_patch_tokens_flattened_and_cached_apart(checkpoint, frames, states, tmp_path):
+    aggregate = make_observer(str(checkpoint), tmp_path)
+    tokens = make_observer(str(checkpoint), tmp_path, features="tokens")
+    features = tokens.encode(frames, states)
+    encoder = load_encoder(checkpoint)
+    expected = encoder.encode(frames)[1]  # [3, 16 patches, 64]
+    assert expected.shape == (3, 16, encoder.cfg.encoder_width)
+    assert features.shape == (3, 16 * encoder.cfg.encoder_width + 4)
+    np.testing.assert_allclose(features[:, :-4], expected.flatten(1).numpy(), rtol=1e-5, atol=1e-5)
+    assert np.array_equal(features[:, -4:], states[:, :4])
+    # the same weights: one digest, two representations, two cache keys
+    assert tokens.key == aggregate.key + "-tokens"
+
+
 def test_random_init_encoders_are_written_once_and_reproducible(tmp_path, tiny_text_encoder, frames, states):
     recipe = tmp_path / "tiny.toml"
     recipe.write_text(f'preset = "tiny"\nseed = 3\n[model]\nimage_size = 32\npatch_size = 8\n'
