@@ -14,6 +14,11 @@ by the image size, so it bounds an evaluation. Policies (task x encoder x seed) 
 encoder sees one batch per step (about 1.3 ms a frame for the tiny model at 25 frames, 5 ms one at a time) and
 the episodes share one renderer (`TaskWorld.twin`).
 
+A policy's outcome (its episodes' success flags and lengths, and what it cost) is cached beside the features it was
+trained on (`policy_cache`): it is decided by those features, the BC settings, the seed, the evaluation positions
+and the horizon, and computed on one thread, so a rerun of a table, or a table with one more row, rolls out only
+the policies it has not run before. A cached policy counts its recorded CPU and wall seconds in its row.
+
 Writes OUT/metaworld.json (config, every count, every episode's outcome, CPU and wall time), OUT/metaworld.md (the
 table) and OUT/metaworld.png (bars with their intervals), rewritten as each task's policies finish so a long run
 shows its progress. A row's `cpu_s` and `wall_s` are the CPU and wall seconds of its work (features, training,
@@ -28,6 +33,7 @@ task's `demos` entry has `positions` (every position demonstrated) and `failed_p
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -241,8 +247,33 @@ class _Policy:
     work: str
 
 
+def policy_cache(job: _Policy) -> Path:
+    """Where the outcome of `job` is kept: FEATURES_FOLDER/policies/FEATURES-SETTINGS-seedS.json, SETTINGS the digest
+    of everything else that decides it (BC settings, episodes, horizon)."""
+    cfg, features = job.cfg, Path(job.features)
+    settings = json.dumps({"bc": cfg.bc.model_dump(mode="json"), "episodes": cfg.episodes, "horizon": cfg.horizon},
+                          sort_keys=True)
+    digest = hashlib.sha256(settings.encode()).hexdigest()[:12]
+    return features.parent / "policies" / f"{features.stem}-{digest}-seed{job.seed}.json"
+
+
 def _run_policy(job: _Policy) -> dict:
-    """Train the policy of `job` and roll it out (in a worker, or here with one worker), on one torch thread."""
+    """The outcome of `job`: read from `policy_cache`, or the policy trained and rolled out (in a worker, or here
+    with one worker) on one torch thread, then cached."""
+    path = policy_cache(job)
+    try:
+        cached = json.loads(path.read_text())
+        if len(cached["won"]) == len(cached["steps"]) == job.cfg.episodes:
+            return {**cached, "cached": True}
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # absent or unreadable: run again
+    r = _train_and_roll_out(job)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(path, json.dumps(r).encode())
+    return {**r, "cached": False}
+
+
+def _train_and_roll_out(job: _Policy) -> dict:
     cpu, wall = time.process_time(), time.perf_counter()
     cfg, threads = job.cfg, torch.get_num_threads()
     torch.set_num_threads(1)
@@ -303,6 +334,7 @@ def _task_score(runs: list[dict], cfg: MetaWorldConfig) -> dict:
             "outcomes": [r["won"] for r in runs], "positions": list(range(POSITIONS - cfg.episodes, POSITIONS)),
             "mean_steps": float(np.mean([n for r in runs for n in r["steps"]])),
             "feature_dim": runs[0]["feature_dim"], "train_pairs": runs[0]["train_pairs"],
+            "cached_seeds": sum(r["cached"] for r in runs),
             "cpu_s": sum(r["cpu_s"] for r in runs), "wall_s": sum(r["wall_s"] for r in runs)}
 
 

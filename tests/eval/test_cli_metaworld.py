@@ -15,7 +15,7 @@ SMALL = ["--tasks", TASK, "--demos", "5", "--episodes", "5", "--seeds", "1", "--
          "100", "--bc-steps", "500"]
 
 
-def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, tiny_text_encoder):
+def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, tiny_text_encoder, monkeypatch):
     recipe = tmp_path / "tiny.toml"
     recipe.write_text(f'preset = "tiny"\n[model]\nimage_size = 32\npatch_size = 8\n'
                       f'text_encoder = "{tiny_text_encoder}"\n')
@@ -42,17 +42,41 @@ def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, 
     assert "| `state` | " in table and f"| `random:{recipe}` | " in table
     assert cv2.imread(str(out / "metaworld.png")) is not None
 
-    # in this process instead of two workers, from the cached demonstrations and features: the same episodes
+    # in this process instead of two workers, from the cached demonstrations and features, the policies run again
+    # (their cached outcomes deleted): the same episodes
     features = sorted(p.name for p in cache.rglob("features/*.npz"))
     assert len(features) == 2 and features[0].startswith("encoder-") and features[1].startswith("state-")
-    again = CliRunner().invoke(app, ["eval", "metaworld", "--encoder", "state", "--encoder", f"random:{recipe}",
-                                     *SMALL, "--out", str(out / "2"), "--cache", str(cache), "--workers", "1"])
+    policies = sorted(cache.rglob("features/policies/*.json"))
+    assert len(policies) == 2 and all(p.name.endswith("-seed0.json") for p in policies)
+    for p in policies:
+        p.unlink()
+    args = ["eval", "metaworld", "--encoder", "state", "--encoder", f"random:{recipe}", *SMALL, "--cache", str(cache),
+            "--workers", "1"]
+    again = CliRunner().invoke(app, [*args, "--out", str(out / "2")])
     assert again.exit_code == 0, again.output
     rerun = json.loads((out / "2" / "metaworld.json").read_text())
     assert rerun["demos"][TASK]["recorded"] == 0 and rerun["demos"][TASK]["cached"] == 5
     assert data["workers"] == 2 and rerun["workers"] == 1
     for name, row in data["encoders"].items():
+        assert row["tasks"][TASK]["cached_seeds"] == rerun["encoders"][name]["tasks"][TASK]["cached_seeds"] == 0
         assert rerun["encoders"][name]["tasks"][TASK]["outcomes"] == row["tasks"][TASK]["outcomes"], name
+
+    # a third run rolls nothing out: every policy's outcome is read back; other BC settings are other policies
+    import mpi_data.eval.runner as runner
+
+    def no_rollouts(job):
+        raise AssertionError(f"{job} was rolled out again")
+
+    monkeypatch.setattr(runner, "_train_and_roll_out", no_rollouts)
+    third = CliRunner().invoke(app, [*args, "--out", str(out / "3")])
+    assert third.exit_code == 0, third.output
+    read = json.loads((out / "3" / "metaworld.json").read_text())
+    for name, row in data["encoders"].items():
+        assert read["encoders"][name]["tasks"][TASK]["cached_seeds"] == 1
+        assert read["encoders"][name]["tasks"][TASK]["outcomes"] == row["tasks"][TASK]["outcomes"], name
+    other = CliRunner().invoke(app, [*args[:-4], "--bc-steps", "20", "--cache", str(cache), "--workers", "1",
+                                     "--out", str(out / "4")])
+    assert other.exit_code != 0 and "rolled out again" in other.output + repr(other.exception), other.output
 
 
 def test_bad_input_is_one_line_naming_it(metaworld, tmp_path):
