@@ -1,25 +1,28 @@
 """Does MPI pre-trained on our shards help a robot? The whole chain, measured against its baselines.
 
-    python benchmarks/downstream.py [--world-episodes 20] [--steps 2000] [--pretrain-seeds 21,22,23]
-                                    [--tasks assembly-v3,...] [--demos 25] [--episodes 25] [--bc-seeds 3]
-                                    [--horizon 500] [--bc-steps 2000] [--hands] [--workers N] [--work DIR]
+    python benchmarks/downstream.py [--world-episodes 20] [--world-tasks T,...] [--steps 2000]
+        [--pretrain-seeds 21,22,23] [--ablations] [--hands] [--tasks assembly-v3,...] [--demos 25] [--episodes 25]
+        [--bc-seeds 3] [--horizon 500] [--bc-steps 2000] [--features aggregate|tokens] [--benchmark-seed 0]
+        [--workers N] [--work DIR]
 
 1. `mpi-data synth-robot`: Meta-World scripted episodes of the robot world's tasks (none of them an evaluation
    task), contact from the physics, written as an Ego4D root;
 2. `ingest` into shards (a fifth of the episodes in val);
-3. pre-training of `pipelines/mpi-robot.toml` for `--steps` steps, once per pre-training seed (the seeds in
-   parallel processes, one thread each), each scored on val with the where-to-interact probe against the mean box;
+3. pre-training of `pipelines/mpi-robot.toml` for `--steps` steps, once per pre-training seed, with `--ablations`
+   also once per ablation (`ABLATIONS`: `mpi-data ablate`'s flags, seed 21), and with `--hands` on the synthetic
+   hand world (the cross-domain row, `benchmarks/learning.py`'s world), all in parallel processes of one thread;
+   each is scored on its val split with the where-to-interact probe against the mean box;
 4. `eval metaworld` on the held-out evaluation tasks with, as rows: state, pixels, the same architecture at random
-   init, each pre-trained encoder, and with `--hands` the tiny recipe pre-trained on the synthetic hand world
-   (the cross-domain row, `benchmarks/learning.py`'s world);
+   init, and each pre-trained encoder;
 5. the table (mean success over tasks with its Wilson interval, and each row's time: the wall seconds of its
-   policies summed over the workers, and per episode) and the paired
-   differences of every pre-trained row against random init and pixels (mean over tasks, bootstrap interval over
-   seeds and positions, McNemar's p), with the target: pre-trained beats both by >= 0.10, the interval excluding 0.
+   policies summed over the workers, and per episode) and the paired differences of every pre-trained row against
+   random init and pixels, and of each ablation against the full model of its seed (mean over tasks, bootstrap
+   interval over seeds and positions, McNemar's p), with the target: every robot-pretrained seed beats both
+   baselines by >= 0.10, the interval excluding 0.
 
 Evaluation positions are MT1 benchmark seed 0; nothing here is tuned on them (the settings are the evaluation's
 defaults; tune on another `--benchmark-seed`). Everything is kept under --work and reused by a rerun (the world,
-the build, the runs, the demonstrations). Exit status 1 when the target is missed.
+the build, the runs, the demonstrations and each policy's outcome). Exit status 1 when the target is missed.
 """
 
 from __future__ import annotations
@@ -36,17 +39,24 @@ sys.path.insert(0, str(ROOT))
 
 RECIPE = ROOT / "pipelines" / "mpi-robot.toml"
 TARGET = 0.10
+ABLATIONS = {"prediction-only": {"decoder": "prediction"}, "detection-only": {"decoder": "detection"},
+             "language-off": {"language": "off"}}
+"""The paper's ablations as `mpi-data ablate` flags (`pipelines/ablations.toml`), pre-trained like the full model."""
+ABLATION_SEED = 21
+FULL = f"robot-pretrained-seed{ABLATION_SEED}"
+"""The full model the ablation rows are also compared with (the same seed)."""
 
 
-def build_robot_world(work: Path, episodes: int) -> Path:
+def build_robot_world(work: Path, episodes: int, tasks: tuple[str, ...] | None = None) -> Path:
     from mpi_data.ingest import ingest
     from mpi_data.records import IngestConfig, Recipe
     from mpi_data.synth.robot import TRUTH_FILE, RobotWorldConfig, write_robot_world
 
-    root, out = work / f"robot-{episodes}", work / f"robot-{episodes}-build"
+    name = f"robot-{episodes}" + (f"-{len(tasks)}tasks" if tasks else "")
+    root, out = work / name, work / f"{name}-build"
     if not (root / TRUTH_FILE).exists():
         t = time.perf_counter()
-        write_robot_world(RobotWorldConfig(root=root, episodes=episodes))
+        write_robot_world(RobotWorldConfig(root=root, episodes=episodes, **({"tasks": tasks} if tasks else {})))
         print(f"synth-robot: {episodes} episodes per task in {time.perf_counter() - t:.0f} s", flush=True)
     if not (out / "index.json").exists():
         t = time.perf_counter()
@@ -55,8 +65,10 @@ def build_robot_world(work: Path, episodes: int) -> Path:
     return out
 
 
-def pretrain(shards: Path, run: Path, steps: int, seed: int, recipe: Path = RECIPE) -> Path:
-    """Train the recipe (kept when already trained) and print its probe against the mean box."""
+def pretrain(shards: Path, run: Path, steps: int, seed: int, flags: dict | None = None, recipe: Path = RECIPE
+             ) -> Path:
+    """Train the recipe with the ablation `flags` (`mpi-data ablate`'s: `decoder`, `language`, ...; kept when already
+    trained) and print its probe against the mean box."""
     from mpi_data.train.config import load_train_config
     from mpi_data.train.loop import train
     from mpi_data.train.probe import ProbeConfig, probe
@@ -64,7 +76,7 @@ def pretrain(shards: Path, run: Path, steps: int, seed: int, recipe: Path = RECI
     ckpt = run / "last.pt"
     if not ckpt.exists():
         cfg = load_train_config(recipe, {"max_steps": steps, "checkpoint_every": steps, "seed": seed,
-                                         "log_every": max(1, steps // 10)})
+                                         "log_every": max(1, steps // 10), **(flags or {})})
         t = time.perf_counter()
         train(cfg, shards, run)
         print(f"pre-train {run.name}: {steps} steps in {time.perf_counter() - t:.0f} s", flush=True)
@@ -74,9 +86,16 @@ def pretrain(shards: Path, run: Path, steps: int, seed: int, recipe: Path = RECI
     return ckpt
 
 
-def _pretrain_job(job: tuple[str, str, int, int]) -> str:
-    shards, run, steps, seed = job
-    return str(pretrain(Path(shards), Path(run), steps, seed))
+def _pretrain_job(job: tuple[str, str, str, int, int, dict]) -> str:
+    _, shards, run, steps, seed, flags = job
+    return str(pretrain(Path(shards), Path(run), steps, seed, flags))
+
+
+def _difference(paired: dict, a: str, b: str) -> tuple[float, float, float, float]:
+    """Row a minus row b: (mean difference, interval low, high, McNemar p); the result holds each pair once."""
+    p, sign = (paired[(a, b)], 1.0) if (a, b) in paired else (paired[(b, a)], -1.0)
+    flip = [sign * p[k] + 0.0 for k in ("diff", "ci_low", "ci_high")]  # + 0.0: no "-0.000"
+    return flip[0], *sorted(flip[1:]), p["p_mcnemar"]
 
 
 def main() -> None:
@@ -84,6 +103,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--world-episodes", type=int, default=20)
+    ap.add_argument("--world-tasks", default=None, help="robot-world tasks, comma separated (default: all of them)")
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--pretrain-seeds", default="21,22,23")
     ap.add_argument("--tasks", default=None, help="evaluation tasks, comma separated (default: the paper's five)")
@@ -92,29 +112,41 @@ def main() -> None:
     ap.add_argument("--bc-seeds", type=int, default=3)
     ap.add_argument("--horizon", type=int, default=500)
     ap.add_argument("--bc-steps", type=int, default=2000)
+    ap.add_argument("--features", choices=("aggregate", "tokens"), default="aggregate",
+                    help="what an encoder gives the policy (eval metaworld --features)")
+    ap.add_argument("--benchmark-seed", type=int, default=0, help="MT1 seed of the positions: 0 to report, "
+                    "another to tune on")
+    ap.add_argument("--ablations", action="store_true", help="add the rows of prediction-only, detection-only and "
+                    "language-off pre-training (seed 21)")
     ap.add_argument("--hands", action="store_true", help="add the row pre-trained on the synthetic hand world")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "mpi-data-bench-downstream")
     args = ap.parse_args()
 
-    shards = build_robot_world(args.work, args.world_episodes)
+    world_tasks = tuple(t for t in args.world_tasks.split(",") if t) if args.world_tasks else None
+    shards = build_robot_world(args.work, args.world_episodes, world_tasks)
     rows = {"state": "state", "pixels": "pixels", "random-init": f"random:{RECIPE}"}
     from mpi_data.engines import run_tasks
 
-    jobs = [(str(shards), str(args.work / f"run-robot-{args.steps}-seed{seed}"), args.steps, seed)
-            for seed in (int(s) for s in args.pretrain_seeds.split(",") if s)]
-    done: dict[int, str] = {}
-    run_tasks(_pretrain_job, jobs, lambda job, ckpt: done.__setitem__(job[3], ckpt), workers=args.workers,
-              what="pre-training", name=lambda job: f"seed {job[3]}", preload=["mpi_data.train.loop"])
-    rows.update({f"robot-pretrained-seed{seed}": done[seed] for *_, seed in jobs})
+    world = shards.name.removesuffix("-build")
+    jobs = [(f"robot-pretrained-seed{seed}", str(shards), str(args.work / f"run-{world}-{args.steps}-seed{seed}"),
+             args.steps, seed, {}) for seed in (int(s) for s in args.pretrain_seeds.split(",") if s)]
+    if args.ablations:
+        jobs += [(f"robot-{name}", str(shards), str(args.work / f"run-{world}-{args.steps}-{name}"), args.steps,
+                  ABLATION_SEED, flags) for name, flags in ABLATIONS.items()]
     if args.hands:
         from benchmarks.learning import Budget, build_world
 
         hands = build_world(args.work, Budget())
-        rows["hands-pretrained"] = str(pretrain(hands, args.work / f"run-hands-{args.steps}", args.steps, 21))
+        jobs.append(("hands-pretrained", str(hands), str(args.work / f"run-hands-{args.steps}"), args.steps,
+                     ABLATION_SEED, {}))
+    done: dict[str, str] = {}
+    run_tasks(_pretrain_job, jobs, lambda job, ckpt: done.__setitem__(job[0], ckpt), workers=args.workers,
+              what="pre-training", name=lambda job: job[0], preload=["mpi_data.train.loop"])
+    rows.update({job[0]: done[job[0]] for job in jobs})
 
     settings = {"demos": args.demos, "episodes": args.episodes, "seeds": args.bc_seeds, "horizon": args.horizon,
-                "bc": {"steps": args.bc_steps}}
+                "bc": {"steps": args.bc_steps}, "features": args.features, "benchmark_seed": args.benchmark_seed}
     if args.tasks:
         settings["tasks"] = tuple(t for t in args.tasks.split(",") if t)
     cfg = MetaWorldConfig(**settings)
@@ -134,15 +166,14 @@ def main() -> None:
     print(f"\n{'paired difference a - b':<52}{'diff [95% CI]':>26}{'McNemar p':>11}")
     met = True
     for name, spec in rows.items():
-        if not name.startswith(("robot-pretrained", "hands-pretrained")):
+        if name in ("state", "pixels", "random-init"):
             continue
-        for base in ("random-init", "pixels"):
-            p = paired[(rows[base], spec)] if (rows[base], spec) in paired else None
-            sign = -1.0 if p is not None else 1.0
-            p = p or paired[(spec, rows[base])]
-            diff, low, high = (sign * p["diff"], *sorted((sign * p["ci_low"], sign * p["ci_high"])))
-            print(f"{name + ' - ' + base:<52}{diff:>+8.3f} [{low:+.3f}, {high:+.3f}]{p['p_mcnemar']:>11.3g}")
-            if name.startswith("robot"):
+        bases = ["random-init", "pixels"] + ([FULL] if name.startswith("robot-") and FULL in rows and name != FULL
+                                            else [])
+        for base in bases:
+            diff, low, high, p_value = _difference(paired, spec, rows[base])
+            print(f"{name + ' - ' + base:<52}{diff:>+8.3f} [{low:+.3f}, {high:+.3f}]{p_value:>11.3g}")
+            if name.startswith("robot-pretrained") and base != FULL:
                 met &= diff >= TARGET and low > 0
     print(f"\ntarget (every robot-pretrained row beats random-init and pixels by >= {TARGET:.2f}, interval above 0): "
           f"{'met' if met else 'MISSED'}")

@@ -1,0 +1,53 @@
+"""`benchmarks/downstream.py` at smoke scale (CI): the whole chain runs, synth-robot -> ingest -> validate ->
+pre-training -> probe -> eval metaworld, and prints every row, the paired differences and the target verdict.
+
+Two robot-world tasks of 10 episodes (16 train samples: the recipe's two micro-batches of 8), 4 pre-training
+steps, one evaluation task with 3 demonstrations and 3 episodes x 2 BC seeds of at most 30 steps: about two
+minutes. What the chain measures at full scale is the benchmark's to say, not this test's.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from mpi_data.shards.validate import validate
+
+ROOT = Path(__file__).resolve().parents[2]
+TASK = "button-press-topdown-v3"
+ROWS = ("state", "pixels", "random-init", "robot-pretrained-seed21")
+
+
+def test_the_whole_chain_runs_and_prints_the_table_with_paired_differences(metaworld, tmp_path):
+    work = tmp_path / "work"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "downstream.py"), "--world-tasks", "button-press-v3,push-v3",
+           "--world-episodes", "10", "--steps", "4", "--pretrain-seeds", "21", "--tasks", TASK, "--demos", "3",
+           "--episodes", "3", "--bc-seeds", "2", "--horizon", "30", "--bc-steps", "50", "--workers", "2",
+           "--work", str(work)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert run.returncode in (0, 1), run.stdout + run.stderr  # 1: the target is missed, as at this scale
+    out = run.stdout
+
+    assert "ingest: 20 samples ({'train': 16, 'val': 4})" in out, out
+    assert validate(work / "robot-10-2tasks-build").ok
+    assert "probe run-robot-10-2tasks-4-seed21 (val, 4 samples): mean IoU" in out, out
+    lines = out.splitlines()
+    for row in ROWS:
+        assert any(line.startswith(f"{row} ") for line in lines), (row, out)
+    for base in ("random-init", "pixels"):
+        assert any(line.startswith(f"robot-pretrained-seed21 - {base} ") for line in lines), (base, out)
+    verdict = [line for line in lines if line.startswith("target (")]
+    assert len(verdict) == 1 and verdict[0].endswith("met" if run.returncode == 0 else "MISSED"), out
+
+    saved = json.loads((work / "downstream.json").read_text())
+    assert list(saved["rows"]) == list(ROWS)
+    encoders = saved["result"]["encoders"]
+    assert list(encoders) == list(saved["rows"].values())
+    for spec, row in encoders.items():
+        task = row["tasks"][TASK]
+        assert task["trials"] == 6 and [len(won) for won in task["outcomes"]] == [3, 3], spec
+        assert task["positions"] == [47, 48, 49] and row["wall_s"] > 0, spec
+    pairs = {(p["a"], p["b"]) for p in saved["result"]["paired"]}
+    assert len(pairs) == len(ROWS) * (len(ROWS) - 1) // 2
