@@ -1,8 +1,8 @@
 """Does MPI pre-trained on our shards help a robot? The whole chain, measured against its baselines.
 
-    python benchmarks/downstream.py [--world-episodes 20] [--world-tasks T,...] [--steps 2000]
+    python benchmarks/downstream.py [--world-episodes 40] [--world-tasks T,...] [--steps 1500]
         [--pretrain-seeds 21,22,23] [--ablations] [--hands] [--tasks assembly-v3,...] [--demos 25] [--episodes 25]
-        [--bc-seeds 3] [--horizon 500] [--bc-steps 2000] [--features aggregate|tokens] [--benchmark-seed 0]
+        [--bc-seeds 3] [--horizon 200] [--bc-steps 2000] [--features aggregate|tokens] [--benchmark-seed 0]
         [--workers N] [--work DIR]
 
 1. `mpi-data synth-robot`: Meta-World scripted episodes of the robot world's tasks (none of them an evaluation
@@ -20,9 +20,11 @@
    interval over seeds and positions, McNemar's p), with the target: every robot-pretrained seed beats both
    baselines by >= 0.10, the interval excluding 0.
 
-Evaluation positions are MT1 benchmark seed 0; nothing here is tuned on them (the settings are the evaluation's
-defaults; tune on another `--benchmark-seed`). Everything is kept under --work and reused by a rerun (the world,
-the build, the runs, the demonstrations and each policy's outcome). Exit status 1 when the target is missed.
+Evaluation positions are MT1 benchmark seed 0, and nothing is tuned on them. The defaults are the settings of the
+table in docs/eval.md: the world size (40 episodes per task rather than 10) and the features (ṽ rather than the
+tokens) were chosen on `--benchmark-seed 1`, whose positions are all different. Everything is kept under --work
+and reused by a rerun (the world, the build, the runs, the demonstrations and each policy's outcome), so adding
+`--ablations` to a finished table rolls out only the new rows. Exit status 1 when the target is missed.
 """
 
 from __future__ import annotations
@@ -100,17 +102,18 @@ def _difference(paired: dict, a: str, b: str) -> tuple[float, float, float, floa
 
 def main() -> None:
     from mpi_data.eval import MetaWorldConfig, evaluate_metaworld
+    from mpi_data.report.terminal import Bars
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--world-episodes", type=int, default=20)
+    ap.add_argument("--world-episodes", type=int, default=40)
     ap.add_argument("--world-tasks", default=None, help="robot-world tasks, comma separated (default: all of them)")
-    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--pretrain-seeds", default="21,22,23")
     ap.add_argument("--tasks", default=None, help="evaluation tasks, comma separated (default: the paper's five)")
     ap.add_argument("--demos", type=int, default=25)
     ap.add_argument("--episodes", type=int, default=25)
     ap.add_argument("--bc-seeds", type=int, default=3)
-    ap.add_argument("--horizon", type=int, default=500)
+    ap.add_argument("--horizon", type=int, default=200)
     ap.add_argument("--bc-steps", type=int, default=2000)
     ap.add_argument("--features", choices=("aggregate", "tokens"), default="aggregate",
                     help="what an encoder gives the policy (eval metaworld --features)")
@@ -151,8 +154,9 @@ def main() -> None:
         settings["tasks"] = tuple(t for t in args.tasks.split(",") if t)
     cfg = MetaWorldConfig(**settings)
     t = time.perf_counter()
-    result = evaluate_metaworld(cfg, list(rows.values()), args.work / "eval", args.work / "demos",
-                                workers=args.workers)
+    with Bars(every=60) as bars:  # a line a minute: demonstrations, then policies done / total
+        result = evaluate_metaworld(cfg, list(rows.values()), args.work / "eval", args.work / "demos",
+                                    progress=bars.update, workers=args.workers)
     print(f"\nevaluated {len(rows)} rows x {len(cfg.tasks)} tasks in {time.perf_counter() - t:.0f} s on "
           f"{result['workers']} workers ({cfg.demos} demos, {cfg.episodes} episodes x {cfg.seeds} BC seeds per task, "
           f"at most {cfg.horizon} steps)\n")
