@@ -14,8 +14,9 @@
    each is scored on its val split with the where-to-interact probe against the mean box;
 4. `eval metaworld` on the held-out evaluation tasks with, as rows: state, pixels, the same architecture at random
    init, and each pre-trained encoder;
-5. the table (mean success over tasks with its Wilson interval, and each row's time: the wall seconds of its
-   policies summed over the workers, and per episode) and the paired differences of every pre-trained row against
+5. the table (mean success over tasks with its Wilson interval, the mean over tasks of the effective rank of the
+   row's demonstration features, and each row's time: the wall seconds of its policies summed over the workers,
+   and per episode) and the paired differences of every pre-trained row against
    random init and pixels, and of each ablation against the full model of its seed (mean over tasks, bootstrap
    interval over seeds and positions, McNemar's p), with the target: every robot-pretrained seed beats both
    baselines by >= 0.10, the interval excluding 0.
@@ -161,10 +162,10 @@ def main() -> None:
           f"{result['workers']} workers ({cfg.demos} demos, {cfg.episodes} episodes x {cfg.seeds} BC seeds per task, "
           f"at most {cfg.horizon} steps)\n")
     names = {spec: name for name, spec in rows.items()}
-    print(f"{'row':<28}{'mean success [95% CI]':>26}{'wall s':>9}{'s/episode':>11}")
+    print(f"{'row':<28}{'mean success [95% CI]':>26}{'feature rank':>14}{'wall s':>9}{'s/episode':>11}")
     for spec, row in result["encoders"].items():
-        m = row["mean"]
-        print(f"{names.get(spec, spec):<28}{m['rate']:>8.3f} [{m['ci_low']:.3f}, {m['ci_high']:.3f}]"
+        m, rank = row["mean"], sum(t["feature_rank"] for t in row["tasks"].values()) / len(row["tasks"])
+        print(f"{names.get(spec, spec):<28}{m['rate']:>8.3f} [{m['ci_low']:.3f}, {m['ci_high']:.3f}]{rank:>14.1f}"
               f"{row['wall_s']:>9.0f}{row['wall_s'] / m['trials']:>11.2f}")
     paired = {(p["a"], p["b"]): p for p in result["paired"]}
     print(f"\n{'paired difference a - b':<52}{'diff [95% CI]':>26}{'McNemar p':>11}")

@@ -19,6 +19,9 @@ trained on (`policy_cache`): it is decided by those features, the BC settings, t
 and the horizon, and computed on one thread, so a rerun of a table, or a table with one more row, rolls out only
 the policies it has not run before. A cached policy counts its recorded CPU and wall seconds in its row.
 
+Each task of a row also records `feature_rank`, the effective rank of its demonstration features
+(`stats.effective_rank`): how many directions what the policy sees varies in over the task's frames.
+
 Writes OUT/metaworld.json (config, every count, every episode's outcome, CPU and wall time), OUT/metaworld.md (the
 table) and OUT/metaworld.png (bars with their intervals), rewritten as each task's policies finish so a long run
 shows its progress. A row's `cpu_s` and `wall_s` are the CPU and wall seconds of its work (features, training,
@@ -62,7 +65,7 @@ from mpi_data.eval.metaworld import (
     rollouts,
 )
 from mpi_data.eval.observations import Features, Observer, make_observer
-from mpi_data.eval.stats import paired_difference
+from mpi_data.eval.stats import effective_rank, paired_difference
 from mpi_data.io import write_bytes_atomic
 
 Progress = Callable[[str, int, int], None]
@@ -153,7 +156,7 @@ def evaluate_metaworld(cfg: MetaWorldConfig, encoders: Sequence[str], out: Path,
     result = {"config": cfg.model_dump(mode="json"), "metaworld": metaworld_version(), "confidence": CONFIDENCE,
               "demos": {}, "workers": workers or os.cpu_count() or 1,
               "encoders": {o.name: {"tasks": {}, "cpu_s": 0.0, "wall_s": 0.0} for o in observers}}
-    jobs = []
+    jobs, ranks = [], {}
     for task in cfg.tasks:
         folder = cache_folder(cache, task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality)
         world = TaskWorld(task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality)
@@ -164,6 +167,8 @@ def evaluate_metaworld(cfg: MetaWorldConfig, encoders: Sequence[str], out: Path,
         for observer in observers if demos else []:  # no demonstration succeeded: nothing to clone
             cpu, started = time.process_time(), time.perf_counter()
             features = demo_features(observer, demos, folder / "features", cfg)
+            with np.load(features) as data:
+                ranks[(observer.name, task)] = effective_rank(data["features"])
             row = result["encoders"][observer.name]
             row["cpu_s"] += time.process_time() - cpu
             row["wall_s"] += time.perf_counter() - started
@@ -181,7 +186,8 @@ def evaluate_metaworld(cfg: MetaWorldConfig, encoders: Sequence[str], out: Path,
         runs = seeds.setdefault((job.encoder, job.task), {})
         runs[job.seed] = r
         if len(runs) == cfg.seeds:
-            row["tasks"][job.task] = _task_score([runs[s] for s in range(cfg.seeds)], cfg)
+            row["tasks"][job.task] = {**_task_score([runs[s] for s in range(cfg.seeds)], cfg),
+                                      "feature_rank": ranks[(job.encoder, job.task)]}
             row["tasks"] = {t: row["tasks"][t] for t in cfg.tasks if t in row["tasks"]}  # in the order asked
             _summarise(result)
             write_outputs(result, out)

@@ -1,4 +1,4 @@
-"""Paired comparison of two encoders' Meta-World success.
+"""Paired comparison of two encoders' Meta-World success, and how many directions their features vary in.
 
 Every encoder is scored on the same tasks, start positions and BC seeds, so two rows can be compared episode by
 episode: `paired_difference(a, b)` takes each encoder's outcomes ({task: [[success per position] per seed]}) and
@@ -12,6 +12,11 @@ gives
   question is about these tasks;
 - `p_mcnemar`: the exact McNemar test over all episode pairs (discordant pairs only), a check that needs no
   resampling.
+
+`effective_rank(features)` (Roy & Vetterli, 2007) is exp of the entropy of the normalised squared singular values
+of the features, each dimension centred and scaled to unit variance as the policy's BatchNorm does: about k when
+the frames vary along k equal directions, 1 when along one. A pre-training that collapses the representation
+shows as a lower rank than its random init's on the same frames.
 
 Hand-written: scipy has no paired two-way bootstrap of a difference in proportions; the exact binomial test is
 scipy's.
@@ -52,3 +57,16 @@ def paired_difference(a: dict[str, list[list[bool]]], b: dict[str, list[list[boo
     p = binomtest(min(n10, n01), n10 + n01, 0.5).pvalue if n10 + n01 else 1.0
     return {"diff": float(point), "ci_low": float(low), "ci_high": float(high), "confidence": confidence,
             "p_mcnemar": float(p), "a_only": n10, "b_only": n01, "tasks": tasks}
+
+
+def effective_rank(features: np.ndarray) -> float:
+    """The effective rank of features [N, D] standardised per dimension (see the module docstring); constant
+    dimensions are left out, and features that never vary have rank 0."""
+    x = np.asarray(features, dtype=np.float64)
+    std = x.std(axis=0)
+    x = (x[:, std > 0] - x[:, std > 0].mean(axis=0)) / std[std > 0]
+    if x.size == 0:
+        return 0.0
+    energy = np.linalg.svd(x, compute_uv=False) ** 2
+    p = energy[energy > 0] / energy.sum()
+    return float(np.exp(-(p * np.log(p)).sum()))

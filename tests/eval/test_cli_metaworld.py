@@ -38,6 +38,8 @@ def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, 
     assert state["positions"] == [45, 46, 47, 48, 49] and [len(won) for won in state["outcomes"]] == [5]
     visual = data["encoders"][f"random:{recipe}"]["tasks"][TASK]
     assert visual["trials"] == 5 and visual["feature_dim"] == 64 + 4 and visual["cpu_s"] > 0
+    # the frames of a task vary along a few directions of the 68 numbers, and so does the 39-number state
+    assert 1.0 < visual["feature_rank"] < 68 and 1.0 < state["feature_rank"] < 39
     table = (out / "metaworld.md").read_text()
     assert "| `state` | " in table and f"| `random:{recipe}` | " in table
     assert cv2.imread(str(out / "metaworld.png")) is not None

@@ -124,9 +124,10 @@ def test_an_encoder_not_scored_on_a_task_is_marked_not_applicable():
 
 def test_a_task_score_lists_its_evaluation_positions_one_by_one():
     cfg = MetaWorldConfig(tasks=("hammer-v3",), demos=5, episodes=3, seeds=2)
-    runs = [{"won": won, "steps": [10, 20, 30], "feature_dim": 8, "train_pairs": 100, "cpu_s": 1.0, "wall_s": 1.0}
-            for won in ([True, False, True], [False, False, True])]
+    runs = [{"won": won, "steps": [10, 20, 30], "feature_dim": 8, "train_pairs": 100, "cpu_s": 1.0, "wall_s": 1.0,
+             "cached": cached} for won, cached in (([True, False, True], True), ([False, False, True], False))]
     task = _task_score(runs, cfg)
     assert task["positions"] == [47, 48, 49]                       # outcomes[seed][i] is position positions[i]
     assert task["outcomes"] == [[True, False, True], [False, False, True]]
     assert (task["successes"], task["trials"], task["per_seed"]) == (3, 6, [2, 1])
+    assert task["cached_seeds"] == 1

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mpi_data.eval.stats import paired_difference
+from mpi_data.eval.stats import effective_rank, paired_difference
 
 
 def _outcomes(rng, p: float, seeds: int = 3, positions: int = 25) -> list[list[bool]]:
@@ -51,3 +51,18 @@ def test_unpaired_outcomes_are_refused():
         paired_difference({"t": [[True, False]]}, {"t": [[True]]})
     with pytest.raises(ValueError, match="no task"):
         paired_difference({"t": [[True]]}, {"u": [[True]]})
+
+
+def test_effective_rank_counts_the_directions_features_vary_in():
+    rng = np.random.default_rng(0)
+    n = 4000
+    # three independent directions of equal variance, spread over 40 dimensions at different scales
+    three = rng.standard_normal((n, 3)) @ rng.standard_normal((3, 40)) * rng.uniform(0.01, 100, 40)
+    assert effective_rank(three) == pytest.approx(3.0, abs=0.3)
+    one = np.outer(rng.standard_normal(n), rng.standard_normal(40)) + 5.0  # one direction, an offset
+    assert effective_rank(one) == pytest.approx(1.0, abs=1e-6)
+    assert effective_rank(np.ones((10, 4))) == 0.0  # nothing varies
+    white = rng.standard_normal((n, 20))
+    assert 19.0 < effective_rank(white) <= 20.0
+    # a constant column changes nothing: it is left out, not divided by zero
+    assert effective_rank(np.c_[white, np.full(n, 3.0)]) == pytest.approx(effective_rank(white))
