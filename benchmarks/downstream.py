@@ -173,7 +173,7 @@ def main() -> None:
     for name, spec in rows.items():
         if name in ("state", "pixels", "random-init"):
             continue
-        bases = ["random-init", "pixels"] + ([FULL] if name.startswith("robot-") and FULL in rows and name != FULL
+        bases = ["random-init", "pixels"] + ([FULL] if name.removeprefix("robot-") in ABLATIONS and FULL in rows
                                             else [])
         for base in bases:
             diff, low, high, p_value = _difference(paired, spec, rows[base])
