@@ -274,8 +274,7 @@ def _run_policy(job: _Policy) -> dict:
     except (OSError, ValueError, KeyError, TypeError):
         pass  # absent or unreadable: run again
     r = _train_and_roll_out(job)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(path, json.dumps(r).encode())
+    write_bytes_atomic(path, json.dumps(r).encode())  # makes the folder
     return {**r, "cached": False}
 
 
