@@ -50,7 +50,8 @@ demo: setup
 	$(BIN)/mpi-data probe --checkpoint $(DEMO)/run/last.pt --shards $(DEMO)/out
 
 test: setup
-	$(BIN)/python -m pytest -q
+	# the slowest tests are listed at the end, the first place to look when the suite grows slow
+	$(BIN)/python -m pytest -q --durations=20
 
 clean-demo:
 	rm -rf $(DEMO)
