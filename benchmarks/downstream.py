@@ -22,10 +22,11 @@
    baselines by >= 0.10, the interval excluding 0.
 
 Evaluation positions are MT1 benchmark seed 0, and nothing is tuned on them. The defaults are the settings of the
-table in docs/eval.md: the world size (40 episodes per task rather than 10) and the features (ṽ rather than the
-tokens) were chosen on `--benchmark-seed 1`, whose positions are all different. Everything is kept under --work
-and reused by a rerun (the world, the build, the runs, the demonstrations and each policy's outcome), so adding
-`--ablations` to a finished table rolls out only the new rows. Exit status 1 when the target is missed.
+tables in docs/eval.md (all rows: `--ablations --hands`; intervals of about ±0.06: `--bc-seeds 6`): the world size
+(40 episodes per task rather than 10) and the features (ṽ rather than the tokens) were chosen on `--benchmark-seed
+1`, whose positions are all different. Everything is kept under --work and reused by a rerun (the world, the build,
+the runs, the demonstrations and each policy's outcome), so adding `--ablations` to a finished table rolls out only
+the new rows. Exit status 1 when the target is missed.
 """
 
 from __future__ import annotations
