@@ -10,9 +10,9 @@ processes are killed, Ray's outstanding tasks are cancelled).
 Errors, the same on both engines: an exception raised by `fn` becomes `TaskFailed`, whose message names the job
 (`<what> of <name(job)> failed: <the exception's repr>`), chained to the exception itself. On the local engine an
 `OSError` of `fn` is raised as itself instead (a failed write: the caller names the path it could not write). A pool
-process that dies is `TaskFailed` too, saying how (`_death`: killed by a signal, or a script without a main guard);
-a Ray worker that dies is rerun by Ray (`ray_engine.TASK_RETRIES`), and past that is `TaskFailed` naming the job,
-`... failed on the cluster: <Ray's first line>`. Ray itself (`ray_engine.RayUnavailable`: not installed, a cluster that refuses this client) is raised as is.
+process that dies (killed, out of memory) is `TaskFailed` too; a Ray worker that dies is rerun by Ray
+(`ray_engine.TASK_RETRIES`), and past that is `TaskFailed` naming the job, `... failed on the cluster: <Ray's first
+line>`. Ray itself (`ray_engine.RayUnavailable`: not installed, a cluster that refuses this client) is raised as is.
 """
 
 from __future__ import annotations
@@ -106,28 +106,12 @@ def _run_pool(fn: Callable[[J], R], jobs: list[J], on_result: Callable[[J, R], N
             try:
                 result = _outcome(fut.result, job, failed)
             except BrokenProcessPool as e:  # which job's process died is not known: every job in flight reports it
-                raise TaskFailed(f"{what} failed: {_death(pool)}") from e
+                raise TaskFailed(f"{what} failed: a worker process died (killed, or out of memory)") from e
             on_result(job, result)
         pool.shutdown()
     except BaseException:
         _stop(pool)  # an error or Ctrl-C: no worker goes on running
         raise
-
-
-def _death(pool: ProcessPoolExecutor) -> str:
-    """Why a pool process died, from the exit codes of the pool's processes (the executor's `_processes`, read
-    defensively: a CPython detail). A signal is a kill (the kernel's out-of-memory killer sends SIGKILL); a status
-    of its own is an error raised before the task could start, which in practice is a script that starts the run
-    outside `if __name__ == "__main__":`, so every worker, importing the script again, starts a pool of its own."""
-    codes = [p.exitcode for p in (getattr(pool, "_processes", None) or {}).values()]
-    died = [c for c in codes if c not in (None, 0, -signal.SIGTERM)]  # SIGTERM: the pool stopping the others
-    if any(c > 0 for c in died):
-        return (f"a worker process exited with status {max(died)} before its task ran (its error is printed above); "
-                "a script that starts this run must do so under `if __name__ == \"__main__\":`, since every worker "
-                "process imports the script again")
-    if died:
-        return f"a worker process was killed by {signal.Signals(-died[0]).name} (killed, or out of memory)"
-    return "a worker process died (killed, or out of memory)"
 
 
 def _outcome(get: Callable[[], R], job: J, failed: Callable[[J, BaseException], TaskFailed]) -> R:

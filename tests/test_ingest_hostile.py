@@ -271,32 +271,12 @@ def test_malformed_json_is_one_line_and_debug_shows_the_long_form(tmp_path, text
 # ---- Ctrl-C --------------------------------------------------------------------------------------------------------
 
 def _workers(proc: subprocess.Popen) -> list[psutil.Process]:
-    """The pool's running workers: live processes forked by the fork server the ingest started. Each process is read
-    by itself, so one child that exits while it is read hides no other, and a finished worker (a zombie its server
-    has not reaped yet) is not taken for a running one."""
-    def alive(p: psutil.Process) -> bool:
-        try:
-            return p.status() != psutil.STATUS_ZOMBIE
-        except psutil.Error:
-            return False
-
-    def cmdline(p: psutil.Process) -> str:
-        try:
-            return " ".join(p.cmdline())
-        except psutil.Error:
-            return ""
-
+    """The pool's workers: processes forked by the fork server the ingest started."""
     try:
-        children = psutil.Process(proc.pid).children()
+        servers = [c for c in psutil.Process(proc.pid).children() if "forkserver" in " ".join(c.cmdline())]
+        return [w for s in servers for w in s.children()]
     except psutil.Error:
         return []
-    workers = []
-    for server in (c for c in children if "forkserver" in cmdline(c)):
-        try:
-            workers += [w for w in server.children() if alive(w)]
-        except psutil.Error:
-            pass
-    return workers
 
 
 def test_ctrl_c_stops_the_workers_at_once_and_a_rerun_resumes(synth, builds, tmp_path):
