@@ -21,7 +21,6 @@ from mpi_data.autolabel.config import AutolabelConfig
 from mpi_data.config import load_config
 from mpi_data.errors import UserError
 from mpi_data.records import Recipe
-from mpi_data.report.terminal import Bars, console, error
 
 
 class _PlainDefault(TyperOption):
@@ -97,6 +96,8 @@ def main(
 
 
 def _fail(message: str) -> None:
+    from mpi_data.report.terminal import error
+
     error(message)
     raise typer.Exit(1)
 
@@ -124,7 +125,7 @@ def _settings(model, args: dict, sections: tuple[str, ...] = ()) -> dict:
 
 
 def _robot_opt(name: str, note: str = ""):
-    from mpi_data.synth.robot import RobotWorldConfig
+    from mpi_data.synth.config import RobotWorldConfig
 
     return _opt(RobotWorldConfig, name, note=note)
 
@@ -146,6 +147,7 @@ def synth(
                                           "gradient (about 3x the encode time)")] = False,
 ) -> None:
     """Write a synthetic Ego4D-format root (annotations, ego4d.json, clips, full-scale videos) with ground truth."""
+    from mpi_data.report.terminal import Bars, console
     from mpi_data.synth import SynthConfig, generate
 
     cfg = load_config(SynthConfig, None, {"root": str(root), "seed": seed, "num_videos": num_videos,
@@ -168,6 +170,7 @@ def synth_robot(
 ) -> None:
     """Write a robot-interaction root in Ego4D format: Meta-World scripted episodes, contact from the physics."""
     args = dict(locals(), root=str(root))
+    from mpi_data.report.terminal import Bars, console
     from mpi_data.synth.robot import RobotWorldConfig, write_robot_world
 
     cfg = load_config(RobotWorldConfig, None, _settings(RobotWorldConfig, args))
@@ -215,7 +218,7 @@ def ingest(
     import signal
 
     from mpi_data.ingest import ingest as run_ingest
-    from mpi_data.report.terminal import ingest_summary
+    from mpi_data.report.terminal import Bars, console, ingest_summary
 
     # past a file-size limit (ulimit -f) a write fails with EFBIG, reported below, instead of killing the process
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
@@ -239,7 +242,7 @@ def ingest(
 @app.command()
 def validate(out: Annotated[str, typer.Argument(metavar="OUT", help="a built output folder or URL (s3://bucket/prefix)")]) -> None:
     """Check a build: index vs files (sha256, counts), schema, image sizes, boxes, unique ids, formats agree."""
-    from mpi_data.report.terminal import validate_summary
+    from mpi_data.report.terminal import console, validate_summary
     from mpi_data.shards.validate import validate as run_validate
 
     with console.status(f"validating {out}"):
@@ -259,6 +262,7 @@ def inspect(
 ) -> None:
     """Draw a contact sheet of triplets (init | trans | final) with every box and the caption."""
     from mpi_data.report.inspect import inspect as run_inspect
+    from mpi_data.report.terminal import console
     from mpi_data.storage import is_url
 
     target = sheet or (Path("inspect.png") if is_url(out) else Path(out) / "inspect.png")
@@ -301,7 +305,7 @@ def autolabel(
     """Caption a built dataset with a VLM (local transformers model or OpenAI-compatible server); optional boxes."""
     args = dict(locals(), boxes=boxes or None)
     from mpi_data.autolabel import autolabel as run_autolabel
-    from mpi_data.report.terminal import autolabel_summary
+    from mpi_data.report.terminal import Bars, autolabel_summary
 
     cfg = load_config(AutolabelConfig, config, _settings(AutolabelConfig, args))
     with Bars() as bars:
@@ -373,7 +377,7 @@ def train(
 ) -> None:
     """Pre-train MPI on a build's shards; each ablation of the paper is one flag. Multi-GPU: torchrun -m cli train."""
     args = dict(locals())
-    from mpi_data.report.terminal import log_to_console
+    from mpi_data.report.terminal import Bars, console, log_to_console
     from mpi_data.train.config import ABLATIONS, TrainConfig, load_train_config
     from mpi_data.train.loop import train as run_train
 
@@ -413,6 +417,7 @@ def ablate(
                        "extra)")] = None,
 ) -> None:
     """Train and probe every run of an ablation grid; write a Markdown table like the paper's."""
+    from mpi_data.report.terminal import console
     from mpi_data.train.ablate import ablate as run_ablate
 
     def on_run(name, index, total, status):
@@ -441,7 +446,7 @@ app.add_typer(eval_app, name="eval")
 
 
 def _eval_opt(dotted: str, note: str = ""):
-    from mpi_data.eval import MetaWorldConfig
+    from mpi_data.eval.config import MetaWorldConfig
 
     return _opt(MetaWorldConfig, dotted, note=note)
 
@@ -474,6 +479,7 @@ def eval_metaworld(
     """Meta-World success of frozen encoders: behaviour cloning on scripted demonstrations, held-out starts."""
     args = dict(locals(), tasks=[t for item in tasks for t in item.split(",") if t] if tasks else None)
     from mpi_data.eval import MetaWorldConfig, evaluate_metaworld
+    from mpi_data.report.terminal import Bars, console
 
     cfg = load_config(MetaWorldConfig, None, {**_settings(MetaWorldConfig, args), "bc.steps": bc_steps})
     with Bars() as bars:
@@ -490,6 +496,7 @@ def schema(
     check: Annotated[bool, typer.Option(help="compare with the files in OUT instead of writing; exit 1 on drift")] = False,
 ) -> None:
     """Export the JSON Schema of every public model (TripletRecord, Reject, configs, Ego4D inputs)."""
+    from mpi_data.report.terminal import console
     from mpi_data.schemas import drifted, write_schemas
 
     if check:

@@ -33,7 +33,8 @@ def main() -> None:
     import numpy as np
     import torch
 
-    from mpi_data.eval.metaworld import POSITIONS, TaskWorld, rollouts
+    from mpi_data.eval.config import POSITIONS
+    from mpi_data.eval.metaworld import TaskWorld, rollouts
     from mpi_data.eval.observations import make_observer
 
     torch.set_num_threads(1)

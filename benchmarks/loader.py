@@ -91,7 +91,9 @@ def _child(kind: str, out: str, batch: int) -> dict:
     import torch
     import webdataset as wds
 
-    from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
+    from mpi_data.loader.config import LoaderConfig
+
+    from mpi_data.loader.dataset import TripletLoader, TripletStream
     from mpi_data.shards.read import iter_wds
 
     tars = sorted(str(p) for p in Path(out, "wds").glob("*.tar"))

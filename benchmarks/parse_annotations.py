@@ -13,15 +13,19 @@ fresh process, so its CPU time (user + system, from the start of its work) and i
              validation, no decision, nothing written: what streaming alone costs
   json.load  the whole file as Python objects, then the same count; only at --baseline-actions (its memory grows
              with the file: about 4 GB at 100,000 actions)
+  command    `mpi-data ingest ROOT OUT --manifest-only`, the command a user runs: its whole process is its work
 Ratios of actions per CPU-second (ours / ijson, ours / json.load) are taken within each repeat, where the machine's
 load is about the same for all methods; their min and median over the repeats are printed, with each method's
-median actions per CPU-second and its largest peak RSS.
+median actions per CPU-second and its largest peak RSS. They are printed twice: for the CPU of the work alone, and
+for the CPU of the whole process (interpreter start and imports included), where `command` stands
+for ours.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import subprocess
 import sys
@@ -82,15 +86,31 @@ def _child_json_load(root: str, out: str) -> dict:
 METHODS = {"ours": _child_ours, "ijson": _child_ijson, "json.load": _child_json_load}
 
 
+def _process(argv: list[str]) -> tuple[str, float]:
+    """stdout and the user + system CPU seconds of the whole process of `argv`, which must exit 0 (the children's
+    CPU before and after it: one child runs at a time)."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    res = subprocess.run(argv, capture_output=True, text=True)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if res.returncode != 0:
+        raise SystemExit(f"{' '.join(argv)} failed:\n{res.stderr[-3000:]}")
+    return res.stdout, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
 def run_child(method: str, root: Path, out: Path) -> dict:
+    if method == "command":
+        shutil.rmtree(out, ignore_errors=True)
+        _, process = _process([str(Path(sys.executable).parent / "mpi-data"), "ingest", str(root), str(out),
+                               "--manifest-only"])
+        return {"cpu": process, "process_cpu": process, "actions": None, "rss_mb": None}
     code = (
         f"import json, sys; sys.path.insert(0, {str(ROOT)!r}); sys.path.insert(0, {str(ROOT / 'benchmarks')!r});"
         f"import parse_annotations as b; print(json.dumps(b.METHODS[{method!r}]({str(root)!r}, {str(out)!r})))"
     )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    if res.returncode != 0:
-        raise SystemExit(f"{method} run failed:\n{res.stderr}")
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    stdout, process = _process([sys.executable, "-c", code])
+    return {**json.loads(stdout.strip().splitlines()[-1]), "process_cpu": process}
 
 
 def make_root(work: Path, n: int) -> Path:
@@ -115,10 +135,11 @@ def main() -> None:
     for n in sorted(set(args.actions) | ({args.baseline_actions} - {0})):
         root = make_root(args.work, n)
         gb = (root / MAIN).stat().st_size / 1e9
-        methods = [m for m in METHODS if m != "json.load" or n == args.baseline_actions]
+        methods = [m for m in [*METHODS, "command"] if m != "json.load" or n == args.baseline_actions]
         repeats = []
         for r in range(args.repeats):
             runs = {m: run_child(m, root, args.work / f"out-{n}") for m in methods}
+            runs["command"]["actions"] = runs["ours"]["actions"]
             repeats.append(runs)
             print(f"{n} actions, repeat {r + 1}: " + ", ".join(
                 f"{m} {run['actions'] / run['cpu']:.0f}/cpu-s" for m, run in runs.items()), flush=True)
@@ -128,12 +149,15 @@ def main() -> None:
             runs = [rep[m] for rep in repeats]
             cpu = statistics.median(run["cpu"] for run in runs)
             rate = statistics.median(run["actions"] / run["cpu"] for run in runs)
-            print(f"{m:<10}{cpu:>8.1f}{rate:>15.0f}{max(run['rss_mb'] for run in runs):>13.0f}")
-        for base in methods[1:]:
-            ratios = [(rep["ours"]["actions"] / rep["ours"]["cpu"]) / (rep[base]["actions"] / rep[base]["cpu"])
-                      for rep in repeats]
-            print(f"ours / {base:<9} actions per cpu-second: min {min(ratios):.2f}, "
-                  f"median {statistics.median(ratios):.2f}")
+            rss = max((run["rss_mb"] for run in runs if run["rss_mb"] is not None), default=float("nan"))
+            print(f"{m:<10}{cpu:>8.1f}{rate:>15.0f}{rss:>13.0f}")
+        for cpu, ours in (("cpu", "ours"), ("process_cpu", "command")):
+            for base in [m for m in methods if m not in ("ours", "command")]:
+                ratios = [(rep[ours]["actions"] / rep[ours][cpu]) / (rep[base]["actions"] / rep[base][cpu])
+                          for rep in repeats]
+                what = "work" if cpu == "cpu" else "whole process"
+                print(f"{ours} / {base:<9} actions per cpu-second ({what}): min {min(ratios):.2f}, "
+                      f"median {statistics.median(ratios):.2f}")
         print()
 
 

@@ -37,7 +37,8 @@ def _child(kind: str, out: str, fmt: str, batch: int) -> dict:
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
+    from mpi_data.loader.config import LoaderConfig
+    from mpi_data.loader.dataset import TripletLoader, TripletStream
     from mpi_data.shards.index import read_index
     from mpi_data.shards.read import read_shard
 

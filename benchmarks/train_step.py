@@ -210,7 +210,9 @@ def loader_rate(work: Path, batch: int, workers: int, batches: int) -> float:
     """Samples/s of TripletLoader at `batch` with `workers` workers, after its first batch."""
     from loader import make_dataset
 
-    from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
+    from mpi_data.loader.config import LoaderConfig
+
+    from mpi_data.loader.dataset import TripletLoader, TripletStream
 
     out = work / "build"
     n = batch * (batches + 1) * max(1, workers)

@@ -8,6 +8,10 @@ front, not a circle.
 from __future__ import annotations
 
 import ast
+import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "mpi_data"
@@ -114,3 +118,77 @@ def test_model_imports_nothing_from_train():
     upward = {m: sorted(t for t in ts if t.startswith("mpi_data.train"))
               for m, ts in graph.items() if m.startswith("mpi_data.model")}
     assert {m: ts for m, ts in upward.items() if ts} == {}
+
+
+# ---- what a command imports ------------------------------------------------------------------------------------------
+
+HEAVY = ("torch", "transformers", "ray", "matplotlib", "mujoco", "wandb", "metaworld", "tensorboard")
+"""Libraries that cost seconds to import: only a command that runs their code may import them."""
+
+_RUN_COMMANDS = """
+import json, sys
+import typer.main
+
+import cli
+
+HEAVY = set(sys.argv[1].split(","))
+commands = json.loads(sys.argv[2])
+
+
+def help_lines(group, prefix):
+    for name, sub in sorted(group.commands.items()):
+        yield [*prefix, name, "--help"]
+        if hasattr(sub, "commands"):
+            yield from help_lines(sub, [*prefix, name])
+
+
+if commands == "help":
+    commands = [["--version"], ["--help"], *help_lines(typer.main.get_command(cli.app), [])]
+report = []
+for args in commands:
+    try:
+        cli.app(args=args, prog_name="mpi-data")
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    heavy = sorted({m.split(".")[0] for m in sys.modules} & HEAVY)
+    report.append({"args": args, "exit": code, "heavy": heavy})
+print("REPORT " + json.dumps(report))
+"""
+
+
+def run_commands(commands, cwd: Path, script: str = _RUN_COMMANDS) -> list[dict]:
+    """Each command's exit status and the heavy libraries imported once it has run, all in one fresh process."""
+    res = subprocess.run([sys.executable, "-c", script, ",".join(HEAVY), json.dumps(commands)], cwd=cwd,
+                         capture_output=True, text=True, timeout=600,
+                         env={**os.environ, "PYTHONPATH": str(PACKAGE.parent)})
+    lines = [line for line in res.stdout.splitlines() if line.startswith("REPORT ")]
+    assert res.returncode == 0 and lines, res.stderr[-3000:]
+    return json.loads(lines[-1].removeprefix("REPORT "))
+
+
+def test_version_help_and_every_commands_help_import_no_heavy_library(tmp_path):
+    report = run_commands("help", tmp_path)
+    assert len(report) > 10 and {r["exit"] for r in report} == {0}, report
+    assert [r for r in report if r["heavy"]] == []
+
+
+def test_synth_ingest_manifest_only_validate_and_inspect_import_no_heavy_library(builds, synth, tmp_path):
+    build = builds()
+    commands = [["synth", str(tmp_path / "root"), "--num-videos", "2", "--seconds", "40", "--width", "320",
+                 "--height", "240"],
+                ["ingest", str(synth.root), str(tmp_path / "manifest"), "--manifest-only"],
+                ["validate", str(build)],
+                ["inspect", str(build), "--n", "4", "--out", str(tmp_path / "sheet.png")]]
+    report = run_commands(commands, tmp_path)
+    assert [r["exit"] for r in report] == [0, 0, 0, 0], report
+    assert (tmp_path / "root" / "synth_truth.json").is_file() and (tmp_path / "manifest" / "index.json").is_file()
+    assert (tmp_path / "sheet.png").stat().st_size > 0
+    assert [(r["args"][0], r["heavy"]) for r in report if r["heavy"]] == []
+
+
+def test_the_command_check_sees_a_heavy_import(tmp_path):
+    """The checks above can fail: a command run after torch was imported is reported with it."""
+    script = _RUN_COMMANDS.replace("import cli\n", "import cli\nimport torch\n")
+    report = run_commands([["--version"]], tmp_path, script)
+    assert report[0]["exit"] == 0 and report[0]["heavy"] == ["torch"]

@@ -1,17 +1,19 @@
 """Downstream evaluation of frozen encoders: behaviour cloning on Meta-World, as in the paper.
 
+config        MetaWorldConfig and BCConfig, the paper's tasks (pure pydantic)
 metaworld     headless rendering, MT1 start positions, scripted demonstrations and their cache, rollouts
 observations  encoder specs (state, pixels, random:RECIPE, checkpoint) -> features; the feature-API adapter
 bc            the behaviour-cloning policy head and its training
-runner        MetaWorldConfig, evaluate_metaworld: success rates with Wilson intervals, JSON / table / chart
+runner        evaluate_metaworld: success rates with Wilson intervals, JSON / table / chart
 report        the Markdown table and the bar chart
 
-Importing this package imports neither Meta-World nor MuJoCo; `evaluate_metaworld` does, after choosing
-headless rendering.
+Names are imported on first use (`mpi_data.lazy`): the configs import neither torch, Meta-World nor MuJoCo, and
+`evaluate_metaworld` imports the last two only after choosing headless rendering.
 """
 
-from mpi_data.eval.bc import BCConfig
-from mpi_data.eval.metaworld import PAPER_TASKS, RenderingUnavailable
-from mpi_data.eval.runner import MetaWorldConfig, evaluate_metaworld, wilson
+from mpi_data.lazy import attach
 
-__all__ = ["BCConfig", "MetaWorldConfig", "PAPER_TASKS", "RenderingUnavailable", "evaluate_metaworld", "wilson"]
+_NAMES = {"BCConfig": ".config", "MetaWorldConfig": ".config", "PAPER_TASKS": ".config",
+          "RenderingUnavailable": ".metaworld", "evaluate_metaworld": ".runner", "wilson": ".runner"}
+__getattr__, __dir__ = attach(__name__, _NAMES)
+__all__ = sorted(_NAMES)

@@ -9,21 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
 
-
-class BCConfig(BaseModel):
-    """How the policy head is built and trained."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    hidden: int = Field(256, ge=1, le=65536, description="width of each hidden layer (R3M: 256)")
-    layers: int = Field(2, ge=1, le=16, description="hidden layers (R3M: 2)")
-    steps: int = Field(2000, ge=1, le=10_000_000, description="Adam steps (R3M: 20000, scored at its best "
-                       "evaluation; here the last policy is scored)")
-    batch_size: int = Field(32, ge=1, le=1 << 20, description="samples per step (R3M: 32)")
-    lr: float = Field(1e-3, gt=0, le=1.0, description="Adam learning rate (R3M: 1e-3)")
+from mpi_data.eval.config import BCConfig
 
 
 class BCPolicy(nn.Module):

@@ -33,19 +33,16 @@ import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from mpi_data.errors import UserError
+from mpi_data.eval.config import PAPER_TASKS, Quality
 from mpi_data.io import write_bytes_atomic
 
 logger = logging.getLogger(__name__)
 
-PAPER_TASKS = ("assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "drawer-open-v3", "hammer-v3")
-"""The five Meta-World tasks of the paper's evaluation (the R3M suite), in their v3 versions."""
-POSITIONS = 50
-"""Start positions MT1 makes per task."""
 MAX_STEPS = 500
 """Meta-World's episode length (`max_path_length`): the most steps a scripted demonstration may take."""
 UPSIDE_DOWN = frozenset({"corner", "corner2", "corner3", "corner4"})
@@ -53,7 +50,6 @@ UPSIDE_DOWN = frozenset({"corner", "corner2", "corner3", "corner4"})
 PROPRIO = 4
 """Proprioception: the first entries of the state, hand position (x, y, z) and gripper opening."""
 CACHE_VERSION = 1
-Quality = Literal["fast", "full"]
 
 Action = np.ndarray
 Act = Callable[[np.ndarray | None, np.ndarray], np.ndarray]

@@ -21,19 +21,18 @@ import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import cv2
 import numpy as np
 import torch
 
+from mpi_data.eval.config import Features
 from mpi_data.eval.metaworld import PROPRIO, EvalError
 
 REFERENCE = ("state", "pixels")
 PIXELS_SIZE = 32
 ENCODE_BATCH = 64
 Encode = Callable[[np.ndarray], np.ndarray]
-Features = Literal["aggregate", "tokens"]
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ import io
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from mpi_data.eval.metaworld import POSITIONS
+from mpi_data.eval.config import POSITIONS
 from mpi_data.io import write_bytes_atomic
 
 if TYPE_CHECKING:

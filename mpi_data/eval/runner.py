@@ -47,16 +47,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from mpi_data.engines import run_tasks
-from mpi_data.eval.bc import BCConfig, train_bc
+from mpi_data.eval.bc import train_bc
+from mpi_data.eval.config import POSITIONS, MetaWorldConfig
 from mpi_data.eval.metaworld import (
-    PAPER_TASKS,
-    POSITIONS,
     Demo,
     EvalError,
-    Quality,
     TaskWorld,
     cache_folder,
     check_tasks,
@@ -64,7 +61,7 @@ from mpi_data.eval.metaworld import (
     metaworld_version,
     rollouts,
 )
-from mpi_data.eval.observations import Features, Observer, make_observer
+from mpi_data.eval.observations import Observer, make_observer
 from mpi_data.eval.stats import effective_rank, paired_difference
 from mpi_data.io import write_bytes_atomic
 
@@ -72,51 +69,6 @@ Progress = Callable[[str, int, int], None]
 """progress(phase, done, total), e.g. ('demos button-press-topdown-v3', 3, 25)."""
 JSON, TABLE, CHART = "metaworld.json", "metaworld.md", "metaworld.png"
 CONFIDENCE = 0.95
-
-
-class MetaWorldConfig(BaseModel):
-    """Everything that decides a Meta-World evaluation's numbers."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    tasks: tuple[str, ...] = Field(PAPER_TASKS, min_length=1, description="Meta-World v3 task names "
-                                   "(default: the paper's five)")
-    demos: int = Field(25, ge=1, le=POSITIONS - 1, description="scripted demonstrations per task, from start "
-                       "positions 0 .. demos-1")
-    episodes: int = Field(25, ge=1, le=POSITIONS - 1, description="evaluation episodes per task and seed, from the "
-                          "held-out start positions 50-episodes .. 49")
-    seeds: int = Field(3, ge=1, le=100, description="policies trained per task and encoder (seeds 0 .. seeds-1)")
-    camera: str = Field("corner", min_length=1, description="Meta-World camera the frames are rendered from")
-    image_size: int = Field(224, ge=16, le=1024, description="rendered frame side in pixels (the feature API's "
-                            "evaluation preprocessing then resizes and centre-crops them for the encoder)")
-    quality: Quality = Field("fast", description="rendering: fast (no shadows, no multisampling; about 7x less CPU "
-                             "in software) or full (Meta-World's scene as it is)")
-    horizon: int = Field(500, ge=1, le=500, description="evaluation episode length in steps (Meta-World: 500)")
-    benchmark_seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of MT1's 50 start positions per task: 0 "
-                                "for reported results; tune any setting (BC steps, learning rate, feature layer) on "
-                                "another seed, whose positions are all different, never on 0")
-    features: Features = Field("aggregate", description="what a frozen encoder gives the policy: aggregate (ṽ, "
-                               "the paper's downstream representation) or tokens (its fused patch tokens, "
-                               "flattened); state and pixels have their own")
-    bc: BCConfig = Field(default_factory=BCConfig, description="policy head and its training")
-    device: str = Field("cpu", min_length=1, description="torch device of the frozen encoders")
-
-    @field_validator("tasks", mode="before")
-    @classmethod
-    def _listed(cls, v):
-        if isinstance(v, str):
-            v = [t for t in v.split(",") if t]
-        return v
-
-    @model_validator(mode="after")
-    def _held_out(self) -> MetaWorldConfig:
-        if self.demos + self.episodes > POSITIONS:
-            raise ValueError(f"demos ({self.demos}) + episodes ({self.episodes}) > {POSITIONS}: Meta-World makes "
-                             f"{POSITIONS} start positions per task and evaluation positions must be held out")
-        twice = sorted({t for t in self.tasks if self.tasks.count(t) > 1})
-        if twice:
-            raise ValueError(f"task(s) {twice} listed more than once")
-        return self
 
 
 def wilson(successes: int, trials: int, confidence: float = CONFIDENCE) -> tuple[float, float]:

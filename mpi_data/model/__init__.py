@@ -19,13 +19,14 @@ official    arch "official", the official code's network (the released weights' 
 On top:
 api         build_model (either arch), load_model, load_encoder (the frozen encoder of any checkpoint), load_mpi
             (the official code's loader and get_representations, for code written for it)
+
+Names are imported on first use (`mpi_data.lazy`): `ModelConfig` and the presets do not import torch.
 """
 
-from .api import build_model, load_encoder, load_model, load_mpi
-from .checkpoint import save_checkpoint
-from .config import ModelConfig, mpi_base, mpi_small, mpi_tiny
-from .official import OfficialMPI
-from .paper import Encoder, PaperMPI
+from mpi_data.lazy import attach
 
-__all__ = ["Encoder", "ModelConfig", "OfficialMPI", "PaperMPI", "build_model", "load_encoder", "load_model",
-           "load_mpi", "mpi_base", "mpi_small", "mpi_tiny", "save_checkpoint"]
+_NAMES = {"build_model": ".api", "load_encoder": ".api", "load_model": ".api", "load_mpi": ".api",
+          "save_checkpoint": ".checkpoint", "ModelConfig": ".config", "mpi_base": ".config", "mpi_small": ".config",
+          "mpi_tiny": ".config", "OfficialMPI": ".official", "Encoder": ".paper", "PaperMPI": ".paper"}
+__getattr__, __dir__ = attach(__name__, _NAMES)
+__all__ = sorted(_NAMES)

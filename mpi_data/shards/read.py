@@ -20,11 +20,10 @@ from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-import webdataset as wds
 
 from mpi_data.records import FRAME_SLOTS, TripletRecord
 from mpi_data.shards.index import CorruptShard, ShardEntry, shard_path
-from mpi_data.shards.tables import image_column
+from mpi_data.shards.tables import image_column, read_table
 from mpi_data.storage import describe
 
 READ_CHUNK = 1 << 20
@@ -218,7 +217,7 @@ def read_parquet_shard(source: Path | bytes | bytearray) -> list[tuple[TripletRe
     """Records and image bytes of one Parquet shard, from its path or its bytes (see `read_shard`)."""
     out = []
     in_memory = isinstance(source, (bytes, bytearray))
-    for row in pq.read_table(pa.BufferReader(source) if in_memory else source).to_pylist():
+    for row in read_table(pa.BufferReader(source) if in_memory else source).to_pylist():
         images = {slot: row.pop(image_column(slot))["bytes"] for slot in FRAME_SLOTS}
         out.append((TripletRecord.model_validate(row), images))
     return out
@@ -244,6 +243,8 @@ def iter_wds(path: Path):
 
     No node or worker splitting: the caller decides who reads which shard (see `mpi_data.loader.plan`).
     """
+    import webdataset as wds  # here, not at the top: webdataset imports torch whenever torch is installed
+
     ds = wds.WebDataset(str(path), shardshuffle=False, empty_check=False, nodesplitter=None, workersplitter=None)
     return iter(ds)
 

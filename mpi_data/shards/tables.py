@@ -117,6 +117,14 @@ class ParquetRecordWriter:
         self._tmp.unlink(missing_ok=True)
 
 
+def read_table(source, columns: list[str] | None = None, filesystem=None) -> pa.Table:
+    """One Parquet file (a path, a buffer, or a path on `filesystem`) as a table: what `pq.read_table` gives for one
+    file, read through `pq.ParquetFile`. `pq.read_table` goes through `pyarrow.dataset`, whose import pulls in
+    pandas: about 2 s of CPU that a command reading a manifest would pay before its first byte."""
+    with pq.ParquetFile(source, filesystem=filesystem) as pf:
+        return pf.read(columns=columns)
+
+
 def read_records(path: Path, model: type[BaseModel], batch_size: int = 10_000) -> Iterator[BaseModel]:
     """Stream the rows of a Parquet file written by `ParquetRecordWriter` back as validated models."""
     pf = pq.ParquetFile(path)

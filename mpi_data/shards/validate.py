@@ -44,6 +44,7 @@ from mpi_data.shards.index import (
 )
 from mpi_data.shards.read import iter_tar_samples
 from mpi_data.shards.shardlists import SUFFIX, shard_list_name, shard_lists
+from mpi_data.shards.tables import read_table
 from mpi_data.storage import arrow, describe, location
 
 CHECKS = ("index", "files", "schema", "images", "boxes", "ids", "formats", "manifest")
@@ -73,7 +74,7 @@ def _read_shard(report: Report, data: bytes, entry: ShardEntry):
     name = entry.file
     if entry.format == "parquet":
         try:
-            table = pq.read_table(pa.BufferReader(data))
+            table = read_table(pa.BufferReader(data))
         except Exception as e:  # noqa: BLE001 - any reader failure is a finding
             report.fail("files", f"{name}: unreadable Parquet: {e}")
             return None
@@ -325,7 +326,7 @@ def _check_manifest(report: Report, root, by_format: dict, totals: Totals) -> No
     report.checked["manifest"] += 1
     try:
         path, fs = arrow(root / "manifest.parquet")
-        manifest = [TripletRecord.model_validate(r) for r in pq.read_table(path, filesystem=fs).to_pylist()]
+        manifest = [TripletRecord.model_validate(r) for r in read_table(path, filesystem=fs).to_pylist()]
         path, fs = arrow(root / "rejects.parquet")
         rejected = pq.read_metadata(path, filesystem=fs).num_rows
     except Exception as e:  # noqa: BLE001

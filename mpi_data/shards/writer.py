@@ -19,7 +19,6 @@ from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-import webdataset as wds
 
 from mpi_data.io import commit, temp_path
 from mpi_data.records import FRAME_SLOTS, TripletRecord
@@ -88,6 +87,8 @@ def write_parquet_shard(out: Path, rel: str, split: str, samples: Sequence[Sampl
 
 
 def write_wds_shard(out: Path, rel: str, split: str, samples: Sequence[Sample]) -> ShardInfo:
+    import webdataset as wds  # here, not at the top: webdataset imports torch whenever torch is installed
+
     path = Path(out) / rel
     tmp = temp_path(path)
     with open(tmp, "wb") as f:

@@ -1,12 +1,12 @@
-"""Configuration of the synthetic Ego4D-format generator."""
+"""Configuration of the synthetic worlds: `SynthConfig` (the hand world) and `RobotWorldConfig` (Meta-World episodes),
+pure pydantic, so that a command's help and a config check import neither numpy, OpenCV, PyAV nor MuJoCo."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
-
-from mpi_data.synth.barcode import MAX_VALUE
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 X264_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow")
 MIN_GOP = 45 + 10 + 10 + 2  # an action with the shortest spacing (pre_45 .. post_frame) must fit in a GOP
@@ -68,6 +68,8 @@ class SynthConfig(BaseModel):
             )
         if self.preset not in X264_PRESETS:
             raise ValueError(f"preset {self.preset!r} is not a libx264 preset: {', '.join(X264_PRESETS)}")
+        from mpi_data.synth.barcode import MAX_VALUE
+
         if self.num_frames > MAX_VALUE + 1:
             raise ValueError(
                 f"video of {self.num_frames} frames: the 16-bit barcode holds frame indices up to {MAX_VALUE}"
@@ -76,3 +78,70 @@ class SynthConfig(BaseModel):
 
         check_capacity(self)
         return self
+
+
+# ---- the robot world -----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TaskSpec:
+    body: str  # the task object's body in Meta-World's scene
+    verb: str
+    noun: str
+    verbs: str  # third person: "#C C opens the door"
+
+
+TASKS: dict[str, TaskSpec] = {
+    "door-open-v3": TaskSpec("door_link", "open", "door", "opens"),
+    "button-press-v3": TaskSpec("button", "press", "button", "presses"),
+    "faucet-open-v3": TaskSpec("faucet_link2", "turn", "faucet", "turns"),
+    "coffee-push-v3": TaskSpec("obj", "push", "mug", "pushes"),
+    "pick-place-v3": TaskSpec("obj", "pick", "puck", "picks"),
+    "push-v3": TaskSpec("obj", "push", "puck", "pushes"),
+    "sweep-into-v3": TaskSpec("obj", "sweep", "block", "sweeps"),
+    "peg-insert-side-v3": TaskSpec("peg", "insert", "peg", "inserts"),
+    "dial-turn-v3": TaskSpec("dial", "turn", "dial", "turns"),
+    "stick-push-v3": TaskSpec("stick", "push", "stick", "pushes"),
+    "basketball-v3": TaskSpec("bsktball", "pick", "ball", "picks"),
+}
+"""The robot world's tasks: each one's object, and the words of its narration. None is an evaluation task."""
+
+
+class RobotWorldConfig(BaseModel):
+    """What `write_robot_world` writes: an Ego4D-layout root of Meta-World interaction episodes."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    root: Path = Field(description="output root (laid out like the Ego4D CLI writes it)")
+    tasks: tuple[str, ...] = Field(tuple(TASKS), min_length=1, description="Meta-World v3 tasks to record "
+                                   "(default: all of the robot world's, none of them an evaluation task)")
+    episodes: int = Field(20, ge=1, le=50, description="episodes per task, from MT1 start positions 0 .. episodes-1")
+    noise: float = Field(0.1, ge=0.0, le=1.0, description="standard deviation of the Gaussian noise added to each "
+                         "scripted action (actions are clipped to [-1, 1])")
+    seed: int = Field(0, ge=0, description="seed of the action noise and of MT1's start positions")
+    camera: str = Field("corner", min_length=1, description="Meta-World camera (the evaluation's default)")
+    size: int = Field(224, ge=32, le=1024, description="frame side in pixels (even)")
+    pre_steps: int = Field(15, ge=1, le=100, description="steps between pre_frame and the contact (pnr_frame)")
+    tail_steps: int = Field(5, ge=0, le=100, description="steps recorded after success, past post_frame")
+
+    @field_validator("tasks", mode="before")
+    @classmethod
+    def _listed(cls, v):
+        return tuple(t for t in v.split(",") if t) if isinstance(v, str) else v
+
+    @field_validator("tasks")
+    @classmethod
+    def _known_and_held_out(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        from mpi_data.eval.config import PAPER_TASKS
+
+        unknown = [t for t in v if t not in TASKS]
+        if unknown:
+            raise ValueError(f"task(s) {unknown} are not in the robot world; its tasks are {sorted(TASKS)}")
+        assert not set(TASKS) & set(PAPER_TASKS), "the robot world must not hold an evaluation task"
+        return v
+
+    @field_validator("size")
+    @classmethod
+    def _even(cls, v: int) -> int:
+        if v % 2:
+            raise ValueError(f"size {v} must be even (yuv420p video)")
+        return v

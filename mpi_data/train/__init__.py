@@ -7,11 +7,14 @@ ablate  ablate(shards, grid, run_root): one run per row of pipelines/ablations.t
 plot    the loss-curve PNG, drawn with OpenCV
 
 `probe` and `ablate` are imported from their modules (`from mpi_data.train.probe import probe`), so that the
-package attributes keep naming the modules.
+package attributes keep naming the modules. Names are imported on first use (`mpi_data.lazy`): the config alone
+does not import torch.
 """
 
-from mpi_data.train.config import ABLATIONS, TrainConfig, apply_ablation, load_train_config
-from mpi_data.train.loop import Schedule, TrainResult, lr_at, train
+from mpi_data.lazy import attach
 
-__all__ = ["ABLATIONS", "Schedule", "TrainConfig", "TrainResult", "apply_ablation", "load_train_config", "lr_at",
-           "train"]
+_NAMES = {"ABLATIONS": ".config", "TrainConfig": ".config", "apply_ablation": ".config",
+          "load_train_config": ".config", "Schedule": ".loop", "TrainResult": ".loop", "lr_at": ".loop",
+          "train": ".loop"}
+__getattr__, __dir__ = attach(__name__, _NAMES)
+__all__ = sorted(_NAMES)

@@ -38,7 +38,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from mpi_data.config import load_config
-from mpi_data.eval.runner import MetaWorldConfig
+from mpi_data.eval.config import MetaWorldConfig
 from mpi_data.io import write_text_atomic
 from mpi_data.train.config import ABLATIONS, TrainConfig, TrainError, apply_ablation, load_train_config
 from mpi_data.train.loop import LAST, LOSS_TERMS, METRICS, OnStep, read_metrics, train
@@ -258,9 +258,9 @@ def _with_seed(cfg: TrainConfig, seed: int | None) -> TrainConfig:
 
 def _has_auto_captions(shards: Path) -> bool:
     """Whether any record of the build carries an auto caption (from `mpi-data autolabel`)."""
-    import pyarrow.parquet as pq
+    from mpi_data.shards.tables import read_table
 
-    text = pq.read_table(Path(shards) / "manifest.parquet", columns=["text"]).column("text")
+    text = read_table(Path(shards) / "manifest.parquet", columns=["text"]).column("text")
     return text.combine_chunks().field("auto_caption").null_count < len(text)
 
 

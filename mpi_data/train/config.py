@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from mpi_data.config import ConfigError, load_config, validated
 from mpi_data.errors import UserError
-from mpi_data.loader.dataset import LoaderConfig
+from mpi_data.loader.config import LoaderConfig
 from mpi_data.model.config import ModelConfig, mpi_base, mpi_small, mpi_tiny
 from mpi_data.train.retention import Retention
 

@@ -22,7 +22,9 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
+from mpi_data.loader.config import LoaderConfig
+
+from mpi_data.loader.dataset import TripletLoader, TripletStream
 from mpi_data.model.losses import detection_loss, normalize_patches, patch_mse, patchify
 from mpi_data.train.config import TrainError
 

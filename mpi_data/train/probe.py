@@ -30,7 +30,9 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
-from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
+from mpi_data.loader.config import LoaderConfig
+
+from mpi_data.loader.dataset import TripletLoader, TripletStream
 from mpi_data.model import Encoder, load_encoder
 from mpi_data.model.losses import box_cxcywh_to_xyxy
 from mpi_data.shards.index import read_index

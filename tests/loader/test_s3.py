@@ -9,7 +9,8 @@ import torch
 from typer.testing import CliRunner
 
 from cli import app
-from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
+from mpi_data.loader.config import LoaderConfig
+from mpi_data.loader.dataset import TripletLoader, TripletStream
 from mpi_data.loader.plan import list_shards, sample_ids
 from tests.s3 import upload_folder
 

@@ -11,7 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from mpi_data.loader.dataset import LoaderConfig, TripletLoader, TripletStream
+from mpi_data.loader.config import LoaderConfig
+
+from mpi_data.loader.dataset import TripletLoader, TripletStream
 from mpi_data.shards.index import BadIndex, CorruptShard
 from mpi_data.shards.tables import write_records
 from mpi_data.shards.writer import parquet_name, wds_name, write_parquet_shard, write_wds_shard

@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from mpi_data.eval.metaworld import PAPER_TASKS
+from mpi_data.eval.config import PAPER_TASKS
 from mpi_data.ingest import ingest
 from mpi_data.records import IngestConfig, Recipe
 from mpi_data.shards.validate import validate

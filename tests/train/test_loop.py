@@ -10,7 +10,9 @@ import cv2
 import pytest
 import torch
 
-from mpi_data.loader.dataset import LoaderConfig, TripletStream
+from mpi_data.loader.config import LoaderConfig
+
+from mpi_data.loader.dataset import TripletStream
 from mpi_data.model import load_encoder
 from mpi_data.train.config import TrainError, apply_ablation, load_train_config
 from mpi_data.train.loop import (

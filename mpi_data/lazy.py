@@ -1,0 +1,36 @@
+"""Package fronts that import a name's module only when the name is first used.
+
+A package's `__init__` lists its public names and the submodule each lives in; `attach` returns the module-level
+`__getattr__` and `__dir__` that import that submodule on first access (PEP 562). So `from mpi_data.train import
+TrainConfig` costs pydantic, while `from mpi_data.train import train` costs torch: a command pays only for the
+libraries of the code it runs. Ours rather than the `lazy_loader` package: that one also needs a `.pyi` stub per
+package for static checkers, and these fronts are a dict each.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from collections.abc import Callable
+
+
+def attach(package: str, names: dict[str, str]) -> tuple[Callable[[str], object], Callable[[], list[str]]]:
+    """`__getattr__, __dir__` for `package` whose public `names` map to their submodules (relative, e.g. '.loop').
+
+    A name may not be the name of a submodule: importing that submodule would bind the module over the name.
+    """
+    clash = sorted(set(names) & {module.lstrip(".") for module in names.values()})
+    if clash:
+        raise ValueError(f"{package}: public name(s) {clash} are also submodule names")
+
+    def __getattr__(name: str) -> object:
+        if name not in names:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        value = getattr(importlib.import_module(names[name], package), name)
+        setattr(sys.modules[package], name, value)  # later uses are plain attribute reads
+        return value
+
+    def __dir__() -> list[str]:
+        return sorted(names)
+
+    return __getattr__, __dir__
