@@ -10,17 +10,25 @@ processes are killed, Ray's outstanding tasks are cancelled).
 Errors, the same on both engines: an exception raised by `fn` becomes `TaskFailed`, whose message names the job
 (`<what> of <name(job)> failed: <the exception's repr>`), chained to the exception itself. On the local engine an
 `OSError` of `fn` is raised as itself instead (a failed write: the caller names the path it could not write). A pool
-process that dies (killed, out of memory) is `TaskFailed` too; a Ray worker that dies is rerun by Ray
-(`ray_engine.TASK_RETRIES`), and past that is `TaskFailed` naming the job, `... failed on the cluster: <Ray's first
-line>`. Ray itself (`ray_engine.RayUnavailable`: not installed, a cluster that refuses this client) is raised as is.
+process that dies is `TaskFailed` too, saying how (`_death`: killed by a signal, or a script without a main guard);
+a Ray worker that dies is rerun by Ray (`ray_engine.TASK_RETRIES`), and past that is `TaskFailed` naming the job,
+`... failed on the cluster: <Ray's first line>`. Ray itself (`ray_engine.RayUnavailable`: not installed, a cluster
+that refuses this client) is raised as is.
+
+No worker outlives the run: a stopped run returns only once every pool process is gone, and a pool process dies
+with the process that started the run, even when that one is killed outright (SIGKILL leaves it no time to stop
+anything): each worker watches the caller and ends with it (`_exit_with`), and the fork server then ends with its
+last worker.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import select
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -97,7 +105,7 @@ def _run_pool(fn: Callable[[J], R], jobs: list[J], on_result: Callable[[J, R], N
     ctx = get_context("forkserver")  # workers fork from a clean server with the modules already imported
     ctx.set_forkserver_preload(preload)
     pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init,
-                               initargs=(dict(os.environ),))
+                               initargs=(dict(os.environ), os.getpid()))
     try:
         with _deferred_sigint():  # workers start during the submits: stop only once all are known
             futures = {pool.submit(fn, job): job for job in jobs}
@@ -106,12 +114,28 @@ def _run_pool(fn: Callable[[J], R], jobs: list[J], on_result: Callable[[J, R], N
             try:
                 result = _outcome(fut.result, job, failed)
             except BrokenProcessPool as e:  # which job's process died is not known: every job in flight reports it
-                raise TaskFailed(f"{what} failed: a worker process died (killed, or out of memory)") from e
+                raise TaskFailed(f"{what} failed: {_death(pool)}") from e
             on_result(job, result)
         pool.shutdown()
     except BaseException:
         _stop(pool)  # an error or Ctrl-C: no worker goes on running
         raise
+
+
+def _death(pool: ProcessPoolExecutor) -> str:
+    """Why a pool process died, from the exit codes of the pool's processes (the executor's `_processes`, read
+    defensively: a CPython detail). A signal is a kill (the kernel's out-of-memory killer sends SIGKILL); a status
+    of its own is an error raised before the task could start, which in practice is a script that starts the run
+    outside `if __name__ == "__main__":`, so every worker, importing the script again, starts a pool of its own."""
+    codes = [p.exitcode for p in (getattr(pool, "_processes", None) or {}).values()]
+    died = [c for c in codes if c not in (None, 0, -signal.SIGTERM)]  # SIGTERM: the pool stopping the others
+    if any(c > 0 for c in died):
+        return (f"a worker process exited with status {max(died)} before its task ran (its error is printed above); "
+                "a script that starts this run must do so under `if __name__ == \"__main__\":`, since every worker "
+                "process imports the script again")
+    if died:
+        return f"a worker process was killed by {signal.Signals(-died[0]).name} (killed, or out of memory)"
+    return "a worker process died (killed, or out of memory)"
 
 
 def _outcome(get: Callable[[], R], job: J, failed: Callable[[J, BaseException], TaskFailed]) -> R:
@@ -141,21 +165,71 @@ def _deferred_sigint() -> Iterator[None]:
         raise KeyboardInterrupt
 
 
+STOP_GRACE_S = 2.0
+"""How long a stopped worker has to end on SIGTERM before it gets SIGKILL."""
+
+
 def _stop(pool: ProcessPoolExecutor) -> None:
-    """Cancel what has not started and kill the workers now (what they were writing should be a temporary file)."""
+    """Cancel what has not started and end the workers now (what they were writing should be a temporary file):
+    SIGTERM, then SIGKILL for any still there after `STOP_GRACE_S` (one in uninterruptible disk sleep under load).
+    Returns when every worker has ended."""
     procs = list((pool._processes or {}).values())
     pool.shutdown(wait=False, cancel_futures=True)
     for proc in procs:
         proc.terminate()
+    deadline = time.monotonic() + STOP_GRACE_S
     for proc in procs:
-        proc.join(timeout=2)
+        proc.join(timeout=max(0.0, deadline - time.monotonic()))
+    for proc in procs:
+        if proc.exitcode is None:
+            proc.kill()
+            proc.join()
 
 
-def _worker_init(environ: dict[str, str]) -> None:
+def _worker_init(environ: dict[str, str], caller: int) -> None:
     """A worker forks from the fork server, which keeps the environment of the moment it started: take the
-    parent's of now (object-store credentials and endpoints set since then, for instance)."""
+    parent's of now (object-store credentials and endpoints set since then, for instance). End with `caller`, the
+    process running the pool (`_exit_with`)."""
     global _IN_POOL_WORKER
     _IN_POOL_WORKER = True
     os.environ.clear()
     os.environ.update(environ)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the pool
+    _exit_with(caller)
+
+
+EXIT_POLL_S = 0.5
+"""Where a process cannot be waited on through a pidfd: how often a worker looks whether its caller is there."""
+
+
+def _exit_with(caller: int) -> None:
+    """End this process as soon as process `caller` has ended, however it ended (SIGKILL included), at once if it
+    already has. A daemon thread waits on a pidfd of `caller` (Linux 5.3 and newer; elsewhere it polls every
+    `EXIT_POLL_S`). The fork server cannot do this for its workers: each worker holds the pipe whose end tells the
+    fork server its clients are gone, so the fork server outlives the caller as long as any worker does."""
+    try:
+        fd = os.pidfd_open(caller)
+    except ProcessLookupError:
+        os._exit(1)
+    except (AttributeError, OSError):  # no pidfd here
+        fd = None
+
+    def wait() -> None:
+        if fd is not None:
+            select.select([fd], [], [])
+        else:
+            while _alive(caller):
+                time.sleep(EXIT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=wait, name=f"exit-with-{caller}", daemon=True).start()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, owned by another user
+        return True
+    return True

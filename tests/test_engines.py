@@ -1,10 +1,16 @@
 """`engines.run_tasks` by itself, on the local pool and on Ray: every result arrives and is handed over in the caller,
 a task that raises is one `TaskFailed` naming its job, an OSError stays itself, one worker runs in this process, an
-error stops the other workers at once. The task functions are module-level, so workers can import them."""
+error stops the other workers at once, a worker that dies says how. The task functions are module-level, so
+workers can import them."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import subprocess
+import sys
+import textwrap
 import time
 
 import pytest
@@ -34,6 +40,13 @@ def fail_first_then_sleep(x: int) -> None:
         time.sleep(0.5)  # the others have started
         raise ValueError("first")
     time.sleep(60)
+
+
+def kill_second(x: int) -> int:
+    if x == 2:
+        os.kill(os.getpid(), signal.SIGKILL)  # as the out-of-memory killer does
+    time.sleep(5)
+    return x
 
 
 def collect(fn, jobs, **kwargs) -> list[tuple[int, tuple, int]]:
@@ -78,6 +91,75 @@ def test_an_error_stops_the_other_workers_at_once():
     with pytest.raises(TaskFailed, match="of job-0 failed: ValueError"):
         collect(fail_first_then_sleep, [0, 1, 2], workers=2)
     assert time.monotonic() - start < 30  # the sleeping workers were killed, not waited for
+
+
+def test_a_killed_worker_is_task_failed_naming_the_signal():
+    with pytest.raises(TaskFailed, match=r"^squaring failed: a worker process was killed by SIGKILL \(killed, or out "
+                       r"of memory\)$"):
+        collect(kill_second, [1, 2, 3], workers=2)
+
+
+def test_a_script_without_a_main_guard_is_told_to_add_one(tmp_path):
+    script = tmp_path / "no_guard.py"
+    script.write_text(textwrap.dedent("""\
+        from mpi_data.engines import run_tasks
+
+
+        def square(x):
+            return x * x
+
+
+        run_tasks(square, [1, 2, 3], lambda job, result: print(result), workers=2)
+        """))
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120,
+                         cwd=tmp_path)
+    assert run.returncode == 1
+    last = run.stderr.strip().splitlines()[-1]
+    assert last.startswith("mpi_data.engines.TaskFailed: task failed: a worker process exited with status 1 ")
+    assert 'under `if __name__ == "__main__":`' in last
+
+
+def test_no_worker_survives_its_parent_killed_outright(tmp_path):
+    """A script that runs a pool of long tasks (as benchmarks/downstream.py does) is killed with SIGKILL, which leaves
+    it no time to stop anything: its fork server and every worker end by themselves."""
+    import psutil
+
+    script = tmp_path / "long_tasks.py"
+    script.write_text(textwrap.dedent("""\
+        import time
+
+        from mpi_data.engines import run_tasks
+
+
+        def spin(x):
+            end = time.time() + 600
+            while time.time() < end:
+                pass
+
+
+        if __name__ == "__main__":
+            run_tasks(spin, [1, 2, 3], lambda job, result: None, workers=2)
+        """))
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path)
+    family: list[psutil.Process] = []
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline:
+            with contextlib.suppress(psutil.Error):
+                family = psutil.Process(parent.pid).children(recursive=True)
+                servers = [p for p in family if "forkserver" in " ".join(p.cmdline())]
+                if servers and len(servers[0].children()) == 2:
+                    break
+            time.sleep(0.05)
+        assert len(family) >= 3, "the fork server and its two workers are running"
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        _, alive = psutil.wait_procs(family, timeout=30)  # a hang guard: they end within a second here
+        assert [p.pid for p in alive if p.status() != psutil.STATUS_ZOMBIE] == []
+    finally:
+        for p in [*family, psutil.Process(parent.pid) if parent.poll() is None else None]:
+            with contextlib.suppress(psutil.Error, AttributeError):
+                p.kill()
 
 
 def test_no_jobs_start_nothing():

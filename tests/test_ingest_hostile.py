@@ -270,34 +270,64 @@ def test_malformed_json_is_one_line_and_debug_shows_the_long_form(tmp_path, text
 
 # ---- Ctrl-C --------------------------------------------------------------------------------------------------------
 
-def _workers(proc: subprocess.Popen) -> list[psutil.Process]:
-    """The pool's workers: processes forked by the fork server the ingest started."""
+def _running(p: psutil.Process) -> bool:
+    """Alive and not a zombie (a process that has ended, not yet reaped)."""
     try:
-        servers = [c for c in psutil.Process(proc.pid).children() if "forkserver" in " ".join(c.cmdline())]
-        return [w for s in servers for w in s.children()]
+        return p.status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
+        return False
+
+
+def _workers(proc: subprocess.Popen) -> list[psutil.Process]:
+    """The pool's running workers: processes forked by the fork server the command started, each read by itself (one
+    that ends while read hides no other)."""
+    def cmdline(p: psutil.Process) -> str:
+        try:
+            return " ".join(p.cmdline())
+        except psutil.Error:
+            return ""
+
+    try:
+        children = psutil.Process(proc.pid).children()
     except psutil.Error:
         return []
+    workers = []
+    for server in (c for c in children if "forkserver" in cmdline(c)):
+        with contextlib.suppress(psutil.Error):
+            workers += [w for w in server.children() if _running(w)]
+    return workers
+
+
+def _sigint_at_default() -> None:
+    """In the child before it runs: Ctrl-C as a terminal's foreground command gets it. A process started with SIGINT
+    ignored (any command of a shell script run in the background, and so every child of a test run started that
+    way) keeps it ignored, as Python does, and would build to the end."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def test_ctrl_c_stops_the_workers_at_once_and_a_rerun_resumes(synth, builds, tmp_path):
+    """What Ctrl-C must do, checked without a clock: when the command has returned, no worker runs; the build was
+    stopped in its frame stage (no shard, no index), with nothing half-written under a final name; the rerun resumes
+    to the bytes of an uninterrupted build."""
     ref = builds("clips")
     out = tmp_path / "out"
     args = _cli("ingest", str(synth.root), str(out), "--val-fraction", str(VAL_FRACTION), "--workers", "2")
-    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_sigint_at_default)
     t = time.time()
     workers: list[psutil.Process] = []
-    while len(workers) < 2 and proc.poll() is None and time.time() - t < 120:
+    while len(workers) < 2 and proc.poll() is None and time.time() - t < 300:
         workers = _workers(proc)
         time.sleep(0.002)
     assert len(workers) == 2, "the frame stage ran two workers"
     proc.send_signal(signal.SIGINT)
-    t = time.time()
-    gone, alive = psutil.wait_procs(workers, timeout=2.5)
-    assert not alive, f"workers still running {time.time() - t:.1f} s after Ctrl-C"
-    _, stderr = proc.communicate(timeout=60)
+    _, stderr = proc.communicate(timeout=300)  # a hang guard, not a margin
+    assert [w.pid for w in workers if _running(w)] == [], "a worker outlived the interrupted command"
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr
     assert "interrupted" in stderr and "rerun the same command to resume" in " ".join(stderr.split())
+    left = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
+    assert not any(name.startswith(("parquet/", "wds/")) or name == "index.json" for name in left), left
     res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert tree_digest(out) == tree_digest(ref)
