@@ -139,9 +139,9 @@ def ingest(
     if engine == "local" and ray_address:
         raise IngestError(f"--ray-address {ray_address}: a setting of --engine ray")
     if engine == "ray":
-        from mpi_data.ray_engine import import_ray
+        from mpi_data.ray_engine import preflight
 
-        import_ray()  # RayUnavailable, with the line to print, before anything is written
+        preflight(ray_address)  # RayUnavailable, with the line to print, before anything is written
     progress = progress or (lambda phase, done, total: None)
     _check_arguments(recipe, workers)
     files, notes = annotation_files(recipe)

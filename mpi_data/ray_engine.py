@@ -44,6 +44,52 @@ def import_ray():
     return ray
 
 
+CONNECT_TIMEOUT_S = 5.0
+"""How long `check_address` gives a cluster's head node to answer."""
+GCS_PROBE = "/ray.rpc.NodeInfoGcsService/GetClusterId"
+"""A call every Ray GCS answers (the cluster's id), sent with an empty request."""
+
+
+def preflight(address: str | None) -> None:
+    """What a run on Ray checks before it writes anything: Ray importable (`import_ray`) and, for a cluster address,
+    a Ray head node answering there (`check_address`); `RayUnavailable` with the line to print otherwise."""
+    import_ray()
+    check_address(address)
+
+
+def check_address(address: str | None) -> None:
+    """`RayUnavailable` within about `CONNECT_TIMEOUT_S` when no Ray head node answers at `address` (host:port),
+    where Ray itself would wait out its GCS timeouts (minutes) or blame a missing token.
+
+    A TCP connection alone proves nothing (a proxy or a firewall may take any), so the check makes one gRPC call
+    that the head node's GCS answers (`GCS_PROBE`): an answer, or a refusal of this client's token (a cluster is
+    there; `connected` then says what to fix), passes. A local Ray (None), `auto`, a Ray client address
+    (ray://...), an address without a port, and a cluster reached over TLS (RAY_USE_TLS) are left to Ray."""
+    if address is None or address.startswith("ray://") or os.environ.get("RAY_USE_TLS", "0").strip() not in ("", "0"):
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        return
+    import grpc  # Ray's own dependency
+
+    with grpc.insecure_channel(address) as channel:
+        try:
+            channel.unary_unary(GCS_PROBE)(b"", timeout=CONNECT_TIMEOUT_S)
+            return
+        except grpc.RpcError as e:
+            code, details = e.code(), (e.details() or "").strip()
+    if code == grpc.StatusCode.UNAUTHENTICATED:
+        return
+    if code == grpc.StatusCode.DEADLINE_EXCEEDED:
+        why = f"nothing answered within {CONNECT_TIMEOUT_S:g} s"
+    elif code == grpc.StatusCode.UNAVAILABLE:
+        why = "nothing listens there" if "refused" in details.lower() else f"it cannot be reached ({details[:120]})"
+    else:
+        why = f"what answers there is not a Ray head node ({code.name}: {details[:120]})"
+    raise RayUnavailable(f"no Ray cluster at {address}: {why}; give the head node's address (host:port of `ray start "
+                         "--head`), or leave --ray-address out to start a local Ray")
+
+
 def _has_token() -> bool:
     """Whether Ray finds a token for this process where it looks (the token itself is never read into our code)."""
     if os.environ.get("RAY_AUTH_TOKEN", "").strip():
@@ -78,7 +124,8 @@ def refusal(address: str | None, ray_message: str) -> str:
 @contextlib.contextmanager
 def connected(address: str | None) -> Iterator:
     """Ray, connected to the cluster at `address` (host:port, `auto`), or to a local Ray started now (None) and
-    stopped after. A process already connected (a notebook, a test) keeps its connection.
+    stopped after. A process already connected (a notebook, a test) keeps its connection. An address where nothing
+    listens is `RayUnavailable` at once (`check_address`).
 
     Authentication is Ray's own: a local Ray makes its token (in ~/.ray/auth_token) when there is none; a cluster
     needs the token it was started with, or RAY_AUTH_MODE=disabled on both sides. A refusal raises
@@ -90,6 +137,7 @@ def connected(address: str | None) -> Iterator:
     from ray.exceptions import AuthenticationError
 
     kwargs = {"include_dashboard": False} if address is None else {}
+    check_address(address)
     try:
         ray.init(address=address or "local", logging_level=logging.WARNING, log_to_driver=False, **kwargs)
     except AuthenticationError as e:

@@ -1,20 +1,25 @@
 """Ray's token authentication (on by default since Ray 2.61) through `--engine ray`: a local Ray on a machine with no
 ~/.ray, a token cluster reached with the token from Ray's own file or RAY_AUTH_TOKEN, a cluster started with
-RAY_AUTH_MODE=disabled reached when the user says so, and every mismatch as one line naming its fix. The commands
-run as their own processes, each with the environment a user would have, since Ray reads these settings once per
-process."""
+RAY_AUTH_MODE=disabled reached when the user says so, every mismatch as one line naming its fix, and an address
+where no cluster answers as one line at once. The commands run as their own processes, each with the environment a
+user would have, since Ray reads these settings once per process (the last ones in this process: they stop before
+Ray starts)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import socket
 import subprocess
 import tempfile
+import time
+from concurrent import futures
 from pathlib import Path
 
 import pytest
 
-from mpi_data.ray_engine import refusal
+from mpi_data.ray_engine import CONNECT_TIMEOUT_S, refusal
 from tests.conftest import VAL_FRACTION
 from tests.ray_cluster import session_token, start_cluster
 from tests.test_ingest import ROOT, _cli, tree_digest
@@ -146,3 +151,61 @@ def test_a_cluster_without_auth_when_the_user_says_so(synth, builds, open_cluste
                      open_cluster.address)
     assert res.returncode == 0, res.stdout + res.stderr
     assert tree_digest(tmp_path / "out") == tree_digest(builds("clips"))
+
+
+# ---- an address where no cluster is ----------------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def no_cluster(kind: str):
+    """host:port where no Ray head node answers: a closed port, a gRPC server without Ray's services (as a proxy
+    that takes every connection looks), or a socket that takes connections and never answers."""
+    if kind == "closed":
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        yield f"127.0.0.1:{port}"
+    elif kind == "grpc":
+        import grpc
+
+        server = grpc.server(futures.ThreadPoolExecutor(max_workers=1))
+        port = server.add_insecure_port("127.0.0.1:0")
+        server.start()
+        try:
+            yield f"127.0.0.1:{port}"
+        finally:
+            server.stop(0)
+    else:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            s.listen(8)
+            yield f"127.0.0.1:{s.getsockname()[1]}"
+
+
+NO_CLUSTER_WHY = {"closed": "nothing listens there", "grpc": "what answers there is not a Ray head node",
+                  "silent": f"nothing answered within {CONNECT_TIMEOUT_S:g} s"}
+
+
+@pytest.mark.parametrize("kind", list(NO_CLUSTER_WHY))
+@pytest.mark.parametrize("command", ["ingest", "autolabel"])
+def test_an_address_with_no_cluster_is_one_line_at_once(synth, builds, tmp_path, command, kind):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    out = tmp_path / "out"
+    with no_cluster(kind) as address:
+        if command == "ingest":
+            args = ["ingest", str(synth.root), str(out)]
+        else:
+            args = ["autolabel", str(builds()), str(out), "--backend", "openai", "--url", "http://127.0.0.1:9/v1",
+                    "--model", "m"]
+        started = time.monotonic()
+        res = CliRunner().invoke(app, [*args, "--engine", "ray", "--ray-address", address])
+        took = time.monotonic() - started
+    assert res.exit_code == 1, res.output
+    errors = [line for line in res.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in res.output, res.output
+    assert errors[0].startswith(f"error: no Ray cluster at {address}: {NO_CLUSTER_WHY[kind]}"), errors[0]
+    assert "leave --ray-address out to start a local Ray" in errors[0]
+    assert took < 15, f"{took:.1f} s to say so"
+    assert not out.exists()  # refused before anything was written

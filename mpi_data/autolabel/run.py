@@ -116,9 +116,9 @@ def autolabel(cfg: AutolabelConfig, progress: Progress | None = None) -> Autolab
     """Write cfg.out: cfg.src with auto captions (and boxes) and lineage; see the module docstring for the phases."""
     progress = progress or (lambda done, total: None)
     if cfg.engine == "ray":
-        from mpi_data.ray_engine import import_ray
+        from mpi_data.ray_engine import preflight
 
-        import_ray()  # RayUnavailable, with the line to print, before anything is written
+        preflight(cfg.ray_address)  # RayUnavailable, with the line to print, before anything is written
     src, out = normalize(cfg.src), normalize(cfg.out)
     parent, parent_sha = _read_parent(src)
     _check_paths(src, out)
