@@ -173,16 +173,17 @@ def test_version_help_and_every_commands_help_import_no_heavy_library(tmp_path):
     assert [r for r in report if r["heavy"]] == []
 
 
-def test_synth_ingest_manifest_only_validate_and_inspect_import_no_heavy_library(builds, synth, tmp_path):
-    build = builds()
-    commands = [["synth", str(tmp_path / "root"), "--num-videos", "2", "--seconds", "40", "--width", "320",
-                 "--height", "240"],
-                ["ingest", str(synth.root), str(tmp_path / "manifest"), "--manifest-only"],
+def test_synth_ingest_validate_and_inspect_import_no_heavy_library(tmp_path):
+    root, build = tmp_path / "root", tmp_path / "build"
+    commands = [["synth", str(root), "--num-videos", "2", "--seconds", "40", "--width", "320", "--height", "240"],
+                ["ingest", str(root), str(tmp_path / "manifest"), "--manifest-only"],
+                ["ingest", str(root), str(build), "--workers", "1"],
                 ["validate", str(build)],
                 ["inspect", str(build), "--n", "4", "--out", str(tmp_path / "sheet.png")]]
     report = run_commands(commands, tmp_path)
-    assert [r["exit"] for r in report] == [0, 0, 0, 0], report
-    assert (tmp_path / "root" / "synth_truth.json").is_file() and (tmp_path / "manifest" / "index.json").is_file()
+    assert [r["exit"] for r in report] == [0] * len(commands), report
+    assert (root / "synth_truth.json").is_file() and (tmp_path / "manifest" / "index.json").is_file()
+    assert sorted(p.name for p in (build / "wds").iterdir()) == ["train-000000.tar"]
     assert (tmp_path / "sheet.png").stat().st_size > 0
     assert [(r["args"][0], r["heavy"]) for r in report if r["heavy"]] == []
 

@@ -12,7 +12,9 @@ WebDataset tools look for.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
+import tarfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +28,7 @@ from mpi_data.shards.tables import arrow_schema, image_column
 
 ROWS_PER_GROUP = 100  # bounded row groups: ~100 samples of three 224 JPEGs is a few MB
 TAR_MTIME = 0  # an int: a float mtime makes tarfile add a PAX header to every member
+TAR_OWNER = "mpi-data"  # user and group name of every member
 BUILD_LAYOUT = 2
 """What files a build holds and what is in them, part of every build's key; raised when that changes (2: a `.txt`
 caption member per tar sample and a wids shard list per split), so an OUT written before is not taken as up to
@@ -87,20 +90,27 @@ def write_parquet_shard(out: Path, rel: str, split: str, samples: Sequence[Sampl
 
 
 def write_wds_shard(out: Path, rel: str, split: str, samples: Sequence[Sample]) -> ShardInfo:
-    import webdataset as wds  # here, not at the top: webdataset imports torch whenever torch is installed
-
     path = Path(out) / rel
     tmp = temp_path(path)
-    with open(tmp, "wb") as f:
-        # encoder=False: we hand over bytes; fixed mtime and owner make the tar reproducible
-        writer = wds.TarWriter(f, encoder=False, mtime=TAR_MTIME, user="mpi-data", group="mpi-data")
+    with open(tmp, "wb") as f, tarfile.open(fileobj=f, mode="w|") as tar:
         for s in samples:
-            obj = {"__key__": s.record.sample_id, "json": record_json(s.record), "txt": caption_text(s.record)}
-            for slot in FRAME_SLOTS:
-                obj[f"{slot}.{s.ext}"] = s.images[slot]
-            writer.write(obj)
-        writer.close()
+            members = {"json": record_json(s.record), "txt": caption_text(s.record),
+                       **{f"{slot}.{s.ext}": s.images[slot] for slot in FRAME_SLOTS}}
+            for name in sorted(members):
+                _add_member(tar, f"{s.record.sample_id}.{name}", members[name])
     return _finish(tmp, path, rel, "wds", split, len(samples))
+
+
+def _add_member(tar: tarfile.TarFile, name: str, data: bytes) -> None:
+    """One tar member as webdataset's `TarWriter` writes it (members of a sample in sorted order, mode 0444, the
+    fixed mtime and owner), so the tar is byte for byte what `TarWriter(f, encoder=False, mtime=TAR_MTIME,
+    user=TAR_OWNER, group=TAR_OWNER)` makes. Written with the standard library rather than through webdataset:
+    importing webdataset imports torch whenever torch is installed, seconds of CPU and hundreds of MB for every
+    ingest, which never needs it."""
+    info = tarfile.TarInfo(name)
+    info.size, info.mtime, info.mode = len(data), TAR_MTIME, 0o444
+    info.uname = info.gname = TAR_OWNER
+    tar.addfile(info, io.BytesIO(data))
 
 
 def record_json(record: TripletRecord) -> bytes:

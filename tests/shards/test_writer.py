@@ -85,3 +85,20 @@ def test_shards_are_byte_reproducible(tmp_path):
          write_wds_shard(tmp_path / "b", wds_name("train", 0), "train", samples)]
     assert [x.sha256 for x in a] == [x.sha256 for x in b]
     assert not list(tmp_path.rglob(".*tmp*"))  # no temporary file left behind
+
+
+def test_a_tar_is_byte_for_byte_what_webdataset_writes(tmp_path):
+    """Tars are written with the standard library; their bytes are those of webdataset's own `TarWriter` given the
+    same members, mtime and owner."""
+    from mpi_data.shards.writer import TAR_MTIME, TAR_OWNER, caption_text, record_json
+
+    samples = [make_sample(i) for i in range(3)]
+    info = write_wds_shard(tmp_path, wds_name("train", 0), "train", samples)
+    theirs = tmp_path / "theirs.tar"
+    with open(theirs, "wb") as f:
+        writer = wds.TarWriter(f, encoder=False, mtime=TAR_MTIME, user=TAR_OWNER, group=TAR_OWNER)
+        for s in samples:
+            writer.write({"__key__": s.record.sample_id, "json": record_json(s.record), "txt": caption_text(s.record),
+                          **{f"{slot}.jpg": s.images[slot] for slot in ("init", "trans", "final")}})
+        writer.close()
+    assert (tmp_path / info.file).read_bytes() == theirs.read_bytes()
