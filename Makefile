@@ -50,8 +50,9 @@ demo: setup
 	$(BIN)/mpi-data probe --checkpoint $(DEMO)/run/last.pt --shards $(DEMO)/out
 
 test: setup
-	# the slowest tests are listed at the end, the first place to look when the suite grows slow
-	$(BIN)/python -m pytest -q --durations=20
+	# one pytest worker per core (the Ray tests share one, and one cluster); the slowest tests are listed at the end,
+	# the first place to look when the suite grows slow
+	$(BIN)/python -m pytest -q -n auto --dist loadgroup --durations=20
 
 clean-demo:
 	rm -rf $(DEMO)

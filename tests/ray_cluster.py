@@ -130,3 +130,21 @@ def ray_cluster(s3):
         cluster.stop()
     finally:
         shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+RAY_MODULES = {"tests.test_ray_engine", "tests.test_ingest_ray", "tests.autolabel.test_ray"}
+
+
+def _uses_ray(item: pytest.Item) -> bool:
+    if {"ray_cluster", "open_cluster"} & set(getattr(item, "fixturenames", ())) or item.module.__name__ in RAY_MODULES:
+        return True
+    params = getattr(getattr(item, "callspec", None), "params", {})
+    return any(isinstance(v, str) and (v == "ray" or "--engine ray" in v) for v in params.values())
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (`-n N --dist loadgroup`), every test that runs Ray goes to the same worker: one cluster
+    starts per run rather than one per worker, and two clusters never share the machine's Ray ports."""
+    for item in items:
+        if _uses_ray(item):
+            item.add_marker(pytest.mark.xdist_group("ray"))

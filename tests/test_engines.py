@@ -114,9 +114,11 @@ def test_a_script_without_a_main_guard_is_told_to_add_one(tmp_path):
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120,
                          cwd=tmp_path)
     assert run.returncode == 1
-    last = run.stderr.strip().splitlines()[-1]
-    assert last.startswith("mpi_data.engines.TaskFailed: task failed: a worker process exited with status 1 ")
-    assert 'under `if __name__ == "__main__":`' in last
+    # the error is the run's last line; the resource tracker, a process of its own, may warn after it
+    failed = [line for line in run.stderr.splitlines() if line.startswith("mpi_data.engines.TaskFailed: ")]
+    assert len(failed) == 1, run.stderr
+    assert failed[0].startswith("mpi_data.engines.TaskFailed: task failed: a worker process exited with status 1 ")
+    assert 'under `if __name__ == "__main__":`' in failed[0]
 
 
 def test_no_worker_survives_its_parent_killed_outright(tmp_path):

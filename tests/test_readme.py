@@ -27,9 +27,10 @@ README = ROOT / "README.md"
 PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
 
 TINY_CONFIG = "pipelines/mpi-tiny.toml"
-# appended to commands that would otherwise train for minutes
+# appended to commands that would otherwise train for minutes: one step, and its validation on one batch rather than
+# the whole split (with the bf16 of mpi-small.toml, a CPU without bf16 units takes about 25 s per sample)
 TINY_TRAIN = ["--max-steps", "1", "--batch-size", "1", "--effective-batch", "4", "--num-workers", "0",
-              "--device", "cpu", "--checkpoint-every", "1"]
+              "--device", "cpu", "--checkpoint-every", "1", "--val-batches", "1"]
 
 
 def readme_commands(text: str) -> list[str]:
