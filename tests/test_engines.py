@@ -134,7 +134,7 @@ def test_no_worker_survives_its_parent_killed_outright(tmp_path):
 
 
         def spin(x):
-            end = time.time() + 600
+            end = time.time() + 120
             while time.time() < end:
                 pass
 
@@ -147,20 +147,22 @@ def test_no_worker_survives_its_parent_killed_outright(tmp_path):
     try:
         deadline = time.time() + 300
         while time.time() < deadline:
-            with contextlib.suppress(psutil.Error):
-                family = psutil.Process(parent.pid).children(recursive=True)
-                servers = [p for p in family if "forkserver" in " ".join(p.cmdline())]
-                if servers and len(servers[0].children()) == 2:
+            with contextlib.suppress(psutil.Error):  # the fork server: a child; its workers: its children
+                servers = [p for p in psutil.Process(parent.pid).children() if "forkserver" in " ".join(p.cmdline())]
+                family = [*servers, *(w for s in servers for w in s.children())]
+                if len(family) == 3:
                     break
             time.sleep(0.05)
-        assert len(family) >= 3, "the fork server and its two workers are running"
+        assert len(family) == 3, "the fork server and its two workers are running"
         parent.send_signal(signal.SIGKILL)
         parent.wait()
         _, alive = psutil.wait_procs(family, timeout=30)  # a hang guard: they end within a second here
         assert [p.pid for p in alive if p.status() != psutil.STATUS_ZOMBIE] == []
-    finally:
-        for p in [*family, psutil.Process(parent.pid) if parent.poll() is None else None]:
-            with contextlib.suppress(psutil.Error, AttributeError):
+    finally:  # whatever failed above, nothing of the script goes on spinning
+        parent.kill()
+        parent.wait()
+        for p in family:
+            with contextlib.suppress(psutil.Error):
                 p.kill()
 
 
