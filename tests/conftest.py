@@ -12,10 +12,20 @@ import pytest
 
 from mpi_data.synth import SynthConfig, generate
 
-pytest_plugins = ["tests.ray_cluster"]  # the `ray_cluster` session fixture: two Ray nodes on this machine
+pytest_plugins = ["tests.ray_cluster"]  # the `ray_cluster` fixture: two Ray nodes on this machine
 
 SMALL = {"num_videos": 2, "video_seconds": 40}
 VAL_FRACTION = 0.3  # puts one of the two synthetic videos (seed 0) in val
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(config, items):
+    """First the tests that run Ray (one cluster serves them, and stops after them), then those marked `long`, then
+    the rest in their order: with one pytest worker per core, the run does not end waiting on a long test that
+    started last."""
+    from tests.ray_cluster import uses_ray
+
+    items.sort(key=lambda item: (not uses_ray(item), item.get_closest_marker("long") is None))
 
 
 @dataclass

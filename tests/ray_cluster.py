@@ -1,5 +1,5 @@
 """A real two-node Ray cluster on this machine for the `--engine ray` tests: `ray start --head` and a second
-`ray start --address`, one CPU each, started on first use and stopped at the end of the session.
+`ray start --address`, one CPU each, started on first use and stopped after the last test that uses Ray.
 
 The cluster uses Ray's token authentication, as Ray (2.61 and later) does unless told otherwise: at configure time
 the session makes a token file and points RAY_AUTH_TOKEN_PATH at it, so the nodes, this process (its in-process
@@ -119,23 +119,46 @@ def start_cluster(temp_dir: Path, nodes: int = 2, auth: str = "token") -> RayClu
     return cluster
 
 
-@pytest.fixture(scope="session")
+_RUNNING: list[tuple[RayCluster, Path]] = []  # the cluster of this test process, while it runs
+
+
+@pytest.fixture
 def ray_cluster(s3):
+    """The two-node cluster, started on first use and kept for the tests that follow: a run orders the tests that
+    use Ray one after another (`pytest_collection_modifyitems`), and the cluster stops after the last of them
+    (`pytest_runtest_teardown`), so its daemons do not take CPU from the rest of the run."""
     # after the S3 endpoint: the nodes keep the environment they start with, and their workers reach the endpoint
-    # a short folder of its own: Ray's socket paths must stay under the 107 bytes of a Unix socket name
-    temp_dir = Path(tempfile.mkdtemp(prefix="ray-test-"))
-    try:
-        cluster = start_cluster(temp_dir)
-        yield cluster
+    if not _RUNNING:
+        # a short folder of its own: Ray's socket paths must stay under the 107 bytes of a Unix socket name
+        temp_dir = Path(tempfile.mkdtemp(prefix="ray-test-"))
+        try:
+            _RUNNING.append((start_cluster(temp_dir), temp_dir))
+        except BaseException:
+            shutil.rmtree(temp_dir, ignore_errors=True)
+            raise
+    return _RUNNING[0][0]
+
+
+def _stop_cluster() -> None:
+    while _RUNNING:
+        cluster, temp_dir = _RUNNING.pop()
         cluster.stop()
-    finally:
         shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+def pytest_runtest_teardown(item, nextitem):
+    if _RUNNING and (nextitem is None or not uses_ray(nextitem)):
+        _stop_cluster()
+
+
+def pytest_sessionfinish(session):
+    _stop_cluster()
 
 
 RAY_MODULES = {"tests.test_ray_engine", "tests.test_ingest_ray", "tests.autolabel.test_ray"}
 
 
-def _uses_ray(item: pytest.Item) -> bool:
+def uses_ray(item: pytest.Item) -> bool:
     if {"ray_cluster", "open_cluster"} & set(getattr(item, "fixturenames", ())) or item.module.__name__ in RAY_MODULES:
         return True
     params = getattr(getattr(item, "callspec", None), "params", {})
@@ -143,8 +166,9 @@ def _uses_ray(item: pytest.Item) -> bool:
 
 
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist (`-n N --dist loadgroup`), every test that runs Ray goes to the same worker: one cluster
-    starts per run rather than one per worker, and two clusters never share the machine's Ray ports."""
+    """Under pytest-xdist (`-n N --dist loadgroup`) the tests that run Ray go to one worker, so two clusters never
+    share the machine's Ray ports; `tests/conftest.py` runs them one after another, so one cluster serves them all."""
     for item in items:
-        if _uses_ray(item):
+        if uses_ray(item):
             item.add_marker(pytest.mark.xdist_group("ray"))
+

@@ -173,6 +173,7 @@ def _wait_for(out: Path, pattern: str, proc, timeout: float = 120) -> bool:
     return False
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("point", [".work/key.json", ".work/frames/*.parquet", "parquet/*.parquet", "manifest.parquet"])
 def test_sigkill_at_any_point_then_rerun_gives_identical_bytes(synth, builds, tmp_path, point):
     ref = builds("clips")

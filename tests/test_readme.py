@@ -156,7 +156,11 @@ def _run(args: list[str], env: dict | None = None) -> subprocess.CompletedProces
 RUN = [(i, c) for i, c in enumerate(COMMANDS) if rule_for(c).skip is None]
 
 
-@pytest.mark.parametrize("command", [c for _, c in RUN], ids=[f"{i}:{c[:60]}" for i, c in RUN])
+LONG_COMMANDS = ("torchrun ", "mpi-data train --shards OUT --config pipelines/mpi-small.toml")
+
+
+@pytest.mark.parametrize("command", [pytest.param(c, marks=[pytest.mark.long] if c.startswith(LONG_COMMANDS) else [])
+                                     for _, c in RUN], ids=[f"{i}:{c[:60]}" for i, c in RUN])
 def test_readme_command_runs_as_written(command, places, hf_cache, tmp_path, request):
     args = _bind(command, places, tmp_path)
     if "--ray-address" in args:  # the cluster's head: two Ray nodes on this machine
@@ -182,6 +186,7 @@ def test_readme_command_runs_as_written(command, places, hf_cache, tmp_path, req
     assert "Traceback" not in res.stderr
 
 
+@pytest.mark.long
 def test_resume_command_continues_a_run(places, tmp_path):
     """`mpi-data train ... --resume`: the `...` is the command that started the run, here cut short after step 1
     (its step-1 checkpoint made last.pt again); `... --resume --max-steps N --extend-schedule` then trains on."""

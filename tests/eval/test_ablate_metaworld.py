@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 import mpi_data.train.ablate as ablate_module
 from mpi_data.train.ablate import ablate
 from tests.train.helpers import make_build
@@ -23,6 +25,7 @@ def _grid(tmp_path, text_encoder, episodes: int):
     return grid
 
 
+@pytest.mark.long
 def test_success_is_tabulated_and_finished_runs_are_scored_without_retraining(metaworld, tmp_path,
                                                                            tiny_text_encoder, monkeypatch):
     build = make_build(tmp_path / "build", n_train=16, n_val=8)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import cv2
+import pytest
 from typer.testing import CliRunner
 
 from cli import app
@@ -15,6 +16,7 @@ SMALL = ["--tasks", TASK, "--demos", "5", "--episodes", "5", "--seeds", "1", "--
          "100", "--bc-steps", "500"]
 
 
+@pytest.mark.long
 def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, tiny_text_encoder, monkeypatch):
     recipe = tmp_path / "tiny.toml"
     recipe.write_text(f'preset = "tiny"\n[model]\nimage_size = 32\npatch_size = 8\n'

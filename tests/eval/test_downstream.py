@@ -13,6 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from mpi_data.shards.validate import validate
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -20,6 +22,7 @@ TASK = "button-press-topdown-v3"
 ROWS = ("state", "pixels", "random-init", "robot-pretrained-seed21")
 
 
+@pytest.mark.long
 def test_the_whole_chain_runs_and_prints_the_table_with_paired_differences(metaworld, tmp_path):
     work = tmp_path / "work"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "downstream.py"), "--world-tasks", "button-press-v3,push-v3",

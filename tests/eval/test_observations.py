@@ -93,6 +93,7 @@ def test_bad_specs_are_named(tmp_path):
 RECIPES = sorted(p.name for p in (Path(__file__).resolve().parents[2] / "pipelines").glob("mpi-*.toml"))
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("recipe", RECIPES)
 def test_a_random_encoder_of_every_shipped_recipe(recipe, hf_cache, tmp_path):
     """`random:pipelines/X.toml` builds the recipe's own arch (official for mpi-small/base, paper for mpi-tiny) and

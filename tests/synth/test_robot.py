@@ -19,6 +19,8 @@ from mpi_data.synth.robot import TASKS, RobotWorldConfig, subtree_geoms, visible
 from tests.test_ingest import decode, samples_of
 
 TASKS_TRIED = ("door-open-v3", "push-v3")
+# the world (the module's fixture) is rendered once per run: its tests go to one pytest worker
+pytestmark = [pytest.mark.xdist_group("robot-world"), pytest.mark.long]
 
 
 @pytest.fixture(scope="module")

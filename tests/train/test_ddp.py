@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from mpi_data.train.loop import read_metrics
@@ -23,6 +24,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.long
 def test_two_gloo_ranks_train_in_step_on_disjoint_samples(tiny_train, tmp_path):
     # 41 samples: the ranks get 20 and 21, i.e. 5 and 6 batches of 4, so their loaders differ by one batch
     shards = make_build(tmp_path / "b", n_train=41, n_val=4, size=32)

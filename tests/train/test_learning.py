@@ -44,6 +44,7 @@ def test_best_constant_box_beats_the_mean_box_and_fits_a_constant_exactly():
     assert loss < 1e-2 and torch.allclose(box.float(), same[0], atol=5e-3)
 
 
+@pytest.mark.long
 def test_model_beats_every_baseline_on_the_synthetic_world(world, tmp_path):
     cfg = TrainConfig(preset="tiny", base_lr=0.1, min_lr=1e-5, warmup_epochs=1, effective_batch=16, max_steps=STEPS,
                       num_workers=0, log_every=STEPS, checkpoint_every=STEPS, device="cpu",
