@@ -123,18 +123,25 @@ def _run_pool(fn: Callable[[J], R], jobs: list[J], on_result: Callable[[J, R], N
 
 
 def _death(pool: ProcessPoolExecutor) -> str:
-    """Why a pool process died, from the exit codes of the pool's processes (the executor's `_processes`, read
-    defensively: a CPython detail). A signal is a kill (the kernel's out-of-memory killer sends SIGKILL); a status
-    of its own is an error raised before the task could start, which in practice is a script that starts the run
-    outside `if __name__ == "__main__":`, so every worker, importing the script again, starts a pool of its own."""
+    """Why a pool process died, from the exit codes of the pool's processes (the executor's `_processes` and its
+    manager thread, read defensively: CPython details). A signal is a kill (the kernel's out-of-memory killer sends
+    SIGKILL); a status of its own is an error raised before the task could start, which in practice is a script
+    that starts the run outside `if __name__ == "__main__":`, so every worker, importing the script again, starts a
+    pool of its own.
+
+    The futures fail before the executor's manager thread has ended and joined the other processes; a status read
+    while it reads them too can come back as 255 ("unknown"), so it is waited for first. 255 names no cause."""
+    manager = getattr(pool, "_executor_manager_thread", None)
+    if manager is not None and manager is not threading.current_thread():
+        manager.join(timeout=10)
     codes = [p.exitcode for p in (getattr(pool, "_processes", None) or {}).values()]
-    died = [c for c in codes if c not in (None, 0, -signal.SIGTERM)]  # SIGTERM: the pool stopping the others
-    if any(c > 0 for c in died):
+    died = [c for c in codes if c not in (None, 0, 255, -signal.SIGTERM)]  # SIGTERM: the pool stopping the others
+    if any(c < 0 for c in died):
+        return f"a worker process was killed by {signal.Signals(-next(c for c in died if c < 0)).name} (killed, or out of memory)"
+    if died:
         return (f"a worker process exited with status {max(died)} before its task ran (its error is printed above); "
                 "a script that starts this run must do so under `if __name__ == \"__main__\":`, since every worker "
                 "process imports the script again")
-    if died:
-        return f"a worker process was killed by {signal.Signals(-died[0]).name} (killed, or out of memory)"
     return "a worker process died (killed, or out of memory)"
 
 

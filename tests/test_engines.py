@@ -122,20 +122,17 @@ def test_a_script_without_a_main_guard_is_told_to_add_one(tmp_path):
 
 
 def test_no_worker_survives_its_parent_killed_outright(tmp_path):
-    """A script that runs a pool of long tasks (as benchmarks/downstream.py does) is killed with SIGKILL, which leaves
-    it no time to stop anything: its fork server and every worker end by themselves."""
+    """A script that runs a pool of endless tasks (as benchmarks/downstream.py runs long ones) is killed with
+    SIGKILL, which leaves it no time to stop anything: its fork server and every worker end by themselves."""
     import psutil
 
-    script = tmp_path / "long_tasks.py"
+    script = tmp_path / "endless_tasks.py"
     script.write_text(textwrap.dedent("""\
-        import time
-
         from mpi_data.engines import run_tasks
 
 
         def spin(x):
-            end = time.time() + 120
-            while time.time() < end:
+            while True:
                 pass
 
 
@@ -144,16 +141,21 @@ def test_no_worker_survives_its_parent_killed_outright(tmp_path):
         """))
     parent = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path)
     family: list[psutil.Process] = []
+
+    def tree() -> str:
+        with contextlib.suppress(psutil.Error):
+            return "; ".join(f"{p.pid} {p.status()} {' '.join(p.cmdline())[:80]}"
+                             for p in psutil.Process(parent.pid).children(recursive=True))
+        return "(gone)"
+
     try:
-        deadline = time.time() + 300
-        while time.time() < deadline:
+        deadline = time.time() + 120
+        while time.time() < deadline and len(family) < 3:
             with contextlib.suppress(psutil.Error):  # the fork server: a child; its workers: its children
                 servers = [p for p in psutil.Process(parent.pid).children() if "forkserver" in " ".join(p.cmdline())]
                 family = [*servers, *(w for s in servers for w in s.children())]
-                if len(family) == 3:
-                    break
             time.sleep(0.05)
-        assert len(family) == 3, "the fork server and its two workers are running"
+        assert len(family) == 3, f"the fork server and two workers should be running: {tree()}"
         parent.send_signal(signal.SIGKILL)
         parent.wait()
         _, alive = psutil.wait_procs(family, timeout=30)  # a hang guard: they end within a second here

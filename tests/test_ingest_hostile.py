@@ -31,6 +31,7 @@ from mpi_data.records import IngestConfig, Recipe, Reject, RejectReason
 from mpi_data.shards.tables import read_records
 from mpi_data.shards.validate import validate
 from mpi_data.synth import read_barcode
+from tests.cli_run import cli_here
 from tests.conftest import VAL_FRACTION
 from tests.test_ingest import ROOT, SLOTS, _cli, decode, samples_of, tree_digest
 
@@ -165,7 +166,7 @@ def test_file_size_limit_then_read_only_out_then_resume_is_byte_identical(synth,
             assert "cannot write" in line and str(out / LOCK) in line and "rerun to resume" in line
             assert "Permission denied" in line or "Operation not permitted" in line
 
-    res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True)
+    res = cli_here(args[3:])  # the resume: no limit, no process of its own needed
     assert res.returncode == 0, res.stderr
     assert tree_digest(out) == tree_digest(ref)
     assert made_read_only or os.geteuid() == 0  # only root on a file system without chattr skips that step
@@ -328,7 +329,7 @@ def test_ctrl_c_stops_the_workers_at_once_and_a_rerun_resumes(synth, builds, tmp
     assert "interrupted" in stderr and "rerun the same command to resume" in " ".join(stderr.split())
     left = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
     assert not any(name.startswith(("parquet/", "wds/")) or name == "index.json" for name in left), left
-    res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True)
+    res = cli_here(args[3:])  # the rerun: no process of its own needed
     assert res.returncode == 0, res.stderr
     assert tree_digest(out) == tree_digest(ref)
 

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.cli_run import cli_here
+
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
@@ -148,12 +150,31 @@ def _bind(command: str, places: dict, work: Path) -> list[str]:
     return head[bound[0]] + bound[1:]
 
 
-def _run(args: list[str], env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+OWN_PROCESS = ("--engine ray", "pipelines/mpi-small.toml", "pipelines/mpi-base.toml")
+"""What makes a command run in a process of its own: Ray (its connection is the process's), and recipes that name
+their text encoder by a hub id (the Hugging Face cache and offline mode are read once per process)."""
+
+
+def in_process(command: str) -> bool:
+    """Whether `command` runs in this process (Typer's test runner, with the same environment) rather than in one
+    of its own: an `mpi-data` command whose process proves nothing more, its imports already paid for here."""
+    return command.startswith("mpi-data ") and not any(part in command for part in OWN_PROCESS)
+
+
+def _run(args: list[str], env: dict | None = None, here: bool = False) -> subprocess.CompletedProcess:
+    env = {"OMP_NUM_THREADS": "1", **(env or {})}
+    if here:
+        return cli_here(args[3:], env)  # args: python -m cli ARGS
+    return subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=600, env={**os.environ, **env})
+
+
+def _same_run(command: str) -> str:
+    """Commands that bind to the same run (`OUT` and `demo/out` are both the finished build) run once."""
+    return command.replace("demo/out", "OUT")
 
 
 RUN = [(i, c) for i, c in enumerate(COMMANDS) if rule_for(c).skip is None]
+RUN = [(i, c) for i, c in RUN if next(j for j, d in RUN if _same_run(d) == _same_run(c)) == i]
 
 
 LONG_COMMANDS = ("torchrun ", "mpi-data train --shards OUT --config pipelines/mpi-small.toml")
@@ -179,9 +200,9 @@ def test_readme_command_runs_as_written(command, places, hf_cache, tmp_path, req
 
         with FakeChatServer(say("picks up a cup")) as server:
             args = [server.url if a == "http://localhost:8000/v1" else a for a in args]
-            res = _run(args, env)
+            res = _run(args, env, here=in_process(command))
     else:
-        res = _run(args, env)
+        res = _run(args, env, here=in_process(command))
     assert res.returncode == 0, f"{command}\n→ {shlex.join(args)}\n{res.stdout[-3000:]}\n{res.stderr[-3000:]}"
     assert "Traceback" not in res.stderr
 
@@ -195,14 +216,14 @@ def test_resume_command_continues_a_run(places, tmp_path):
     extend = next(c for c in COMMANDS if c.startswith("mpi-data train ...") and c.endswith("--extend-schedule"))
     args = _bind(start, places, tmp_path) + TINY_TRAIN
     two = [*args[:-len(TINY_TRAIN)], *TINY_TRAIN[:1], "2", *TINY_TRAIN[2:]]
-    assert _run(two).returncode == 0
+    assert _run(two, here=True).returncode == 0
     run = Path(two[two.index("--run-dir") + 1])
     shutil.copy(run / "ckpt-0000001.pt", run / "last.pt")
-    res = _run([*two, "--resume"])
+    res = _run([*two, "--resume"], here=True)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "trained 2/2 steps" in " ".join(res.stderr.split())
     flags = shlex.split(extend)[3:]  # --resume --max-steps N --extend-schedule, N cut to 3 steps here
-    res = _run([*two, *flags[:2], "3", *flags[3:]])
+    res = _run([*two, *flags[:2], "3", *flags[3:]], here=True)
     assert res.returncode == 0, res.stderr[-3000:]
     text = " ".join(res.stderr.split())
     assert "--extend-schedule: 2 -> 3 total steps" in text and "trained 3/3 steps" in text
