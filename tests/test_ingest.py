@@ -24,6 +24,7 @@ from mpi_data.records import IngestConfig, Recipe
 from mpi_data.shards.read import read_parquet_shard, read_wds_shard
 from mpi_data.shards.validate import validate
 from mpi_data.synth import find_box, read_barcode
+from tests.cli_run import cli_here
 from tests.conftest import VAL_FRACTION
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -187,7 +188,7 @@ def test_sigkill_at_any_point_then_rerun_gives_identical_bytes(synth, builds, tm
     for p in out.rglob("*"):  # no final name is ever a partial file
         if p.is_file() and not p.name.startswith(".") and p.suffix in (".parquet", ".tar"):
             assert p.stat().st_size > 0
-    res = subprocess.run(args, cwd=ROOT, capture_output=True, text=True)
+    res = cli_here(args[3:])  # the rerun needs no process of its own
     assert res.returncode == 0, res.stderr
     assert tree_digest(out) == tree_digest(ref), f"killed at {point} (reached: {reached})"
 
