@@ -40,6 +40,18 @@ class SynthRoot:
 
 
 @pytest.fixture(autouse=True)
+def time_shared():
+    """The test process stays on the default time-sharing scheduler. A library that makes it real-time (SVT-AV1's
+    encoder does so to the thread that runs it, when run as root) passes that to every process started after: two
+    busy real-time children hold both cores, and the test that would stop them never runs again."""
+    yield
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        policy = os.sched_getscheduler(0)
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        pytest.fail(f"the test left this process on scheduling policy {policy} (SCHED_OTHER is {os.SCHED_OTHER})")
+
+
+@pytest.fixture(autouse=True)
 def single_thread():
     """Tiny models run fastest on one thread, and much slower when a shared CPU is oversubscribed."""
     import torch

@@ -3,6 +3,7 @@ requested frame, and damage inside a group of pictures never yields a frame sile
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import av
@@ -36,7 +37,18 @@ REQUESTS = [
 
 
 def write_codec_video(path: Path, codec: str) -> Path:
+    """The test video of `codec`. SVT-AV1, run as root, turns the thread that encodes into a real-time one
+    (SCHED_FIFO 99), which every process started from it would inherit: the default policy is put back."""
     options, _ = CODECS[codec]
+    try:
+        _encode(path, codec, options)
+    finally:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return path
+
+
+def _encode(path: Path, codec: str, options: dict[str, str]) -> None:
     with av.open(str(path), "w") as out:
         stream = out.add_stream(codec, rate=30, options=options)
         stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
@@ -47,7 +59,6 @@ def write_codec_video(path: Path, codec: str) -> Path:
                 out.mux(packet)
         for packet in stream.encode():
             out.mux(packet)
-    return path
 
 
 @pytest.fixture(scope="module")
