@@ -19,8 +19,11 @@ setup: $(UV_DIR)/bin/uv
 	# headless rendering for the Meta-World evaluation (libOSMesa), where this user may install Debian packages
 	if ! ldconfig -p | grep -q libOSMesa && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6; fi
-	# the project (editable), every extra and the test tools, at the locked versions; anything else is removed
-	$(UV) sync --frozen --all-extras --python $(PY)
+	# the project (editable), every extra and the test tools, at the locked versions; anything else is removed.
+	# Compiled to bytecode once here (a minute, then seconds), so that no command compiles torch's and
+	# transformers' sources at every start where Python may not write its own .pyc files (PYTHONDONTWRITEBYTECODE)
+	$(UV) sync --frozen --all-extras --compile-bytecode --python $(PY)
+	$(BIN)/python -m compileall -q cli.py mpi_data
 
 # re-resolve every dependency to the newest release pyproject.toml allows and write uv.lock
 lock: $(UV_DIR)/bin/uv
