@@ -39,15 +39,23 @@ class SynthRoot:
         return json.loads((self.root / rel).read_text())
 
 
+def back_to_time_sharing() -> int:
+    """Put this thread back on the default time-sharing scheduler; the policy it was on. A library that makes a
+    thread real-time (SVT-AV1's encoder does so to the thread that runs it, when run as root) passes that to every
+    process started from it after: two busy real-time children hold both cores, and the test that would stop them
+    never runs again."""
+    policy = os.sched_getscheduler(0)
+    if policy != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return policy
+
+
 @pytest.fixture(autouse=True)
 def time_shared():
-    """The test process stays on the default time-sharing scheduler. A library that makes it real-time (SVT-AV1's
-    encoder does so to the thread that runs it, when run as root) passes that to every process started after: two
-    busy real-time children hold both cores, and the test that would stop them never runs again."""
+    """Every test leaves its process on the default scheduler (`back_to_time_sharing`)."""
     yield
-    if os.sched_getscheduler(0) != os.SCHED_OTHER:
-        policy = os.sched_getscheduler(0)
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    policy = back_to_time_sharing()
+    if policy != os.SCHED_OTHER:
         pytest.fail(f"the test left this process on scheduling policy {policy} (SCHED_OTHER is {os.SCHED_OTHER})")
 
 

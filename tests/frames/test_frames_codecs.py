@@ -3,7 +3,6 @@ requested frame, and damage inside a group of pictures never yields a frame sile
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import av
@@ -12,6 +11,7 @@ import pytest
 
 from mpi_data.frames.decode import DecodeStats, FrameFailure, decode_frames, probe_video
 from mpi_data.records import RejectReason
+from tests.conftest import back_to_time_sharing
 
 from .conftest import H, W, draw_index, read_index
 
@@ -43,8 +43,7 @@ def write_codec_video(path: Path, codec: str) -> Path:
     try:
         _encode(path, codec, options)
     finally:
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        back_to_time_sharing()
     return path
 
 
