@@ -30,9 +30,10 @@ PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
 
 TINY_CONFIG = "pipelines/mpi-tiny.toml"
 # appended to commands that would otherwise train for minutes: one step, and its validation on one batch rather than
-# the whole split (with the bf16 of mpi-small.toml, a CPU without bf16 units takes about 25 s per sample)
+# the whole split, in float32 (the bf16 of mpi-small.toml, on a CPU without bf16 units, takes about 20 s per sample
+# and direction; tests/train/test_loop.py trains under bf16 on the CPU)
 TINY_TRAIN = ["--max-steps", "1", "--batch-size", "1", "--effective-batch", "4", "--num-workers", "0",
-              "--device", "cpu", "--checkpoint-every", "1", "--val-batches", "1"]
+              "--device", "cpu", "--precision", "fp32", "--checkpoint-every", "1", "--val-batches", "1"]
 
 
 def readme_commands(text: str) -> list[str]:
@@ -177,7 +178,7 @@ RUN = [(i, c) for i, c in enumerate(COMMANDS) if rule_for(c).skip is None]
 RUN = [(i, c) for i, c in RUN if next(j for j, d in RUN if _same_run(d) == _same_run(c)) == i]
 
 
-LONG_COMMANDS = ("torchrun ", "mpi-data train --shards OUT --config pipelines/mpi-small.toml")
+LONG_COMMANDS = ("torchrun ",)
 
 
 @pytest.mark.parametrize("command", [pytest.param(c, marks=[pytest.mark.long] if c.startswith(LONG_COMMANDS) else [])
