@@ -465,7 +465,7 @@ def eval_metaworld(
     quality: Annotated[Literal["fast", "full"] | None, _eval_opt("quality")] = None,
     horizon: Annotated[int | None, _eval_opt("horizon")] = None,
     benchmark_seed: Annotated[int | None, _eval_opt("benchmark_seed")] = None,
-    features: Annotated[Literal["aggregate", "tokens"] | None, _eval_opt("features")] = None,
+    features: Annotated[Literal["aggregate", "tokens", "pcmap"] | None, _eval_opt("features")] = None,
     bc_steps: Annotated[int | None, _eval_opt("bc.steps")] = None,
     device: Annotated[str | None, _eval_opt("device")] = None,
     out: Annotated[Path, typer.Option(help="folder for metaworld.json, metaworld.md and metaworld.png")] = Path(

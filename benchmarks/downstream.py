@@ -2,7 +2,7 @@
 
     python benchmarks/downstream.py [--world-episodes 40] [--world-tasks T,...] [--steps 1500]
         [--pretrain-seeds 21,22,23] [--ablations] [--hands] [--tasks assembly-v3,...] [--demos 25] [--episodes 25]
-        [--bc-seeds 3] [--horizon 200] [--bc-steps 2000] [--features aggregate|tokens] [--benchmark-seed 0]
+        [--bc-seeds 3] [--horizon 200] [--bc-steps 2000] [--features aggregate|tokens|pcmap] [--benchmark-seed 0]
         [--workers N] [--work DIR]
 
 1. `mpi-data synth-robot`: Meta-World scripted episodes of the robot world's tasks (none of them an evaluation
@@ -117,7 +117,7 @@ def main() -> None:
     ap.add_argument("--bc-seeds", type=int, default=3)
     ap.add_argument("--horizon", type=int, default=200)
     ap.add_argument("--bc-steps", type=int, default=2000)
-    ap.add_argument("--features", choices=("aggregate", "tokens"), default="aggregate",
+    ap.add_argument("--features", choices=("aggregate", "tokens", "pcmap"), default="aggregate",
                     help="what an encoder gives the policy (eval metaworld --features)")
     ap.add_argument("--benchmark-seed", type=int, default=0, help="MT1 seed of the positions: 0 to report, "
                     "another to tune on")

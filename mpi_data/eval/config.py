@@ -12,7 +12,7 @@ PAPER_TASKS = ("assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "draw
 POSITIONS = 50
 """Start positions MT1 makes per task."""
 Quality = Literal["fast", "full"]
-Features = Literal["aggregate", "tokens"]
+Features = Literal["aggregate", "tokens", "pcmap"]
 
 
 class BCConfig(BaseModel):
@@ -20,12 +20,13 @@ class BCConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    hidden: int = Field(256, ge=1, le=65536, description="width of each hidden layer (R3M: 256)")
-    layers: int = Field(2, ge=1, le=16, description="hidden layers (R3M: 2)")
-    steps: int = Field(2000, ge=1, le=10_000_000, description="Adam steps (R3M: 20000, scored at its best "
-                       "evaluation; here the last policy is scored)")
+    hidden: int = Field(256, ge=1, le=65536, description="width of each hidden layer of the MLP head (R3M: 256; "
+                        "the pcmap head has none)")
+    layers: int = Field(2, ge=1, le=16, description="hidden layers of the MLP head (R3M: 2)")
+    steps: int = Field(2000, ge=1, le=10_000_000, description="optimiser steps, Adam for the MLP head and AdamW "
+                       "for pcmap (R3M and MPI: 20000, scored at the best evaluation; here the last policy is scored)")
     batch_size: int = Field(32, ge=1, le=1 << 20, description="samples per step (R3M: 32)")
-    lr: float = Field(1e-3, gt=0, le=1.0, description="Adam learning rate (R3M: 1e-3)")
+    lr: float = Field(1e-3, gt=0, le=1.0, description="learning rate (R3M and MPI: 1e-3)")
 
 
 class MetaWorldConfig(BaseModel):
@@ -50,8 +51,10 @@ class MetaWorldConfig(BaseModel):
                                 "for reported results; tune any setting (BC steps, learning rate, feature layer) on "
                                 "another seed, whose positions are all different, never on 0")
     features: Features = Field("aggregate", description="what a frozen encoder gives the policy: aggregate (ṽ, "
-                               "the paper's downstream representation) or tokens (its fused patch tokens, "
-                               "flattened); state and pixels have their own")
+                               "the paper's downstream representation, to an MLP), tokens (its fused patch tokens, "
+                               "flattened, to an MLP) or pcmap (its whole token sequence, pooled by a "
+                               "proprio-conditioned MAP block: the official MPI evaluation's policy for ViTs); "
+                               "state and pixels have their own")
     bc: BCConfig = Field(default_factory=BCConfig, description="policy head and its training")
     device: str = Field("cpu", min_length=1, description="torch device of the frozen encoders")
 

@@ -6,9 +6,14 @@
     PATH             the frozen encoder of a checkpoint (`mpi_data.load_encoder`), + proprioception
 
 Proprioception is hand position and gripper opening (`metaworld.PROPRIO`), as R3M's Meta-World protocol adds it.
-An encoder's features (`Features`) are the two downstream representations the paper names, of one frame
-(duplicated into both frame slots by the feature API): `aggregate`, ṽ, the aggregated token [d]; or `tokens`, the
-fused patch tokens flattened [patches x d] (196 x 384 for MPI-Small, 64 x 64 for the 64-pixel tiny robot model).
+An encoder's features (`Features`) are the downstream representations the paper names, of one frame
+(duplicated into both frame slots by the feature API): `aggregate`, ṽ, the aggregated token [d]; `tokens`, the
+fused patch tokens flattened [patches x d] (196 x 384 for MPI-Small, 64 x 64 for the 64-pixel tiny robot model);
+or `pcmap`, the whole output sequence of the official `get_representations` [fused patch tokens | ṽ] flattened
+[(patches + 1) x d], for the proprio-conditioned MAP policy (`bc.PCMapPolicy`), which the observer describes by
+its `pcmap` (width, encoder heads, proprioception size). The sequence is rounded to float16, in the
+demonstrations' features and in rollouts alike: its cache is then half the size (for MPI-Small 197 x 384 x 2 bytes,
+151 KB a frame) and the policy acts on what it was trained on.
 
 `frozen_encoder` is the one place that calls the feature API: it loads the encoder (ours or a released MPI folder)
 and turns uint8 frames [N, H, W, 3] into features [N, d] with the API's official evaluation preprocessing (shorter
@@ -46,22 +51,32 @@ class Observer:
     key: str
     """What decides the features: the spec's name for the reference rows, the encoder's weights (a digest of its
     files) otherwise; cached features are looked up by it."""
+    pcmap: tuple[int, int, int] | None = None
+    """(width, encoder heads, proprioception size) when the features are token sequences for `bc.PCMapPolicy`."""
 
 
-def frozen_encoder(checkpoint: str | Path, device: str = "cpu", features: Features = "aggregate") -> Encode:
-    """The feature API's frozen encoder as frames uint8 [N, H, W, 3] -> features float32 [N, D]: ṽ [N, d], or the
-    fused tokens flattened [N, patches * d] (see the module docstring)."""
+def frozen_encoder(checkpoint: str | Path, device: str = "cpu", features: Features = "aggregate"
+                   ) -> tuple[Encode, tuple[int, int]]:
+    """The feature API's frozen encoder as frames uint8 [N, H, W, 3] -> features float32 [N, D] (ṽ [N, d], the fused
+    tokens flattened [N, patches * d], or [tokens | ṽ] flattened [N, (patches + 1) * d]: see the module
+    docstring), and the encoder's (width d, attention heads)."""
     from mpi_data import load_encoder
 
     encoder = load_encoder(checkpoint, device=device)
-    pick = 0 if features == "aggregate" else 1
+
+    def represent(frames: np.ndarray) -> torch.Tensor:
+        aggregate, tokens = encoder.encode(frames)
+        if features == "aggregate":
+            return aggregate
+        if features == "tokens":
+            return tokens.flatten(1)
+        return torch.cat([tokens, aggregate[:, None]], dim=1).flatten(1).half()  # the cache's precision, see there
 
     def encode(frames: np.ndarray) -> np.ndarray:
-        out = [encoder.encode(frames[i:i + ENCODE_BATCH])[pick].flatten(1)
-               for i in range(0, len(frames), ENCODE_BATCH)]
+        out = [represent(frames[i:i + ENCODE_BATCH]) for i in range(0, len(frames), ENCODE_BATCH)]
         return torch.cat(out).float().cpu().numpy()
 
-    return encode
+    return encode, (encoder.cfg.encoder_width, encoder.cfg.encoder_heads)
 
 
 def random_checkpoint(recipe: Path, folder: Path) -> Path:
@@ -100,11 +115,12 @@ def make_observer(spec: str, work: Path, device: str = "cpu", features: Features
             raise EvalError(f"encoder {spec!r}: no such checkpoint; give a checkpoint file, "
                             f"{' or '.join(REFERENCE)}, or random:RECIPE.toml")
     try:
-        encode = frozen_encoder(checkpoint, device, features)
+        encode, (width, heads) = frozen_encoder(checkpoint, device, features)
     except (ValueError, OSError, RuntimeError) as err:
         raise EvalError(f"encoder {spec!r} cannot be loaded: {err}") from err
     return Observer(spec, True, lambda frames, states: np.concatenate([encode(frames), _proprio(states)], axis=1),
-                    f"encoder-{_digest(checkpoint)}" + ("" if features == "aggregate" else f"-{features}"))
+                    f"encoder-{_digest(checkpoint)}" + ("" if features == "aggregate" else f"-{features}"),
+                    (width, heads, PROPRIO) if features == "pcmap" else None)
 
 
 def _digest(path: Path) -> str:

@@ -17,16 +17,25 @@ from mpi_data.io import write_bytes_atomic
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+MLP = "-> BatchNorm -> MLP with 2 hidden layers of 256 + ReLU -> action, MSE behaviour cloning with Adam"
+PROPRIO = "proprioception (hand xyz, gripper)"
+HEADS = {
+    "aggregate": f"frozen encoder, ṽ of the current frame + {PROPRIO} {MLP}",
+    "tokens": f"frozen encoder, the fused patch tokens (flattened) of the current frame + {PROPRIO} {MLP}",
+    "pcmap": ("frozen encoder, its token sequence [fused patch tokens | ṽ] of the current frame pooled by a MAP block "
+              f"whose query is a learned latent + the {PROPRIO} through a 2-layer MLP -> BatchNorm -> Linear -> "
+              "action de-standardised by the demonstrations' mean and std (the official MPI evaluation's "
+              f"PCAdaPolicy), MSE behaviour cloning with AdamW; the state and pixels rows: their observation {MLP}"),
+}
+"""The policy head of each `features` setting, for the protocol note."""
 PROTOCOL = (
-    "Protocol (the paper follows R3M's): frozen encoder, {features} of the current frame + proprioception (hand xyz, "
-    "gripper) -> BatchNorm -> MLP with 2 hidden layers of 256 + ReLU -> action, MSE behaviour cloning with Adam "
-    "(lr 1e-3, batch 32) on scripted demonstrations; success = Meta-World's `success` at any step of an episode. "
+    "Protocol (the paper follows R3M's): {head} (lr 1e-3, batch 32) on scripted demonstrations; success = "
+    "Meta-World's `success` at any step of an episode. "
     "Different from the paper: demonstrations from Meta-World v3's scripted policies instead of R3M's recorded "
     "ones, the {camera} camera at {size}x{size} ({quality} rendering) instead of R3M's three custom views, the "
-    "last policy scored instead of the best of periodic evaluations, {steps} Adam steps instead of 20000, the "
+    "last policy scored instead of the best of periodic evaluations, {steps} steps instead of 20000, the "
     "frame's features without frame stacking."
 )
-FEATURES = {"aggregate": "ṽ", "tokens": "the fused patch tokens (flattened)"}
 CHART_COLOURS = ["#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3", "#937860", "#da8bc3", "#8c8c8c"]
 """One per encoder in the order given (seaborn's "deep" palette), repeating after 8."""
 DPI = 150
@@ -61,7 +70,7 @@ def render_table(result: dict) -> str:
         "demonstrations are recorded once and shared by all rows.",
         f"Scripted demonstrations that succeeded: {demos}.",
         PROTOCOL.format(camera=cfg["camera"], size=cfg["image_size"], quality=cfg["quality"], steps=cfg["bc"]["steps"],
-                        features=FEATURES[cfg.get("features", "aggregate")]),
+                        head=HEADS[cfg.get("features", "aggregate")]),
     ]
     paired = []
     if result.get("paired"):

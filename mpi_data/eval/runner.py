@@ -2,7 +2,7 @@
 
 For every task: the scripted demonstrations of start positions 0 .. demos-1 (cached, shared by all encoders);
 then for every encoder spec (`mpi_data.eval.observations`) the features of every demonstration frame (cached per
-encoder, see `demo_features`), and for each of `seeds` seeds a `BCPolicy` trained on them and rolled out once from
+encoder, see `demo_features`), and for each of `seeds` seeds a policy (`bc`) trained on them and rolled out once from
 each held-out start position 50-episodes .. 49, until success or `horizon` steps. A task's score pools its seeds:
 successes / (episodes x seeds), with a 95% Wilson interval; an encoder's mean pools all its tasks the same way.
 Scripted demonstrations that fail are listed (`failed_positions`) and not cloned; a task none of whose
@@ -186,6 +186,8 @@ def demo_features(observer: Observer, demos: list[Demo], folder: Path, cfg: Meta
     except (OSError, ValueError, KeyError, EOFError):
         pass  # absent or unreadable: computed again
     features = np.concatenate([observer.encode(d.frames if observer.frames else None, d.states) for d in demos])
+    if observer.pcmap is not None:  # token sequences, already rounded to float16 (observations.py)
+        features = features.astype(np.float16)
     buf = io.BytesIO()
     np.savez(buf, features=features, actions=np.concatenate([d.actions for d in demos]), positions=positions)
     write_bytes_atomic(path, buf.getvalue())
@@ -237,8 +239,8 @@ def _train_and_roll_out(job: _Policy) -> dict:
     try:
         with np.load(job.features) as data:
             features, actions = data["features"], data["actions"]
-        policy = train_bc(features, actions, cfg.bc, job.seed)
         observer = _observer(job.encoder, Path(job.work), cfg)
+        policy = train_bc(features, actions, cfg.bc, job.seed, observer.pcmap)
         positions = list(range(POSITIONS - cfg.episodes, POSITIONS))
         worlds = _worlds(job.task, cfg, len(positions))
 

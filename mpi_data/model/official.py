@@ -163,7 +163,9 @@ class TokenAggregation(nn.Module):
         self.mlp = nn.Sequential(SwishGLU(dim, hidden), nn.Linear(hidden, dim))
 
     def forward(self, x: Tensor, latents: Tensor, mask: Tensor | None = None) -> Tensor:
-        latents = latents.unsqueeze(0).expand(x.shape[0], -1, -1)
+        """`latents` [K, D], the same for every sample, or [B, K, D] (the evaluation's proprio-conditioned query)."""
+        if latents.ndim == 2:
+            latents = latents.unsqueeze(0).expand(x.shape[0], -1, -1)
         latents = self.attn_norm(latents + self.attn(latents, self.projection(x), mask))
         return self.mlp_norm(latents + self.mlp(latents)).squeeze(1)
 

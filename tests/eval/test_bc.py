@@ -1,12 +1,17 @@
-"""Behaviour cloning: the head fits a known observation -> action map, and the seed decides the policy."""
+"""Behaviour cloning: each head fits a known observation -> action map, the seed decides the policy, and the
+proprio-conditioned MAP head computes what the official MPI evaluation's `PCAdaPolicy` computes."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from mpi_data.eval.bc import BCConfig, BCPolicy, train_bc
+from mpi_data.eval.bc import BCConfig, BCPolicy, PCMapPolicy, train_bc
+
+OFFICIAL_PCMAP = Path(__file__).parent / "data" / "official_pcmap" / "official_pcmap.safetensors"
 
 
 def _pairs(n: int = 256, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -46,3 +51,77 @@ def test_the_architecture_follows_the_config():
 def test_too_few_pairs_are_refused():
     with pytest.raises(ValueError, match="at least 2"):
         train_bc(np.zeros((1, 3), np.float32), np.zeros((1, 4), np.float32), BCConfig(), seed=0)
+
+
+def _official_to_ours(state: dict) -> dict:
+    """The official `PCAdaPolicy`'s parts (adapter.adapter = its MAPBlock, proprio_projector, model = FCNetwork)
+    under our names."""
+    names = [("adapter.adapter.latents", "latents"), ("adapter.adapter.", "map."),
+             ("proprio_projector.layers.0.", "proprio.0."), ("proprio_projector.layers.1.", "proprio.2."),
+             ("model.bn.", "head.0."), ("model.fc_layers.0.", "head.1."), ("model.out_shift", "action_mean"),
+             ("model.out_scale", "action_std")]
+    out = {}
+    for key, value in state.items():
+        old, new = next((o, n) for o, n in names if key.startswith(o))
+        out[new + key[len(old):]] = value
+    return out
+
+
+@pytest.mark.parametrize("mode", ["eval", "train"])
+def test_pcmap_forward_is_the_official_pcadapolicy(mode):
+    """Official weights and inputs (tests/eval/data/official_pcmap/README.md): our forward gives the official
+    outputs within 1e-5, with BatchNorm on its running statistics (eval) and on the batch's (train)."""
+    from safetensors.torch import load_file
+
+    data = load_file(OFFICIAL_PCMAP)
+    width, heads, proprio, actions, _, batch = data["config"].tolist()
+    state = _official_to_ours({k[len("state."):]: v for k, v in data.items() if k.startswith("state.")})
+    policy = PCMapPolicy(width, heads, proprio, actions, np.zeros(actions), np.ones(actions))
+    policy.load_state_dict(state, strict=True)
+    x = torch.cat([data["input.tokens"].flatten(1), data["input.proprio"]], dim=1)
+    policy.train(mode == "train")
+    with torch.no_grad():
+        ours = policy(x)
+    assert ours.shape == (batch, actions)
+    torch.testing.assert_close(ours, data[f"output.{mode}"], rtol=0, atol=1e-5)
+    assert (ours - data["output.eval" if mode == "train" else "output.train"]).abs().max() > 1e-3  # modes differ
+
+
+def _sequences(n: int, seed: int, tokens: int = 6, width: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Token sequences whose action is the first 4 numbers of the token that the proprioception points at: token k
+    carries a code of its place (as patch tokens carry their position), and the proprioception names one of the
+    first four places. Only a query that reads the proprioception can find the token."""
+    rng = np.random.default_rng(seed)
+    seq = rng.normal(size=(n, tokens, width)).astype(np.float32)
+    seq[:, :, width - tokens:] = 3 * np.eye(tokens, dtype=np.float32)  # the place code
+    pick = rng.integers(0, 4, n)
+    proprio = np.eye(4, dtype=np.float32)[pick] * 2
+    actions = seq[np.arange(n), pick, :4]
+    return np.concatenate([seq.reshape(n, -1), proprio], axis=1), actions
+
+
+def test_pcmap_learns_to_read_the_token_its_proprioception_names():
+    x, y = _sequences(2048, seed=0)
+    policy = train_bc(x, y, BCConfig(steps=500), seed=0, pcmap=(16, 2, 4))
+    assert isinstance(policy, PCMapPolicy) and not policy.training
+    test_x, test_y = _sequences(256, seed=1)
+    error = np.mean((policy.act(test_x) - test_y) ** 2)
+    chance = np.mean((y.mean(axis=0) - test_y) ** 2)  # the mean action
+    assert error < 0.1 * chance, (error, chance)  # 0.015 against 0.96 when written
+    np.testing.assert_allclose(policy.act(test_x[3:4])[0], policy.act(test_x)[3], rtol=1e-4, atol=1e-5)
+
+
+def test_pcmap_same_seed_same_policy_and_the_action_scale_is_the_demonstrations():
+    x, y = _sequences(64, seed=0)
+    y = y * [1, 2, 3, 0] + [0, 0, 0, 0.5]  # the last action never varies: its std is 0, its output the mean
+    a, b, c = (train_bc(x, y.astype(np.float32), BCConfig(steps=10), seed=s, pcmap=(16, 2, 4)) for s in (0, 0, 1))
+    assert all(torch.equal(p, q) for p, q in zip(a.state_dict().values(), b.state_dict().values()))
+    assert not torch.equal(a.latents, c.latents)
+    np.testing.assert_allclose(a.action_std.numpy(), y.std(axis=0), rtol=1e-5)
+    np.testing.assert_allclose(a.act(x)[:, 3], 0.5, rtol=1e-6)
+
+
+def test_pcmap_refuses_rows_that_are_not_token_sequences():
+    with pytest.raises(ValueError, match="not token sequences of width 16"):
+        train_bc(np.zeros((4, 16 * 3 + 5), np.float32), np.zeros((4, 4), np.float32), BCConfig(), seed=0,
+                 pcmap=(16, 2, 4))

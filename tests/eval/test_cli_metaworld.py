@@ -83,6 +83,31 @@ def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, 
     assert other.exit_code != 0 and "rolled out again" in other.output + repr(other.exception), other.output
 
 
+def test_pcmap_trains_the_map_policy_on_float16_token_sequences(metaworld, tmp_path, tiny_text_encoder):
+    """`--features pcmap`: the encoder row's features are its [tokens | ṽ] sequences (16 patches + 1, width 64,
+    cached in float16) plus proprioception, its policy the proprio-conditioned MAP; state keeps its own."""
+    import numpy as np
+
+    recipe = tmp_path / "tiny.toml"
+    recipe.write_text(f'preset = "tiny"\n[model]\nimage_size = 32\npatch_size = 8\n'
+                      f'text_encoder = "{tiny_text_encoder}"\n')
+    small = ["--tasks", TASK, "--demos", "2", "--episodes", "2", "--seeds", "1", "--image-size", "64", "--horizon",
+             "20", "--bc-steps", "30", "--features", "pcmap", "--workers", "1"]
+    out, cache = tmp_path / "out", tmp_path / "demos"
+    result = CliRunner().invoke(app, ["eval", "metaworld", "--encoder", "state", "--encoder", f"random:{recipe}",
+                                      *small, "--out", str(out), "--cache", str(cache)])
+    assert result.exit_code == 0, result.output
+    data = json.loads((out / "metaworld.json").read_text())
+    assert data["config"]["features"] == "pcmap"
+    visual = data["encoders"][f"random:{recipe}"]["tasks"][TASK]
+    assert visual["feature_dim"] == 17 * 64 + 4 and visual["trials"] == 2
+    assert data["encoders"]["state"]["tasks"][TASK]["feature_dim"] == 39
+    (features,) = [p for p in cache.rglob("features/*.npz") if p.name.startswith("encoder-")]
+    assert features.name.split("-")[2] == "pcmap"
+    with np.load(features) as cached:
+        assert cached["features"].dtype == np.float16 and cached["features"].shape[1] == 17 * 64 + 4
+
+
 def test_bad_input_is_one_line_naming_it(metaworld, tmp_path):
     runner = CliRunner()
     result = runner.invoke(app, ["eval", "metaworld", "--encoder", "state", "--tasks", "no-such-task-v3",

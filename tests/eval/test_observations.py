@@ -61,6 +61,24 @@ def test_tokens_are_the_fused_patch_tokens_flattened_and_cached_apart(checkpoint
     assert tokens.key == aggregate.key + "-tokens"
 
 
+def test_pcmap_is_the_official_representation_sequence_in_float16(checkpoint, frames, states, tmp_path):
+    """pcmap: [fused patch tokens | ṽ], the layout of the official `get_representations`, flattened, rounded to
+    float16, then the proprioception; the observer names what the MAP policy needs to unflatten it."""
+    observer = make_observer(str(checkpoint), tmp_path, features="pcmap")
+    features = observer.encode(frames, states)
+    encoder = load_encoder(checkpoint)
+    aggregate, tokens = encoder.encode(frames)
+    width = encoder.cfg.encoder_width
+    assert observer.pcmap == (width, encoder.cfg.encoder_heads, 4) and features.dtype == np.float32
+    sequence = features[:, :-4].reshape(3, 17, width)
+    np.testing.assert_allclose(sequence[:, :16], tokens.numpy(), rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(sequence[:, 16], aggregate.numpy(), rtol=1e-3, atol=1e-3)
+    assert np.array_equal(sequence, sequence.astype(np.float16).astype(np.float32))  # stored without loss
+    assert np.array_equal(features[:, -4:], states[:, :4])
+    assert observer.key == make_observer(str(checkpoint), tmp_path).key + "-pcmap"
+    assert make_observer(str(checkpoint), tmp_path).pcmap is None
+
+
 def test_random_init_encoders_are_written_once_and_reproducible(tmp_path, tiny_text_encoder, frames, states):
     recipe = tmp_path / "tiny.toml"
     recipe.write_text(f'preset = "tiny"\nseed = 3\n[model]\nimage_size = 32\npatch_size = 8\n'
