@@ -18,7 +18,7 @@
    row's demonstration features, and each row's time: the wall seconds of its policies summed over the workers,
    and per episode) and the paired differences of every pre-trained row against
    random init and pixels, and of each ablation against the full model of its seed (mean over tasks, bootstrap
-   interval over seeds and positions, McNemar's p), with the target: every robot-pretrained seed beats both
+   interval over seeds and positions, the sign-flip p over (task, BC seed) clusters), with the target: every robot-pretrained seed beats both
    baselines by >= 0.10, the interval excluding 0.
 
 Evaluation positions are MT1 benchmark seed 0, and nothing is tuned on them. The defaults are the settings of the
@@ -96,10 +96,10 @@ def _pretrain_job(job: tuple[str, str, str, int, int, dict]) -> str:
 
 
 def _difference(paired: dict, a: str, b: str) -> tuple[float, float, float, float]:
-    """Row a minus row b: (mean difference, interval low, high, McNemar p); the result holds each pair once."""
+    """Row a minus row b: (mean difference, interval low, high, clustered p); the result holds each pair once."""
     p, sign = (paired[(a, b)], 1.0) if (a, b) in paired else (paired[(b, a)], -1.0)
     flip = [sign * p[k] + 0.0 for k in ("diff", "ci_low", "ci_high")]  # + 0.0: no "-0.000"
-    return flip[0], *sorted(flip[1:]), p["p_mcnemar"]
+    return flip[0], *sorted(flip[1:]), p["p_value"]
 
 
 def main() -> None:
@@ -169,7 +169,7 @@ def main() -> None:
         print(f"{names.get(spec, spec):<28}{m['rate']:>8.3f} [{m['ci_low']:.3f}, {m['ci_high']:.3f}]{rank:>14.1f}"
               f"{row['wall_s']:>9.0f}{row['wall_s'] / m['trials']:>11.2f}")
     paired = {(p["a"], p["b"]): p for p in result["paired"]}
-    print(f"\n{'paired difference a - b':<52}{'diff [95% CI]':>26}{'McNemar p':>11}")
+    print(f"\n{'paired difference a - b':<52}{'diff [95% CI]':>26}{'p (clustered)':>15}")
     met = True
     for name, spec in rows.items():
         if name in ("state", "pixels", "random-init"):
@@ -178,7 +178,7 @@ def main() -> None:
                                             else [])
         for base in bases:
             diff, low, high, p_value = _difference(paired, spec, rows[base])
-            print(f"{name + ' - ' + base:<52}{diff:>+8.3f} [{low:+.3f}, {high:+.3f}]{p_value:>11.3g}")
+            print(f"{name + ' - ' + base:<52}{diff:>+8.3f} [{low:+.3f}, {high:+.3f}]{p_value:>15.3g}")
             if name.startswith("robot-pretrained") and base != FULL:
                 met &= diff >= TARGET and low > 0
     print(f"\ntarget (every robot-pretrained row beats random-init and pixels by >= {TARGET:.2f}, interval above 0): "

@@ -74,14 +74,15 @@ def render_table(result: dict) -> str:
     ]
     paired = []
     if result.get("paired"):
-        paired = ["", "## Paired differences", "", "| a − b | mean success difference [95 % CI] | McNemar p | "
+        paired = ["", "## Paired differences", "", "| a − b | mean success difference [95 % CI] | p (clustered) | "
                   "episodes only a / only b won |", "|---|---|---|---|"]
         paired += [f"| `{p['a']}` − `{p['b']}` | {p['diff']:+.3f} [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}] | "
-                   f"{p['p_mcnemar']:.3g} | {p['a_only']} / {p['b_only']} |" for p in result["paired"]]
+                   f"{p['p_value']:.3g} | {p['a_only']} / {p['b_only']} |" for p in result["paired"]]
         paired.append("")
         paired.append("Same tasks, positions and BC seeds for every encoder, so rows differ episode by episode: the "
                       "difference is the mean over tasks, its interval a bootstrap that resamples whole seeds and "
-                      "whole positions within each task; McNemar's exact test counts the discordant episodes.")
+                      "whole positions within each task; p is a sign-flip permutation test over (task, BC seed) "
+                      "clusters, whose smallest value is 2 / 2^clusters.")
     return "\n".join(["# Meta-World success", "", *lines, *notes, *paired]) + "\n"
 
 

@@ -10,16 +10,21 @@ gives
   whole positions (a two-way bootstrap: a BC seed's policy is shared by all its episodes, and a start position is
   shared by all seeds, so neither is resampled as if its episodes were independent). The tasks are kept: the
   question is about these tasks;
-- `p_mcnemar`: the exact McNemar test over all episode pairs (discordant pairs only), a check that needs no
-  resampling.
+- `p_value`: the two-sided p-value of "no difference" from a sign-flip permutation test over the clusters that
+  outcomes share, (task, BC seed): under the null, the two rows' policies of one seed are exchangeable, so each
+  seed's mean difference on a task may flip its sign. Every sign pattern is enumerated up to 2^16 clusters
+  (exact), a random `resamples` of them beyond ((count + 1) / (resamples + 1)). Its false-positive rate is the
+  nominal one when a seed's policy sets the success of all its episodes; McNemar's test, which counts every episode
+  as independent, rejects several times as often there (`tests/eval/test_stats.py`). With few clusters the
+  smallest p it can give is 2 / 2^clusters (0.25 for one task and 3 seeds): say so rather than claim more;
+- `a_only`, `b_only`: the episodes only a, or only b, won (descriptive counts).
 
 `effective_rank(features)` (Roy & Vetterli, 2007) is exp of the entropy of the normalised squared singular values
 of the features, each dimension centred and scaled to unit variance as the policy's BatchNorm does: about k when
 the frames vary along k equal directions, 1 when along one. A pre-training that collapses the representation
 shows as a lower rank than its random init's on the same frames.
 
-Hand-written: scipy has no paired two-way bootstrap of a difference in proportions; the exact binomial test is
-scipy's.
+Hand-written: scipy has no paired two-way bootstrap of a difference in proportions.
 """
 
 from __future__ import annotations
@@ -32,9 +37,7 @@ RESAMPLES = 10_000
 
 def paired_difference(a: dict[str, list[list[bool]]], b: dict[str, list[list[bool]]],
                       confidence: float = CONFIDENCE, resamples: int = RESAMPLES, seed: int = 0) -> dict:
-    """The paired difference a - b of mean success over tasks, its bootstrap interval and McNemar's p-value."""
-    from scipy.stats import binomtest
-
+    """The paired difference a - b of mean success over tasks, its bootstrap interval and p-value."""
     tasks = sorted(set(a) & set(b))
     if not tasks:
         raise ValueError("no task scored for both encoders")
@@ -54,9 +57,27 @@ def paired_difference(a: dict[str, list[list[bool]]], b: dict[str, list[list[boo
         n01 += int(((x == 0) & (y == 1)).sum())
     point, boot = point / len(tasks), boot / len(tasks)
     low, high = np.quantile(boot, [(1 - confidence) / 2, (1 + confidence) / 2])
-    p = binomtest(min(n10, n01), n10 + n01, 0.5).pvalue if n10 + n01 else 1.0
+    clusters = np.concatenate([(np.asarray(a[t], np.float64) - np.asarray(b[t], np.float64)).mean(axis=1)
+                               / (len(a[t]) * len(tasks)) for t in tasks])  # per (task, seed): its share of diff
+    p = sign_flip_p(clusters, resamples, rng)
     return {"diff": float(point), "ci_low": float(low), "ci_high": float(high), "confidence": confidence,
-            "p_mcnemar": float(p), "a_only": n10, "b_only": n01, "tasks": tasks}
+            "p_value": p, "a_only": n10, "b_only": n01, "tasks": tasks}
+
+
+EXACT_CLUSTERS = 16
+"""Up to this many clusters, `sign_flip_p` enumerates every sign pattern."""
+
+
+def sign_flip_p(clusters: np.ndarray, resamples: int, rng: np.random.Generator) -> float:
+    """Two-sided p-value of sum(clusters) = 0 when each cluster's sign may flip under the null (see the module
+    docstring); exact up to `EXACT_CLUSTERS`, else from `resamples` random sign patterns."""
+    x = np.asarray(clusters, dtype=np.float64)
+    observed = abs(x.sum()) - 1e-12 * max(1.0, np.abs(x).sum())  # ties count as extreme
+    if len(x) <= EXACT_CLUSTERS:
+        signs = 1 - 2 * ((np.arange(2 ** len(x))[:, None] >> np.arange(len(x))) & 1)
+        return float(np.mean(np.abs(signs @ x) >= observed))
+    signs = rng.choice([-1.0, 1.0], size=(resamples, len(x)))
+    return float((np.sum(np.abs(signs @ x) >= observed) + 1) / (resamples + 1))
 
 
 def effective_rank(features: np.ndarray) -> float:
