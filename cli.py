@@ -466,6 +466,7 @@ def eval_metaworld(
     horizon: Annotated[int | None, _eval_opt("horizon")] = None,
     benchmark_seed: Annotated[int | None, _eval_opt("benchmark_seed")] = None,
     features: Annotated[Literal["aggregate", "tokens", "pcmap"] | None, _eval_opt("features")] = None,
+    shift: Annotated[Literal["none", "appearance"] | None, _eval_opt("shift")] = None,
     bc_steps: Annotated[int | None, _eval_opt("bc.steps")] = None,
     device: Annotated[str | None, _eval_opt("device")] = None,
     out: Annotated[Path, typer.Option(help="folder for metaworld.json, metaworld.md and metaworld.png")] = Path(

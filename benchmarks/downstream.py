@@ -2,8 +2,8 @@
 
     python benchmarks/downstream.py [--world-episodes 40] [--world-tasks T,...] [--steps 1500]
         [--pretrain-seeds 21,22,23] [--ablations] [--hands] [--tasks assembly-v3,...] [--demos 25] [--episodes 25]
-        [--bc-seeds 3] [--horizon 200] [--bc-steps 2000] [--features aggregate|tokens|pcmap] [--benchmark-seed 0]
-        [--workers N] [--work DIR]
+        [--bc-seeds 3] [--horizon 200] [--bc-steps 2000] [--features aggregate|tokens|pcmap]
+        [--shift none|appearance] [--benchmark-seed 0] [--workers N] [--work DIR]
 
 1. `mpi-data synth-robot`: Meta-World scripted episodes of the robot world's tasks (none of them an evaluation
    task), contact from the physics, written as an Ego4D root;
@@ -119,6 +119,8 @@ def main() -> None:
     ap.add_argument("--bc-steps", type=int, default=2000)
     ap.add_argument("--features", choices=("aggregate", "tokens", "pcmap"), default="aggregate",
                     help="what an encoder gives the policy (eval metaworld --features)")
+    ap.add_argument("--shift", choices=("none", "appearance"), default="none",
+                    help="evaluation episodes as the demonstrations look, or each with its own (eval metaworld --shift)")
     ap.add_argument("--benchmark-seed", type=int, default=0, help="MT1 seed of the positions: 0 to report, "
                     "another to tune on")
     ap.add_argument("--ablations", action="store_true", help="add the rows of prediction-only, detection-only and "
@@ -151,7 +153,8 @@ def main() -> None:
     rows.update({job[0]: done[job[0]] for job in jobs})
 
     settings = {"demos": args.demos, "episodes": args.episodes, "seeds": args.bc_seeds, "horizon": args.horizon,
-                "bc": {"steps": args.bc_steps}, "features": args.features, "benchmark_seed": args.benchmark_seed}
+                "bc": {"steps": args.bc_steps}, "features": args.features, "benchmark_seed": args.benchmark_seed,
+                "shift": args.shift}
     if args.tasks:
         settings["tasks"] = tuple(t for t in args.tasks.split(",") if t)
     cfg = MetaWorldConfig(**settings)

@@ -13,6 +13,7 @@ POSITIONS = 50
 """Start positions MT1 makes per task."""
 Quality = Literal["fast", "full"]
 Features = Literal["aggregate", "tokens", "pcmap"]
+Shift = Literal["none", "appearance"]
 
 
 class BCConfig(BaseModel):
@@ -55,6 +56,10 @@ class MetaWorldConfig(BaseModel):
                                "flattened, to an MLP) or pcmap (its whole token sequence, pooled by a "
                                "proprio-conditioned MAP block: the official MPI evaluation's policy for ViTs); "
                                "state and pixels have their own")
+    shift: Shift = Field("none", description="evaluation episodes as the demonstrations look (none) or each with "
+                         "a look of its own (appearance: lighting, floor, table and wall colours, a distractor on the "
+                         "table; drawn per task and start position, the same for every row; the demonstrations "
+                         "stay clean)")
     bc: BCConfig = Field(default_factory=BCConfig, description="policy head and its training")
     device: str = Field("cpu", min_length=1, description="torch device of the frozen encoders")
 

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from mpi_data.errors import UserError
-from mpi_data.eval.config import PAPER_TASKS, Quality
+from mpi_data.eval.config import PAPER_TASKS, Quality, Shift
 from mpi_data.io import write_bytes_atomic
 
 logger = logging.getLogger(__name__)
@@ -126,11 +126,12 @@ class TaskWorld:
     the same task that draws with this world's renderer (see there).
     """
 
-    def __init__(self, task: str, seed: int, camera: str, size: int, quality: Quality = "fast") -> None:
+    def __init__(self, task: str, seed: int, camera: str, size: int, quality: Quality = "fast",
+                 shift: Shift = "none") -> None:
         metaworld = import_metaworld()
         import mujoco
 
-        self.task, self.camera = task, camera
+        self.task, self.camera, self.seed, self.shift, self.look = task, camera, seed, shift, None
         bench = metaworld.MT1(task, seed=seed)
         self.positions = bench.train_tasks
         self.env = bench.train_classes[task]()
@@ -162,14 +163,21 @@ class TaskWorld:
         (`tests/eval/test_metaworld.py` compares them). Close twins before the world they came from."""
         twin = object.__new__(TaskWorld)
         twin.task, twin.camera, twin.positions, twin._bench = self.task, self.camera, self.positions, self._bench
+        twin.seed, twin.shift, twin.look = self.seed, self.shift, None
         twin.env, twin.renderer, twin._owns_renderer = self._bench.train_classes[self.task](), self.renderer, False
         twin.env.set_task(self.positions[0])
         twin.env.reset()
         return twin
 
     def reset(self, position: int) -> np.ndarray:
+        """Start the episode of `position`; with `shift` "appearance", its frames get the look of (seed, task,
+        position) (`appearance`)."""
         self.env.set_task(self.positions[position])
         state, _ = self.env.reset()
+        if self.shift == "appearance":
+            from mpi_data.eval.appearance import STREAM_EVAL, draw_look
+
+            self.look = draw_look(STREAM_EVAL, self.seed, self.task, position, state, self.env.model.nlight)
         return state.astype(np.float32)
 
     def step(self, action: Action) -> tuple[np.ndarray, bool]:
@@ -179,6 +187,10 @@ class TaskWorld:
     def frame(self) -> np.ndarray:
         try:
             self.renderer.update_scene(self.env.data, camera=self.camera)
+            if self.look is not None:
+                from mpi_data.eval.appearance import paint
+
+                paint(self.renderer.scene, self.env.model, self.look)
             image = self.renderer.render()
         except Exception as err:
             raise _unavailable(err) from err

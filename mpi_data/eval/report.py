@@ -69,6 +69,10 @@ def render_table(result: dict) -> str:
         "all tasks pooled. CPU s: process CPU seconds of the row (features, training, rollouts with rendering); "
         "demonstrations are recorded once and shared by all rows.",
         f"Scripted demonstrations that succeeded: {demos}.",
+        *(["Evaluation under unseen appearance (`--shift appearance`): every episode's frames get a look of its own "
+           "(light intensity and directions, floor, table and wall colours, a distractor on the table), drawn per "
+           "task and start position, the same for every row; the demonstrations are clean."]
+          if cfg.get("shift", "none") == "appearance" else []),
         PROTOCOL.format(camera=cfg["camera"], size=cfg["image_size"], quality=cfg["quality"], steps=cfg["bc"]["steps"],
                         head=HEADS[cfg.get("features", "aggregate")]),
     ]

@@ -209,10 +209,12 @@ class _Policy:
 
 def policy_cache(job: _Policy) -> Path:
     """Where the outcome of `job` is kept: FEATURES_FOLDER/policies/FEATURES-SETTINGS-seedS.json, SETTINGS the digest
-    of everything else that decides it (BC settings, episodes, horizon)."""
+    of everything else that decides it (BC settings, episodes, horizon, and the shift when there is one)."""
     cfg, features = job.cfg, Path(job.features)
-    settings = json.dumps({"bc": cfg.bc.model_dump(mode="json"), "episodes": cfg.episodes, "horizon": cfg.horizon},
-                          sort_keys=True)
+    decides = {"bc": cfg.bc.model_dump(mode="json"), "episodes": cfg.episodes, "horizon": cfg.horizon}
+    if cfg.shift != "none":  # unshifted outcomes keep the keys they had before the setting existed
+        decides["shift"] = cfg.shift
+    settings = json.dumps(decides, sort_keys=True)
     digest = hashlib.sha256(settings.encode()).hexdigest()[:12]
     return features.parent / "policies" / f"{features.stem}-{digest}-seed{job.seed}.json"
 
@@ -270,7 +272,7 @@ def _observer(spec: str, work: Path, cfg: MetaWorldConfig) -> Observer:
 def _worlds(task: str, cfg: MetaWorldConfig, n: int) -> list[TaskWorld]:
     """`n` worlds of the task for one lock-step rollout: one renderer and its twins, kept for the process's next
     policy of the same task (another task closes them)."""
-    key = (task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality)
+    key = (task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality, cfg.shift)
     if key not in _WORLDS:
         _close_worlds()
         _WORLDS[key] = [TaskWorld(*key)]

@@ -108,6 +108,28 @@ def test_pcmap_trains_the_map_policy_on_float16_token_sequences(metaworld, tmp_p
         assert cached["features"].dtype == np.float16 and cached["features"].shape[1] == 17 * 64 + 4
 
 
+def test_the_appearance_shift_leaves_the_state_row_as_it_was(metaworld, tmp_path):
+    """`--shift appearance` on the same cached demonstrations: the state row's episodes end exactly as without it
+    (the shift is visual only), the pixels row is rolled out again on shifted frames (its own cached outcomes), and
+    the table says so."""
+    small = ["--tasks", TASK, "--demos", "3", "--episodes", "3", "--seeds", "1", "--image-size", "64", "--horizon",
+             "60", "--bc-steps", "200", "--workers", "1", "--encoder", "state", "--encoder", "pixels", "--cache",
+             str(tmp_path / "demos")]
+    runs = {}
+    for shift in ("none", "appearance"):
+        result = CliRunner().invoke(app, ["eval", "metaworld", *small, "--shift", shift, "--out",
+                                          str(tmp_path / shift)])
+        assert result.exit_code == 0, result.output
+        runs[shift] = json.loads((tmp_path / shift / "metaworld.json").read_text())
+    clean, shifted = (runs[s]["encoders"] for s in ("none", "appearance"))
+    assert shifted["state"]["tasks"][TASK]["outcomes"] == clean["state"]["tasks"][TASK]["outcomes"]
+    assert runs["appearance"]["demos"][TASK]["cached"] == 3  # the same clean demonstrations
+    assert shifted["pixels"]["tasks"][TASK]["cached_seeds"] == 0  # not the clean run's outcome
+    assert runs["appearance"]["config"]["shift"] == "appearance" and runs["none"]["config"]["shift"] == "none"
+    assert "unseen appearance" in (tmp_path / "appearance" / "metaworld.md").read_text()
+    assert "unseen appearance" not in (tmp_path / "none" / "metaworld.md").read_text()
+
+
 def test_bad_input_is_one_line_naming_it(metaworld, tmp_path):
     runner = CliRunner()
     result = runner.invoke(app, ["eval", "metaworld", "--encoder", "state", "--tasks", "no-such-task-v3",

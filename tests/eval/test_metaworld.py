@@ -190,3 +190,49 @@ def test_mujoco_imported_first_is_named_as_the_cause(metaworld):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert "REFUSED" in out.stdout and "mujoco was imported before" in out.stdout, out.stdout + out.stderr
     assert "MUJOCO_GL=osmesa" in out.stdout
+
+
+def test_appearance_shift_changes_the_pixels_and_nothing_else(metaworld):
+    """`shift="appearance"`: at every step the frame differs from the clean one while the states are identical
+    (visual only); the look is that of (seed, task, position), the same in a twin, in another world and at a
+    rerun, and another position has another."""
+    clean = TaskWorld(TASK, 0, "corner", 64)
+    shifted = TaskWorld(TASK, 0, "corner", 64, shift="appearance")
+    twin = shifted.twin()
+    try:
+        action = np.array([0.3, -0.2, -0.5, 1.0])
+        states = [w.reset(45) for w in (clean, shifted, twin)]
+        assert np.array_equal(states[0], states[1]) and np.array_equal(states[0], states[2])
+        assert clean.look is None and shifted.look == twin.look and shifted.look is not None
+        for _ in range(20):
+            frames = [w.frame() for w in (clean, shifted, twin)]
+            assert np.abs(frames[0].astype(int) - frames[1]).mean() > 5, "the look did not change the frame"
+            assert np.array_equal(frames[1], frames[2])
+            steps = [w.step(action) for w in (clean, shifted, twin)]
+            assert np.array_equal(steps[0][0], steps[1][0]) and np.array_equal(steps[0][0], steps[2][0])
+        first = shifted.look
+        shifted.reset(46)
+        assert shifted.look != first
+        shifted.reset(45)
+        assert shifted.look == first
+    finally:
+        twin.close()
+        shifted.close()
+        clean.close()
+
+
+def test_looks_are_drawn_from_streams_keyed_by_seed_task_and_position():
+    from mpi_data.eval.appearance import CLEARANCE, STREAM_EVAL, STREAM_PRETRAIN, draw_look
+
+    state = np.zeros(39)
+    state[0:3], state[4:7] = (0.0, 0.6, 0.2), (0.1, 0.7, 0.02)
+    looks = {(seed, task, pos): draw_look(STREAM_EVAL, seed, task, pos, state, 3)
+             for seed in (0, 1) for task in (TASK, "hammer-v3") for pos in range(10)}
+    assert len(set(looks.values())) == len(looks)  # every key its own look
+    assert draw_look(STREAM_EVAL, 0, TASK, 3, state, 3) == looks[(0, TASK, 3)]
+    assert draw_look(STREAM_PRETRAIN, 0, TASK, 3, state, 3) != looks[(0, TASK, 3)]
+    for look in looks.values():
+        xy = np.array(look.position[:2])
+        assert min(np.linalg.norm(xy - state[0:2]), np.linalg.norm(xy - state[4:6])) >= CLEARANCE
+        assert 0.35 <= look.light_scale <= 1.6 and len(look.light_dirs) == 3
+        assert all(d[2] < 0 for d in look.light_dirs)  # lit from above

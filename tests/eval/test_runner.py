@@ -131,3 +131,21 @@ def test_a_task_score_lists_its_evaluation_positions_one_by_one():
     assert task["outcomes"] == [[True, False, True], [False, False, True]]
     assert (task["successes"], task["trials"], task["per_seed"]) == (3, 6, [2, 1])
     assert task["cached_seeds"] == 1
+
+
+def test_unshifted_policies_keep_their_cache_keys_and_shifted_ones_get_their_own(tmp_path):
+    """The shift decides a policy's outcome, so it is in the key; without one, the key is what it was before the
+    setting existed (the digest of the BC settings, episodes and horizon), so earlier outcomes are read back."""
+    import hashlib
+    import json
+
+    from mpi_data.eval.runner import _Policy, policy_cache
+
+    cfg = MetaWorldConfig(tasks=("button-press-topdown-v3",))
+    job = _Policy("button-press-topdown-v3", "state", 0, str(tmp_path / "state-cpu-pos0.npz"), cfg, str(tmp_path))
+    before = json.dumps({"bc": cfg.bc.model_dump(mode="json"), "episodes": cfg.episodes, "horizon": cfg.horizon},
+                        sort_keys=True)
+    assert policy_cache(job).name == f"state-cpu-pos0-{hashlib.sha256(before.encode()).hexdigest()[:12]}-seed0.json"
+    shifted = _Policy(job.task, job.encoder, 0, job.features, cfg.model_copy(update={"shift": "appearance"}),
+                      job.work)
+    assert policy_cache(shifted) != policy_cache(job)
