@@ -16,9 +16,9 @@
    init, and each pre-trained encoder;
 5. the table (mean success over tasks with its Wilson interval, the mean over tasks of the effective rank of the
    row's demonstration features, and each row's time: the wall seconds of its policies summed over the workers,
-   and per episode) and the paired differences of every pre-trained row against
-   random init and pixels, and of each ablation against the full model of its seed (mean over tasks, bootstrap
-   interval over seeds and positions, the sign-flip p over (task, BC seed) clusters), with the target: every robot-pretrained seed beats both
+   and per episode) and the paired differences of every pre-trained row against random init and pixels, and of
+   each ablation against the full model of its seed (mean over tasks, bootstrap interval over seeds and positions,
+   the sign-flip p over (task, BC seed) clusters), with the target: every robot-pretrained seed beats both
    baselines by >= 0.10, the interval excluding 0.
 
 Evaluation positions are MT1 benchmark seed 0, and nothing is tuned on them. The defaults are the settings of the
@@ -120,7 +120,8 @@ def main() -> None:
     ap.add_argument("--features", choices=("aggregate", "tokens", "pcmap"), default="aggregate",
                     help="what an encoder gives the policy (eval metaworld --features)")
     ap.add_argument("--shift", choices=("none", "appearance"), default="none",
-                    help="evaluation episodes as the demonstrations look, or each with its own (eval metaworld --shift)")
+                    help="evaluation episodes as the demonstrations look, or each with its own look "
+                    "(eval metaworld --shift)")
     ap.add_argument("--benchmark-seed", type=int, default=0, help="MT1 seed of the positions: 0 to report, "
                     "another to tune on")
     ap.add_argument("--ablations", action="store_true", help="add the rows of prediction-only, detection-only and "

@@ -78,6 +78,19 @@ def draw_look(stream: int, seed: int, task: str, position: int, state: np.ndarra
     return Look(scale, tuple(dirs), tints, shape, size, rgb, (float(xy[0]), float(xy[1]), rest))
 
 
+DEFAULT_SHARE = 0.2
+"""Share of pre-training episodes (`synth-robot --appearance random`) that keep Meta-World's own look."""
+
+
+def pretrain_look(seed: int, task: str, position: int, state: np.ndarray, lights: int) -> Look | None:
+    """The look of a pre-training episode of the robot world (`STREAM_PRETRAIN`), or None for the default look,
+    which about `DEFAULT_SHARE` of the episodes keep (drawn per episode from the same stream)."""
+    keep = np.random.default_rng([STREAM_PRETRAIN, seed, zlib.crc32(task.encode()), position, 1]).random()
+    if keep < DEFAULT_SHARE:
+        return None
+    return draw_look(STREAM_PRETRAIN, seed, task, position, state, lights)
+
+
 def _vivid(rng: np.random.Generator) -> tuple[float, float, float]:
     """A saturated colour: a random hue at full saturation, value 0.6 - 1."""
     hue, value = rng.uniform(0, 6), rng.uniform(0.6, 1.0)
@@ -97,7 +110,8 @@ def paint(scene, model, look: Look) -> None:
         light.ambient[:] = np.asarray(light.ambient) * look.light_scale
         if not light.headlight:
             light.dir[:] = next(scene_lights, tuple(light.dir))
-    tint = {mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, name): rgb for name, rgb in zip(SURFACES, look.tints)}
+    tint = {mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, name): rgb
+            for name, rgb in zip(SURFACES, look.tints)}
     tint.pop(-1, None)  # a scene without that material
     for i in range(scene.ngeom):
         geom = scene.geoms[i]

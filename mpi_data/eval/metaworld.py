@@ -171,9 +171,10 @@ class TaskWorld:
 
     def reset(self, position: int) -> np.ndarray:
         """Start the episode of `position`; with `shift` "appearance", its frames get the look of (seed, task,
-        position) (`appearance`)."""
+        position) (`appearance`), else Meta-World's own until `look` is set."""
         self.env.set_task(self.positions[position])
         state, _ = self.env.reset()
+        self.look = None
         if self.shift == "appearance":
             from mpi_data.eval.appearance import STREAM_EVAL, draw_look
 

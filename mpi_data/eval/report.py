@@ -22,8 +22,8 @@ PROPRIO = "proprioception (hand xyz, gripper)"
 HEADS = {
     "aggregate": f"frozen encoder, ṽ of the current frame + {PROPRIO} {MLP}",
     "tokens": f"frozen encoder, the fused patch tokens (flattened) of the current frame + {PROPRIO} {MLP}",
-    "pcmap": ("frozen encoder, its token sequence [fused patch tokens | ṽ] of the current frame pooled by a MAP block "
-              f"whose query is a learned latent + the {PROPRIO} through a 2-layer MLP -> BatchNorm -> Linear -> "
+    "pcmap": ("frozen encoder, its token sequence [fused patch tokens | ṽ] of the current frame pooled by a MAP "
+              f"block whose query is a learned latent + the {PROPRIO} through a 2-layer MLP -> BatchNorm -> Linear -> "
               "action de-standardised by the demonstrations' mean and std (the official MPI evaluation's "
               f"PCAdaPolicy), MSE behaviour cloning with AdamW; the state and pixels rows: their observation {MLP}"),
 }

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -122,6 +123,10 @@ class RobotWorldConfig(BaseModel):
     size: int = Field(224, ge=32, le=1024, description="frame side in pixels (even)")
     pre_steps: int = Field(15, ge=1, le=100, description="steps between pre_frame and the contact (pnr_frame)")
     tail_steps: int = Field(5, ge=0, le=100, description="steps recorded after success, past post_frame")
+    appearance: Literal["default", "random"] = Field(
+        "default", description="Meta-World's own look for every episode (default), or random looks (lights, floor, "
+        "table and wall colours, a distractor on the table) for about four episodes in five, drawn per episode from "
+        "a stream disjoint from the evaluation's (eval/appearance.py)")
 
     @field_validator("tasks", mode="before")
     @classmethod

@@ -14,8 +14,14 @@ variety), from the evaluation's camera, and writes a root that `ingest` reads as
   - boxes at those three frames: the gripper as `right_hand`, the object as `object_of_change`, each the image
     rectangle of its visible geoms' bounding boxes projected through the camera;
   - the narration `#C C <verb>s the <noun>` with the structured verb and noun;
-- `ego4d.json` (the videos' metadata) and `robot_truth.json`: per episode the contact, success and keyframe steps
-  and the boxes, for tests.
+- `ego4d.json` (the videos' metadata) and `robot_truth.json`: per episode the contact, success and keyframe steps,
+  the boxes and its look, for tests.
+
+With `appearance = "random"` about four episodes in five are drawn with a random look of their own (lights, floor,
+table and wall colours, a distractor on the table: `eval.appearance.pretrain_look`, from a stream disjoint from the
+evaluation's), the rest with Meta-World's own. The look is painted into the renderer's scene only, so the physics,
+the contact, the keyframes and the boxes are those of the same episode with the default look (the distractor is not
+annotated: it has no body, and it stands at least 12 cm from the object and the gripper's start).
 
 An episode in which the gripper never touches the object is not written, and is counted as such in the truth file:
 it holds no interaction. Tasks are Meta-World's MT50 minus the evaluation's five (`PAPER_TASKS`), so what an
@@ -51,6 +57,7 @@ class Episode:
     object_boxes: list[tuple[float, float, float, float]]
     contact: int | None  # first frame with a gripper-object contact
     success: int | None  # first frame at which the task reports success
+    looked: bool = False  # drawn with a random look (`appearance`), not Meta-World's own
 
 
 def _uid(*parts: object) -> str:
@@ -137,7 +144,11 @@ def record_episode(world, task: str, position: int, cfg: RobotWorldConfig, obser
     rng = np.random.default_rng([cfg.seed, position, int(hashlib.sha256(task.encode()).hexdigest()[:8], 16)])
     policy = ENV_POLICY_MAP[task]()
     state = world.reset(position)
-    ep = Episode(task, position, [], [], [], None, None)
+    if cfg.appearance == "random":
+        from mpi_data.eval.appearance import pretrain_look
+
+        world.look = pretrain_look(cfg.seed, task, position, state, model.nlight)
+    ep = Episode(task, position, [], [], [], None, None, world.look is not None)
 
     def observe(step: int) -> None:
         ep.frames.append(world.frame())
@@ -247,6 +258,7 @@ def write_robot_world(cfg: RobotWorldConfig, progress: Progress | None = None, o
                 uid = _uid(cfg.seed, task, position)
                 truth.append({"task": task, "position": position, "clip_uid": uid, "contact": ep.contact,
                               "success": ep.success, "num_frames": len(ep.frames), "keyframes": frames,
+                              "look": "random" if ep.looked else "default",
                               "boxes": None if frames is None else {
                                   kind: {"hand": ep.hand_boxes[f], "object": ep.object_boxes[f]}
                                   for kind, f in frames.items()}})

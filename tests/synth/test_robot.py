@@ -151,3 +151,36 @@ def test_cli_writes_a_root_ingest_reads(metaworld, tmp_path):
     assert res.exit_code == 0 and "accepted 1 + rejected 0: ok" in " ".join(res.output.split()), res.output
     res = CliRunner().invoke(app, ["synth-robot", str(tmp_path / "r2"), "--tasks", "hammer-v3"])
     assert res.exit_code == 1 and res.output.startswith("error: tasks: task(s) ['hammer-v3'] are not in the robot")
+
+
+def test_random_looks_change_the_pixels_and_nothing_the_annotations_hold(metaworld, tmp_path):
+    """`appearance="random"`: the same episodes (contacts, keyframes, boxes) as with Meta-World's look; the frames
+    of each episode drawn with a look differ from the default ones at every step, those that kept the default are
+    the same pixels, and about a fifth keep it."""
+    from mpi_data.eval.appearance import pretrain_look
+
+    truths, frames = {}, {}
+    for appearance in ("default", "random"):
+        seen = frames.setdefault(appearance, {})
+
+        def observe(task, position, frame, w, seen=seen):
+            seen.setdefault(position, []).append(w.frame())
+
+        cfg = RobotWorldConfig(root=tmp_path / appearance, tasks=("door-open-v3",), episodes=3, size=64,
+                               appearance=appearance)  # seed 0: position 1 keeps the default look, 0 and 2 not
+        truths[appearance] = json.loads(write_robot_world(cfg, observer=observe).read_text())
+    default, looked = truths["default"]["episodes"], truths["random"]["episodes"]
+    drop = ("look",)
+    assert [{k: v for k, v in e.items() if k not in drop} for e in looked] == \
+        [{k: v for k, v in e.items() if k not in drop} for e in default]
+    assert {e["look"] for e in default} == {"default"}
+    assert [e["look"] for e in looked] == ["random", "default", "random"]
+    for e in looked:
+        a, b = np.stack(frames["default"][e["position"]]), np.stack(frames["random"][e["position"]])
+        differs = np.abs(a.astype(int) - b).reshape(len(a), -1).mean(axis=1)
+        if e["look"] == "random":
+            assert differs.min() > 3, e["position"]
+        else:
+            assert differs.max() == 0, e["position"]
+    share = np.mean([pretrain_look(0, "push-v3", p, np.zeros(39), 3) is None for p in range(50)])
+    assert 0.08 <= share <= 0.35
