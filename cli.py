@@ -456,7 +456,8 @@ def _eval_opt(dotted: str, note: str = ""):
 def eval_metaworld(
     encoder: Annotated[list[str], typer.Option(
         help="what the policy sees (repeatable, one table row each): a checkpoint or released MPI folder, 'state' "
-             "(privileged simulator state), 'pixels' (32x32 frames) or random:RECIPE.toml (a random-init encoder)")],
+             "(privileged simulator state), 'pixels' (32x32 frames), 'conv' (a ConvNet trained from scratch on 64x64 "
+             "frames) or random:RECIPE.toml (a random-init encoder)")],
     tasks: Annotated[list[str] | None, _eval_opt("tasks", "; comma separated or repeated")] = None,
     demos: Annotated[int | None, _eval_opt("demos")] = None,
     episodes: Annotated[int | None, _eval_opt("episodes")] = None,

@@ -2,6 +2,8 @@
 
     state            privileged simulator state (39 numbers: hand, gripper, object poses, previous step, goal)
     pixels           the frame downsampled to 32x32, as numbers in [0, 1], + proprioception
+    conv             the frame downsampled to 64x64 (its uint8 values), + proprioception, for a ConvNet trained end
+                     to end with random-shift augmentation (`bc.ConvPolicy`): the from-scratch baseline
     random:RECIPE    a random-init encoder of a training recipe's model (seeded by the recipe), + proprioception
     PATH             the frozen encoder of a checkpoint (`mpi_data.load_encoder`), + proprioception
 
@@ -31,11 +33,13 @@ import cv2
 import numpy as np
 import torch
 
+from mpi_data.eval.bc import Head
 from mpi_data.eval.config import Features
 from mpi_data.eval.metaworld import PROPRIO, EvalError
 
-REFERENCE = ("state", "pixels")
+REFERENCE = ("state", "pixels", "conv")
 PIXELS_SIZE = 32
+CONV_SIZE = 64
 ENCODE_BATCH = 64
 Encode = Callable[[np.ndarray], np.ndarray]
 
@@ -51,8 +55,12 @@ class Observer:
     key: str
     """What decides the features: the spec's name for the reference rows, the encoder's weights (a digest of its
     files) otherwise; cached features are looked up by it."""
-    pcmap: tuple[int, int, int] | None = None
-    """(width, encoder heads, proprioception size) when the features are token sequences for `bc.PCMapPolicy`."""
+    head: Head = Head()
+    """The policy its features train and their layout (`bc.Head`): an MLP for most, the MAP block for pcmap
+    sequences, the ConvNet for `conv`."""
+    cache_dtype: str = "float32"
+    """How its demonstration features are cached: float16 where that loses nothing (`pcmap` sequences are rounded
+    to it, `conv` frames are integers below 256)."""
 
 
 def frozen_encoder(checkpoint: str | Path, device: str = "cpu", features: Features = "aggregate"
@@ -104,6 +112,8 @@ def make_observer(spec: str, work: Path, device: str = "cpu", features: Features
         return Observer(spec, False, lambda frames, states: states.astype(np.float32), "state")
     if spec == "pixels":
         return Observer(spec, True, _pixels, f"pixels{PIXELS_SIZE}")
+    if spec == "conv":
+        return Observer(spec, True, _conv_frames, f"conv{CONV_SIZE}", Head("conv", CONV_SIZE, 0, PROPRIO), "float16")
     if spec.startswith("random:"):
         recipe = Path(spec[len("random:"):])
         if not recipe.is_file():
@@ -113,14 +123,14 @@ def make_observer(spec: str, work: Path, device: str = "cpu", features: Features
         checkpoint = Path(spec)
         if not checkpoint.exists():
             raise EvalError(f"encoder {spec!r}: no such checkpoint; give a checkpoint file, "
-                            f"{' or '.join(REFERENCE)}, or random:RECIPE.toml")
+                            f"{', '.join(REFERENCE)}, or random:RECIPE.toml")
     try:
         encode, (width, heads) = frozen_encoder(checkpoint, device, features)
     except (ValueError, OSError, RuntimeError) as err:
         raise EvalError(f"encoder {spec!r} cannot be loaded: {err}") from err
     return Observer(spec, True, lambda frames, states: np.concatenate([encode(frames), _proprio(states)], axis=1),
                     f"encoder-{_digest(checkpoint)}" + ("" if features == "aggregate" else f"-{features}"),
-                    (width, heads, PROPRIO) if features == "pcmap" else None)
+                    *((Head("pcmap", width, heads, PROPRIO), "float16") if features == "pcmap" else ()))
 
 
 def _digest(path: Path) -> str:
@@ -136,6 +146,11 @@ def _digest(path: Path) -> str:
 
 def _proprio(states: np.ndarray) -> np.ndarray:
     return states[:, :PROPRIO].astype(np.float32)
+
+
+def _conv_frames(frames: np.ndarray, states: np.ndarray) -> np.ndarray:
+    small = np.stack([cv2.resize(f, (CONV_SIZE, CONV_SIZE), interpolation=cv2.INTER_AREA) for f in frames])
+    return np.concatenate([small.reshape(len(small), -1).astype(np.float32), _proprio(states)], axis=1)
 
 
 def _pixels(frames: np.ndarray, states: np.ndarray) -> np.ndarray:

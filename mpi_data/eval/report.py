@@ -69,6 +69,9 @@ def render_table(result: dict) -> str:
         "all tasks pooled. CPU s: process CPU seconds of the row (features, training, rollouts with rendering); "
         "demonstrations are recorded once and shared by all rows.",
         f"Scripted demonstrations that succeeded: {demos}.",
+        *(["The `conv` row has no pre-trained encoder: a ConvNet (4 convolutions of 32 channels, a 50-wide LayerNorm "
+           "trunk, + proprioception, the MLP head) trained end to end on 64x64 frames with random shifts of up to 4 "
+           "pixels, the from-scratch baseline of Hansen et al. 2023."] if "conv" in result["encoders"] else []),
         *(["Evaluation under unseen appearance (`--shift appearance`): every episode's frames get a look of its own "
            "(light intensity and directions, floor, table and wall colours, a distractor on the table), drawn per "
            "task and start position, the same for every row; the demonstrations are clean."]

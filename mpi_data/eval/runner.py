@@ -186,8 +186,7 @@ def demo_features(observer: Observer, demos: list[Demo], folder: Path, cfg: Meta
     except (OSError, ValueError, KeyError, EOFError):
         pass  # absent or unreadable: computed again
     features = np.concatenate([observer.encode(d.frames if observer.frames else None, d.states) for d in demos])
-    if observer.pcmap is not None:  # token sequences, already rounded to float16 (observations.py)
-        features = features.astype(np.float16)
+    features = features.astype(observer.cache_dtype)  # float16 only where it loses nothing (Observer.cache_dtype)
     buf = io.BytesIO()
     np.savez(buf, features=features, actions=np.concatenate([d.actions for d in demos]), positions=positions)
     write_bytes_atomic(path, buf.getvalue())
@@ -242,7 +241,7 @@ def _train_and_roll_out(job: _Policy) -> dict:
         with np.load(job.features) as data:
             features, actions = data["features"], data["actions"]
         observer = _observer(job.encoder, Path(job.work), cfg)
-        policy = train_bc(features, actions, cfg.bc, job.seed, observer.pcmap)
+        policy = train_bc(features, actions, cfg.bc, job.seed, observer.head)
         positions = list(range(POSITIONS - cfg.episodes, POSITIONS))
         worlds = _worlds(job.task, cfg, len(positions))
 

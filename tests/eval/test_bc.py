@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from mpi_data.eval.bc import BCConfig, BCPolicy, PCMapPolicy, train_bc
+from mpi_data.eval.bc import BCConfig, BCPolicy, ConvPolicy, Head, PCMapPolicy, train_bc
 
 OFFICIAL_PCMAP = Path(__file__).parent / "data" / "official_pcmap" / "official_pcmap.safetensors"
+MAP = Head("pcmap", width=16, heads=2, proprio=4)
 
 
 def _pairs(n: int = 256, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -102,7 +103,7 @@ def _sequences(n: int, seed: int, tokens: int = 6, width: int = 16) -> tuple[np.
 
 def test_pcmap_learns_to_read_the_token_its_proprioception_names():
     x, y = _sequences(2048, seed=0)
-    policy = train_bc(x, y, BCConfig(steps=500), seed=0, pcmap=(16, 2, 4))
+    policy = train_bc(x, y, BCConfig(steps=500), seed=0, head=MAP)
     assert isinstance(policy, PCMapPolicy) and not policy.training
     test_x, test_y = _sequences(256, seed=1)
     error = np.mean((policy.act(test_x) - test_y) ** 2)
@@ -114,7 +115,7 @@ def test_pcmap_learns_to_read_the_token_its_proprioception_names():
 def test_pcmap_same_seed_same_policy_and_the_action_scale_is_the_demonstrations():
     x, y = _sequences(64, seed=0)
     y = y * [1, 2, 3, 0] + [0, 0, 0, 0.5]  # the last action never varies: its std is 0, its output the mean
-    a, b, c = (train_bc(x, y.astype(np.float32), BCConfig(steps=10), seed=s, pcmap=(16, 2, 4)) for s in (0, 0, 1))
+    a, b, c = (train_bc(x, y.astype(np.float32), BCConfig(steps=10), seed=s, head=MAP) for s in (0, 0, 1))
     assert all(torch.equal(p, q) for p, q in zip(a.state_dict().values(), b.state_dict().values()))
     assert not torch.equal(a.latents, c.latents)
     np.testing.assert_allclose(a.action_std.numpy(), y.std(axis=0), rtol=1e-5)
@@ -124,4 +125,52 @@ def test_pcmap_same_seed_same_policy_and_the_action_scale_is_the_demonstrations(
 def test_pcmap_refuses_rows_that_are_not_token_sequences():
     with pytest.raises(ValueError, match="not token sequences of width 16"):
         train_bc(np.zeros((4, 16 * 3 + 5), np.float32), np.zeros((4, 4), np.float32), BCConfig(), seed=0,
-                 pcmap=(16, 2, 4))
+                 head=MAP)
+
+
+def _squares(n: int, seed: int, size: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """Frames of a bright 6-pixel square at a random place on a noisy background, whose action is the square's
+    centre (x, y in [-1, 1]) and two proprioception numbers; only the pixels say where the square is."""
+    rng = np.random.default_rng(seed)
+    frames = rng.integers(0, 60, (n, size, size, 3)).astype(np.float32)
+    xy = rng.integers(4, size - 10, (n, 2))
+    for f, (x, y) in zip(frames, xy):
+        f[y:y + 6, x:x + 6] = 250
+    proprio = rng.normal(size=(n, 4)).astype(np.float32)
+    centre = (xy + 3) / size * 2 - 1
+    actions = np.concatenate([centre, proprio[:, :2]], axis=1).astype(np.float32)
+    return np.concatenate([frames.reshape(n, -1), proprio], axis=1), actions
+
+
+def test_the_conv_baseline_learns_where_the_pixels_say():
+    x, y = _squares(1024, seed=0)
+    conv = Head("conv", width=32, proprio=4)
+    policy = train_bc(x, y, BCConfig(steps=300, hidden=64), seed=0, head=conv)
+    assert isinstance(policy, ConvPolicy) and not policy.training
+    test_x, test_y = _squares(128, seed=1)
+    error = np.mean((policy.act(test_x)[:, :2] - test_y[:, :2]) ** 2)
+    chance = np.mean((y[:, :2].mean(axis=0) - test_y[:, :2]) ** 2)
+    assert error < 0.2 * chance, (error, chance)
+
+
+def test_random_shift_moves_the_frame_by_at_most_four_pixels_and_keeps_the_proprioception():
+    policy = ConvPolicy(16, 4, 4, BCConfig(hidden=8))
+    frame = np.zeros((16, 16, 3), np.float32)
+    frame[8, 5] = 255  # one bright pixel
+    x = torch.from_numpy(np.concatenate([np.tile(frame.reshape(1, -1), (64, 1)), np.ones((64, 4))], 1)).float()
+    shifted = policy.shift(x, torch.Generator().manual_seed(0))
+    assert torch.equal(shifted[:, -4:], x[:, -4:])
+    moves = set()
+    for row in shifted[:, :-4].reshape(64, 16, 16, 3)[..., 0]:
+        (ys, xs) = torch.nonzero(row == 255, as_tuple=True)
+        assert len(ys) == 1  # the pixel moved, not smeared (the replicated edge is black here)
+        moves.add((int(ys[0]) - 8, int(xs[0]) - 5))
+    assert all(abs(dy) <= 4 and abs(dx) <= 4 for dy, dx in moves) and len(moves) > 10
+    again = policy.shift(x, torch.Generator().manual_seed(0))
+    assert torch.equal(shifted, again)
+
+
+def test_conv_refuses_rows_that_are_not_frames():
+    with pytest.raises(ValueError, match="not a 16 x 16 RGB frame"):
+        train_bc(np.zeros((4, 16 * 16 * 3), np.float32), np.zeros((4, 4), np.float32), BCConfig(), seed=0,
+                 head=Head("conv", width=16, proprio=4))

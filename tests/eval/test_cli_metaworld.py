@@ -83,9 +83,10 @@ def test_one_task_end_to_end_and_the_state_policy_succeeds(metaworld, tmp_path, 
     assert other.exit_code != 0 and "rolled out again" in other.output + repr(other.exception), other.output
 
 
-def test_pcmap_trains_the_map_policy_on_float16_token_sequences(metaworld, tmp_path, tiny_text_encoder):
+def test_pcmap_and_conv_rows_train_their_own_policies(metaworld, tmp_path, tiny_text_encoder):
     """`--features pcmap`: the encoder row's features are its [tokens | ṽ] sequences (16 patches + 1, width 64,
-    cached in float16) plus proprioception, its policy the proprio-conditioned MAP; state keeps its own."""
+    cached in float16) plus proprioception, its policy the proprio-conditioned MAP; state keeps its own, and the
+    `conv` row trains its ConvNet on 64 x 64 frames (cached in float16, exactly)."""
     import numpy as np
 
     recipe = tmp_path / "tiny.toml"
@@ -95,10 +96,11 @@ def test_pcmap_trains_the_map_policy_on_float16_token_sequences(metaworld, tmp_p
              "20", "--bc-steps", "30", "--features", "pcmap", "--workers", "1"]
     out, cache = tmp_path / "out", tmp_path / "demos"
     result = CliRunner().invoke(app, ["eval", "metaworld", "--encoder", "state", "--encoder", f"random:{recipe}",
-                                      *small, "--out", str(out), "--cache", str(cache)])
+                                      "--encoder", "conv", *small, "--out", str(out), "--cache", str(cache)])
     assert result.exit_code == 0, result.output
     data = json.loads((out / "metaworld.json").read_text())
     assert data["config"]["features"] == "pcmap"
+    assert data["encoders"]["conv"]["tasks"][TASK]["feature_dim"] == 64 * 64 * 3 + 4
     visual = data["encoders"][f"random:{recipe}"]["tasks"][TASK]
     assert visual["feature_dim"] == 17 * 64 + 4 and visual["trials"] == 2
     assert data["encoders"]["state"]["tasks"][TASK]["feature_dim"] == 39

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 import torch
 
+from mpi_data.eval.bc import Head
 from mpi_data.eval.metaworld import EvalError
-from mpi_data.eval.observations import PIXELS_SIZE, make_observer
+from mpi_data.eval.observations import CONV_SIZE, PIXELS_SIZE, make_observer
 from mpi_data.model import PaperMPI, load_encoder, mpi_tiny, save_checkpoint
 from mpi_data.train.config import load_train_config
 
@@ -69,14 +70,15 @@ def test_pcmap_is_the_official_representation_sequence_in_float16(checkpoint, fr
     encoder = load_encoder(checkpoint)
     aggregate, tokens = encoder.encode(frames)
     width = encoder.cfg.encoder_width
-    assert observer.pcmap == (width, encoder.cfg.encoder_heads, 4) and features.dtype == np.float32
+    assert observer.head == Head("pcmap", width, encoder.cfg.encoder_heads, 4) and features.dtype == np.float32
+    assert observer.cache_dtype == "float16"
     sequence = features[:, :-4].reshape(3, 17, width)
     np.testing.assert_allclose(sequence[:, :16], tokens.numpy(), rtol=1e-3, atol=1e-3)
     np.testing.assert_allclose(sequence[:, 16], aggregate.numpy(), rtol=1e-3, atol=1e-3)
     assert np.array_equal(sequence, sequence.astype(np.float16).astype(np.float32))  # stored without loss
     assert np.array_equal(features[:, -4:], states[:, :4])
     assert observer.key == make_observer(str(checkpoint), tmp_path).key + "-pcmap"
-    assert make_observer(str(checkpoint), tmp_path).pcmap is None
+    assert make_observer(str(checkpoint), tmp_path).head == Head()  # the MLP
 
 
 def test_random_init_encoders_are_written_once_and_reproducible(tmp_path, tiny_text_encoder, frames, states):
@@ -95,6 +97,13 @@ def test_reference_rows(frames, states, tmp_path):
     pixels = make_observer("pixels", tmp_path).encode(frames, states)
     assert pixels.shape == (3, PIXELS_SIZE * PIXELS_SIZE * 3 + 4)
     assert 0 <= pixels[:, :-4].min() and pixels[:, :-4].max() <= 1
+    conv = make_observer("conv", tmp_path)
+    seen = conv.encode(frames, states)
+    assert conv.head == Head("conv", CONV_SIZE, 0, 4) and conv.cache_dtype == "float16" and conv.key == "conv64"
+    assert seen.shape == (3, CONV_SIZE * CONV_SIZE * 3 + 4) and np.array_equal(seen[:, -4:], states[:, :4])
+    small = seen[:, :-4].reshape(3, CONV_SIZE, CONV_SIZE, 3)  # the frame's pixels, as integers, upright
+    assert np.array_equal(small, np.round(small)) and small.max() <= 255
+    assert np.abs(small.mean(axis=(1, 2)) - frames.mean(axis=(1, 2))).max() < 1.0  # INTER_AREA keeps the means
 
 
 def test_bad_specs_are_named(tmp_path):
