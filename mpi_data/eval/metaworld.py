@@ -151,6 +151,7 @@ class TaskWorld:
             self.env.close()
             raise _unavailable(err) from err
         self._bench, self._owns_renderer = bench, True
+        self.unstable = 0
         self.env.set_task(self.positions[0])
         self.env.reset()
         self.frame()  # fail here, with the reason, if rendering cannot start
@@ -163,7 +164,7 @@ class TaskWorld:
         (`tests/eval/test_metaworld.py` compares them). Close twins before the world they came from."""
         twin = object.__new__(TaskWorld)
         twin.task, twin.camera, twin.positions, twin._bench = self.task, self.camera, self.positions, self._bench
-        twin.seed, twin.shift, twin.look = self.seed, self.shift, None
+        twin.seed, twin.shift, twin.look, twin.unstable = self.seed, self.shift, None, 0
         twin.env, twin.renderer, twin._owns_renderer = self._bench.train_classes[self.task](), self.renderer, False
         twin.env.set_task(self.positions[0])
         twin.env.reset()
@@ -174,7 +175,7 @@ class TaskWorld:
         position) (`appearance`), else Meta-World's own until `look` is set."""
         self.env.set_task(self.positions[position])
         state, _ = self.env.reset()
-        self.look = None
+        self.look, self.unstable = None, 0
         if self.shift == "appearance":
             from mpi_data.eval.appearance import STREAM_EVAL, draw_look
 
@@ -182,7 +183,13 @@ class TaskWorld:
         return state.astype(np.float32)
 
     def step(self, action: Action) -> tuple[np.ndarray, bool]:
+        """One control step; a step in which MuJoCo found the simulation unstable (NaN, Inf or huge values in
+        qpos, qvel or qacc: it then resets the simulation, and its clock goes back) counts in `unstable`."""
+        data = self.env.data
+        before = data.time
         state, _, _, _, info = self.env.step(action)
+        if data.time < before + 0.5 * self.env.model.opt.timestep * self.env.frame_skip:
+            self.unstable += 1
         return state.astype(np.float32), bool(info["success"])
 
     def frame(self) -> np.ndarray:
@@ -221,14 +228,15 @@ def _unavailable(err: Exception) -> RenderingUnavailable:
 
 
 def rollouts(worlds: Sequence[TaskWorld], positions: Sequence[int], act: Act, horizon: int, frames: bool
-             ) -> list[tuple[bool, int]]:
+             ) -> list[tuple[bool, int, int]]:
     """Run `act` from one start position per world, all episodes in lock step (one call of `act` per step for every
     episode still running, so an encoder sees them as one batch), each until success or `horizon` steps:
-    (success, steps taken) per position."""
+    (success, steps taken, unstable steps) per position. An episode whose simulation went unstable keeps running
+    from MuJoCo's reset, and its outcome is kept."""
     if len(worlds) < len(positions):
         raise ValueError(f"{len(positions)} episodes need as many worlds, got {len(worlds)}")
     states = [world.reset(position) for world, position in zip(worlds, positions)]
-    outcome = [(False, horizon)] * len(positions)
+    ended = [(False, horizon)] * len(positions)
     running = list(range(len(positions)))
     for step in range(1, horizon + 1):
         if not running:
@@ -239,11 +247,11 @@ def rollouts(worlds: Sequence[TaskWorld], positions: Sequence[int], act: Act, ho
         for i, action in zip(running, actions):
             states[i], success = worlds[i].step(action)
             if success:
-                outcome[i] = (True, step)
+                ended[i] = (True, step)
             else:
                 still.append(i)
         running = still
-    return outcome
+    return [(won, steps, world.unstable) for (won, steps), world in zip(ended, worlds)]
 
 
 @dataclass(frozen=True)

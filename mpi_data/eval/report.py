@@ -47,6 +47,17 @@ def _cell(s: dict | None) -> str:
     return f"{s['rate']:.2f} [{s['ci_low']:.2f}, {s['ci_high']:.2f}] ({s['successes']}/{s['trials']})"
 
 
+def _unstable(result: dict) -> list[str]:
+    """The note on unstable simulations, per row and task, when there were any."""
+    cells = [f"`{name}` on {task}: {t['unstable_episodes']} episode(s), {t['unstable_steps']} step(s)"
+             for name, row in result["encoders"].items() for task, t in row["tasks"].items()
+             if t.get("unstable_episodes")]
+    if not cells:
+        return []
+    return ["Unstable simulations (MuJoCo found NaN, Inf or huge values and reset the simulation; the episode ran on "
+            "and its outcome is kept): " + "; ".join(cells) + "."]
+
+
 def render_table(result: dict) -> str:
     """The Markdown table of `evaluate_metaworld`'s result (tasks done so far)."""
     cfg = result["config"]
@@ -69,6 +80,7 @@ def render_table(result: dict) -> str:
         "all tasks pooled. CPU s: process CPU seconds of the row (features, training, rollouts with rendering); "
         "demonstrations are recorded once and shared by all rows.",
         f"Scripted demonstrations that succeeded: {demos}.",
+        *_unstable(result),
         *(["The `conv` row has no pre-trained encoder: a ConvNet (4 convolutions of 32 channels, a 50-wide LayerNorm "
            "trunk, + proprioception, the MLP head) trained end to end on 64x64 frames with random shifts of up to 4 "
            "pixels, the from-scratch baseline of Hansen et al. 2023."] if "conv" in result["encoders"] else []),

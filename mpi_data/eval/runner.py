@@ -29,6 +29,10 @@ rollouts with rendering) summed over the processes that did it, so with W worker
 the clock; recording demonstrations is counted apart, per task, and `wall_s` of the result is the whole evaluation's
 clock.
 
+Unstable simulations (MuJoCo's "Nan, Inf or huge value in QACC", after which it resets the simulation) are counted,
+and the episode's outcome kept: per policy `unstable` (unstable steps per episode), per row and task
+`unstable_episodes` and `unstable_steps`; the table lists them where there are any.
+
 Start positions are listed one by one, in order: an encoder's task has `positions` (every evaluation position) and
 `outcomes` (per seed, one success flag per position: `outcomes[seed][i]` is the episode from `positions[i]`); a
 task's `demos` entry has `positions` (every position demonstrated) and `failed_positions` (those that failed).
@@ -224,7 +228,7 @@ def _run_policy(job: _Policy) -> dict:
     path = policy_cache(job)
     try:
         cached = json.loads(path.read_text())
-        if len(cached["won"]) == len(cached["steps"]) == job.cfg.episodes:
+        if len(cached["won"]) == len(cached["steps"]) == len(cached["unstable"]) == job.cfg.episodes:
             return {**cached, "cached": True}
     except (OSError, ValueError, KeyError, TypeError):
         pass  # absent or unreadable: run again
@@ -251,7 +255,8 @@ def _train_and_roll_out(job: _Policy) -> dict:
         outcome = rollouts(worlds, positions, act, cfg.horizon, observer.frames)
     finally:
         torch.set_num_threads(threads)
-    return {"won": [bool(w) for w, _ in outcome], "steps": [n for _, n in outcome],
+    return {"won": [bool(w) for w, _, _ in outcome], "steps": [n for _, n, _ in outcome],
+            "unstable": [u for _, _, u in outcome],
             "feature_dim": int(features.shape[1]), "train_pairs": int(len(features)),
             "cpu_s": time.process_time() - cpu, "wall_s": time.perf_counter() - wall}
 
@@ -293,6 +298,8 @@ def _task_score(runs: list[dict], cfg: MetaWorldConfig) -> dict:
     return {**score(sum(per_seed), cfg.seeds * cfg.episodes), "per_seed": per_seed,
             "outcomes": [r["won"] for r in runs], "positions": list(range(POSITIONS - cfg.episodes, POSITIONS)),
             "mean_steps": float(np.mean([n for r in runs for n in r["steps"]])),
+            "unstable_episodes": sum(u > 0 for r in runs for u in r["unstable"]),
+            "unstable_steps": sum(sum(r["unstable"]) for r in runs),
             "feature_dim": runs[0]["feature_dim"], "train_pairs": runs[0]["train_pairs"],
             "cached_seeds": sum(r["cached"] for r in runs),
             "cpu_s": sum(r["cpu_s"] for r in runs), "wall_s": sum(r["wall_s"] for r in runs)}

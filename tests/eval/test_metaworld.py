@@ -172,7 +172,8 @@ def test_episodes_in_lock_step_end_as_they_end_one_by_one(metaworld):
         for w in reversed(worlds):
             w.close()
     assert together == alone
-    assert any(ok for ok, _ in together) and len({n for _, n in together}) > 1  # they end at different steps
+    assert any(ok for ok, _, _ in together) and len({n for _, n, _ in together}) > 1  # they end at different steps
+    assert all(unstable == 0 for _, _, unstable in together)
     assert seen[0] == 3 and min(seen[:150]) < 3  # finished episodes leave the batch
 
 
@@ -236,3 +237,23 @@ def test_looks_are_drawn_from_streams_keyed_by_seed_task_and_position():
         assert min(np.linalg.norm(xy - state[0:2]), np.linalg.norm(xy - state[4:6])) >= CLEARANCE
         assert 0.35 <= look.light_scale <= 1.6 and len(look.light_dirs) == 3
         assert all(d[2] < 0 for d in look.light_dirs)  # lit from above
+
+
+def test_an_unstable_simulation_is_counted_and_the_episode_runs_on(metaworld):
+    """MuJoCo resets a simulation that blows up (here: a velocity of 1e30 forced in) and its clock goes back: the
+    step counts as unstable, the state is finite again, and the next steps are ordinary."""
+    world = TaskWorld(TASK, 0, "corner", 32)
+    try:
+        world.reset(3)
+        world.step(np.zeros(4))
+        assert world.unstable == 0
+        world.env.data.qvel[:] = 1e30
+        state, _ = world.step(np.zeros(4))
+        assert world.unstable == 1 and np.isfinite(state).all()
+        for _ in range(3):
+            world.step(np.zeros(4))
+        assert world.unstable == 1
+        world.reset(3)
+        assert world.unstable == 0
+    finally:
+        world.close()

@@ -124,13 +124,21 @@ def test_an_encoder_not_scored_on_a_task_is_marked_not_applicable():
 
 def test_a_task_score_lists_its_evaluation_positions_one_by_one():
     cfg = MetaWorldConfig(tasks=("hammer-v3",), demos=5, episodes=3, seeds=2)
-    runs = [{"won": won, "steps": [10, 20, 30], "feature_dim": 8, "train_pairs": 100, "cpu_s": 1.0, "wall_s": 1.0,
-             "cached": cached} for won, cached in (([True, False, True], True), ([False, False, True], False))]
+    runs = [{"won": won, "steps": [10, 20, 30], "unstable": unstable, "feature_dim": 8, "train_pairs": 100,
+             "cpu_s": 1.0, "wall_s": 1.0, "cached": cached}
+            for won, unstable, cached in (([True, False, True], [0, 2, 0], True), ([False, False, True], [0, 0, 1],
+                                                                                   False))]
     task = _task_score(runs, cfg)
     assert task["positions"] == [47, 48, 49]                       # outcomes[seed][i] is position positions[i]
     assert task["outcomes"] == [[True, False, True], [False, False, True]]
     assert (task["successes"], task["trials"], task["per_seed"]) == (3, 6, [2, 1])
     assert task["cached_seeds"] == 1
+    assert (task["unstable_episodes"], task["unstable_steps"]) == (2, 3)  # the episodes keep their outcomes
+    result = _result()
+    result["encoders"]["state"]["tasks"]["hammer-v3"].update(unstable_episodes=2, unstable_steps=3)
+    note = [line for line in render_table(result).splitlines() if line.startswith("Unstable simulations")]
+    assert len(note) == 1 and "`state` on hammer-v3: 2 episode(s), 3 step(s)" in note[0]
+    assert not any(line.startswith("Unstable") for line in render_table(_result()).splitlines())
 
 
 def test_unshifted_policies_keep_their_cache_keys_and_shifted_ones_get_their_own(tmp_path):
