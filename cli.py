@@ -434,11 +434,16 @@ def probe(
     checkpoint: Annotated[Path, typer.Option(help="a training checkpoint (RUN/last.pt)")],
     shards: Annotated[str, typer.Option(help="the build to probe on: folder or URL (s3://bucket/prefix)")],
 ) -> None:
-    """Where-to-interact probe: a linear box head on the frozen aggregated feature, scored as mean IoU and AP@0.5."""
-    from mpi_data.report.terminal import probe_summary
+    """Where-to-interact probe: a linear box head on the frozen aggregated feature, scored as mean IoU and AP@0.5;
+    then the checkpoint's pre-training losses on val, each beside its no-learning baseline."""
+    from mpi_data.report.terminal import held_out_summary, probe_summary
+    from mpi_data.train.heldout import checkpoint_held_out
     from mpi_data.train.probe import probe as run_probe
 
-    probe_summary(run_probe(checkpoint, shards))
+    result = run_probe(checkpoint, shards)
+    probe_summary(result)
+    if result.val_source == "val":
+        held_out_summary(checkpoint_held_out(checkpoint, shards, "val"))
 
 
 eval_app = typer.Typer(help="Downstream evaluation of frozen encoders (behaviour cloning in simulation).",

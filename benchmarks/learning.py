@@ -9,7 +9,8 @@ the videos in val: about 360 train and 200 val samples), trains `pipelines/mpi-t
 
 - L_det of the model against the best constant box (fitted on val itself), target <= 0.8x;
 - L_con against chance, ln(batch), target <= 0.7x;
-- L_pred against predicting the seen frame (copying the input), reported;
+- L_pred against the best trivial predictor (zero, either input frame copied, their average, or their least-squares
+  blend fitted on train), reported;
 - the where-to-interact probe (linear head on the frozen init-frame feature, fitted on train) against the mean
   box, target >= 2x and >= +0.10 mean IoU; next to it the oracle that copies the true init box, which shows how
   much of the answer the init frame holds.
@@ -129,7 +130,8 @@ def verdicts(scores: dict) -> list[tuple[str, float, float, str, bool | None]]:
         rows.append(("L_con (val)", held.loss_con, held.chance_con, f"<= 0.7x chance ln {held.batch_size}",
                      held.loss_con <= TARGETS["con"] * held.chance_con))
     if held.loss_pred is not None:
-        rows.append(("L_pred (val)", held.loss_pred, held.seen_frame_pred, "baseline: copy the seen frame", None))
+        rows.append(("L_pred (val)", held.loss_pred, held.trivial_pred,
+                     f"baseline: best trivial predictor ({held.trivial_pred_name})", None))
     rows.append(("probe mean IoU (val)", pr.mean_iou, pr.baseline_mean_iou, ">= 2x and +0.10 over the mean box",
                  pr.mean_iou >= TARGETS["probe_ratio"] * pr.baseline_mean_iou
                  and pr.mean_iou >= pr.baseline_mean_iou + TARGETS["probe_margin"]))

@@ -269,6 +269,29 @@ def autolabel_summary(out: str, result) -> None:
                   f"boxes written {result.boxes_written}")
 
 
+def held_out_line(held) -> str:
+    """Each pre-training loss on a held-out split beside what a model that learnt nothing would score, one line."""
+    parts = []
+    if held.loss_pred is not None:
+        losses = held.pred_baselines["losses"]
+        a, b = held.pred_baselines["blend"]
+        parts.append(f"L_pred {held.loss_pred:.3f}; best trivial predictor {held.trivial_pred_name} "
+                     f"{held.trivial_pred:.3f} ({held.loss_pred / held.trivial_pred:.2f}x; zero {losses['zero']:.3f}, "
+                     f"init {losses['init']:.3f}, seen {losses['seen']:.3f}, average {losses['average']:.3f}, "
+                     f"blend {a:.3f}·init + {b:.3f}·seen {losses['blend']:.3f})")
+    if held.loss_det is not None:
+        parts.append(f"L_det {held.loss_det:.3f}; best constant box {held.constant_box_det:.3f} "
+                     f"({held.loss_det / held.constant_box_det:.2f}x)")
+    if held.loss_con is not None:
+        parts.append(f"L_con {held.loss_con:.3f}; chance ln {held.batch_size} {held.chance_con:.3f} "
+                     f"({held.loss_con / held.chance_con:.2f}x)")
+    return f"held-out losses ({held.split}, {held.n} samples): " + "; ".join(parts)
+
+
+def held_out_summary(held) -> None:
+    console.print(held_out_line(held), markup=False, highlight=False)
+
+
 def probe_summary(r) -> None:
     """The probe's scores beside the mean-box baseline, and a loud warning when it scored train samples."""
     console.print(f"probe ({r.val_source}, {r.n_train} train / {r.n_val} scored): mean IoU {r.mean_iou:.3f}, "

@@ -19,7 +19,7 @@ from mpi_data.shards.validate import validate
 
 ROOT = Path(__file__).resolve().parents[2]
 TASK = "button-press-topdown-v3"
-ROWS = ("state", "pixels", "random-init", "robot-pretrained-seed21")
+ROWS = ("state", "pixels", "conv", "random-init", "robot-pretrained-seed21")
 
 
 @pytest.mark.long
@@ -36,10 +36,12 @@ def test_the_whole_chain_runs_and_prints_the_table_with_paired_differences(metaw
     assert "ingest: 20 samples ({'train': 16, 'val': 4})" in out, out
     assert validate(work / "robot-10-2tasks-build").ok
     assert "probe run-robot-10-2tasks-4-seed21 (val, 4 samples): mean IoU" in out, out
+    assert "run-robot-10-2tasks-4-seed21 held-out losses (val, 4 samples): L_pred " in out, out
+    assert "best trivial predictor" in out and "best constant box" in out, out
     lines = out.splitlines()
     for row in ROWS:
         assert any(line.startswith(f"{row} ") for line in lines), (row, out)
-    for base in ("random-init", "pixels"):
+    for base in ("random-init", "pixels", "conv"):
         assert any(line.startswith(f"robot-pretrained-seed21 - {base} ") for line in lines), (base, out)
     verdict = [line for line in lines if line.startswith("target (")]
     assert len(verdict) == 1 and verdict[0].endswith("met" if run.returncode == 0 else "MISSED"), out
