@@ -112,6 +112,32 @@ def _difference(paired: dict, a: str, b: str) -> tuple[float, float, float, floa
     return flip[0], *sorted(flip[1:]), p["p_value"]
 
 
+def run_the_gate(args: argparse.Namespace, rows: dict[str, str]) -> int:
+    """The gate on every row but state, pixels and conv (pixels stays as a reference), with aggregate and pcmap."""
+    from mpi_data.eval import MetaWorldConfig
+    from mpi_data.eval.gate import run_gate
+    from mpi_data.report.terminal import Bars
+
+    seed = args.benchmark_seed or 1  # never the table's positions
+    settings = {"demos": args.demos, "episodes": args.episodes, "bc": {"steps": args.bc_steps}, "benchmark_seed": seed}
+    if args.tasks:
+        settings["tasks"] = tuple(t for t in args.tasks.split(",") if t)
+    specs = [spec for name, spec in rows.items() if name not in ("state", "conv")]
+    t = time.perf_counter()
+    with Bars(every=60) as bars:
+        result = run_gate(MetaWorldConfig(**settings), specs, ["aggregate", "pcmap"], args.work / "gate",
+                          args.work / "demos", progress=bars.update)
+    names = {spec: name for name, spec in rows.items()}
+    print(f"\ngate on MT1 seed {seed} in {time.perf_counter() - t:.0f} s\n")
+    print(f"{'row (features)':<44}{'action error shifted':>22}{'clean':>8}{'object R² shifted':>19}{'clean':>8}"
+          f"{'rank':>7}")
+    for row in result["rows"].values():
+        label = f"{names.get(row['encoder'], row['encoder'])} ({row['features']})"
+        print(f"{label:<44}{row['action_error']:>22.3f}{row['action_error_clean']:>8.3f}{row['object_r2']:>19.3f}"
+              f"{row['object_r2_clean']:>8.3f}{row['feature_rank']:>7.1f}")
+    return 0
+
+
 def main() -> None:
     from mpi_data.eval import MetaWorldConfig, evaluate_metaworld
     from mpi_data.report.terminal import Bars
@@ -139,6 +165,9 @@ def main() -> None:
     ap.add_argument("--hands", action="store_true", help="add the row pre-trained on the synthetic hand world")
     ap.add_argument("--random-looks", action="store_true", help="add, per pre-training seed, a row pre-trained on the "
                     "robot world with random looks (synth-robot --appearance random)")
+    ap.add_argument("--gate", action="store_true", help="after pre-training, run the gate (mpi_data/eval/gate.py: "
+                    "no rollouts, MT1 seed 1 unless --benchmark-seed names another non-zero one) on random init and "
+                    "every pre-trained row, with aggregate and pcmap, print its table and stop")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "mpi-data-bench-downstream")
     args = ap.parse_args()
@@ -171,6 +200,8 @@ def main() -> None:
               what="pre-training", name=lambda job: job[0], preload=["mpi_data.train.loop"])
     rows.update({job[0]: done[job[0]] for job in jobs})
 
+    if args.gate:
+        sys.exit(run_the_gate(args, rows))
     settings = {"demos": args.demos, "episodes": args.episodes, "seeds": args.bc_seeds, "horizon": args.horizon,
                 "bc": {"steps": args.bc_steps}, "features": args.features, "benchmark_seed": args.benchmark_seed,
                 "shift": args.shift}

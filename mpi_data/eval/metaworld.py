@@ -284,9 +284,10 @@ def scripted_demo(world: TaskWorld, position: int) -> Demo:
     return Demo(position, np.stack(frames), np.stack(states), np.stack(actions), success)
 
 
-def cache_folder(cache: Path, task: str, seed: int, camera: str, size: int, quality: Quality) -> Path:
+def cache_folder(cache: Path, task: str, seed: int, camera: str, size: int, quality: Quality,
+                 shift: Shift = "none") -> Path:
     return (Path(cache) / f"v{CACHE_VERSION}-metaworld{metaworld_version()}" / task
-            / f"seed{seed}-{camera}-{size}-{quality}")
+            / (f"seed{seed}-{camera}-{size}-{quality}" + ("" if shift == "none" else f"-{shift}")))
 
 
 def load_demos(world: TaskWorld, folder: Path, positions: Iterable[int],

@@ -29,13 +29,22 @@ def test_the_whole_chain_runs_and_prints_the_table_with_paired_differences(metaw
            "--world-episodes", "10", "--steps", "4", "--pretrain-seeds", "21", "--tasks", TASK, "--demos", "3",
            "--episodes", "3", "--bc-seeds", "2", "--horizon", "30", "--bc-steps", "50", "--workers", "2",
            "--work", str(work)]
+    # the gate first (MT1 seed 1, no rollouts), then the table, from the same world and pre-training runs
+    gate = subprocess.run([*cmd, "--gate"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert gate.returncode == 0, gate.stdout + gate.stderr
+    assert "gate on MT1 seed 1 in " in gate.stdout and "robot-pretrained-seed21 (pcmap)" in gate.stdout, gate.stdout
+    assert "random-init (aggregate)" in gate.stdout and "pixels (aggregate)" in gate.stdout, gate.stdout
+    assert "paired difference" not in gate.stdout  # it stops before the table
+    gate_rows = json.loads((work / "gate" / "gate.json").read_text())["rows"]
+    assert len(gate_rows) == 5 and {r["features"] for r in gate_rows.values()} == {"aggregate", "pcmap"}
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert run.returncode in (0, 1), run.stdout + run.stderr  # 1: the target is missed, as at this scale
     out = run.stdout
+    assert "pre-train run-robot" not in out  # the runs of the gate's invocation, read back
 
-    assert "ingest: 20 samples ({'train': 16, 'val': 4})" in out, out
+    assert "ingest: 20 samples ({'train': 16, 'val': 4})" in gate.stdout, gate.stdout
     assert validate(work / "robot-10-2tasks-build").ok
-    assert "probe run-robot-10-2tasks-4-seed21 (val, 4 samples): mean IoU" in out, out
+    assert "probe run-robot-10-2tasks-4-seed21 (val, 4 samples): mean IoU" in out, out  # scored again
     assert "run-robot-10-2tasks-4-seed21 held-out losses (val, 4 samples): L_pred " in out, out
     assert "best trivial predictor" in out and "best constant box" in out, out
     lines = out.splitlines()
