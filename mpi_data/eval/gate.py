@@ -36,7 +36,15 @@ from torch import Tensor
 
 from mpi_data.eval.bc import train_bc
 from mpi_data.eval.config import POSITIONS, Features, MetaWorldConfig
-from mpi_data.eval.metaworld import PROPRIO, Demo, EvalError, TaskWorld, cache_folder, check_tasks, load_demos
+from mpi_data.eval.metaworld import (
+    PROPRIO,
+    Demo,
+    EvalError,
+    TaskWorld,
+    cache_folder,
+    check_tasks,
+    load_demos,
+)
 from mpi_data.eval.observations import REFERENCE, make_observer
 from mpi_data.eval.stats import effective_rank
 from mpi_data.io import write_bytes_atomic
@@ -115,12 +123,13 @@ def _score(observer, demos: dict[str, list[Demo]], cfg: MetaWorldConfig) -> dict
         policy = train_bc(x, actions, cfg.bc, 0, observer.head)
         mean_action = actions.mean(axis=0)
         scores = {"feature_rank": effective_rank(x), "train_pairs": len(x)}
-        probe = _object_probe(x[:, :-PROPRIO] if observer.name != "state" else x, objects, groups)
+        alone = slice(None) if observer.name == "state" else slice(0, -PROPRIO)  # the features, no proprio
+        probe = _object_probe(x[:, alone], objects, groups)
         for part, suffix in (("appearance", ""), ("none", "_clean")):
             hx, ha, ho = encode(part)
             chance = float(np.mean((ha - mean_action) ** 2))
             scores[f"action_error{suffix}"] = float(np.mean((policy.act(hx) - ha) ** 2)) / chance
-            scores[f"object_r2{suffix}"] = probe(hx[:, :-PROPRIO] if observer.name != "state" else hx, ho)
+            scores[f"object_r2{suffix}"] = probe(hx[:, alone], ho)
         return scores
     finally:
         torch.set_num_threads(threads)

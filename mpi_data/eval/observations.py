@@ -148,11 +148,15 @@ def _proprio(states: np.ndarray) -> np.ndarray:
     return states[:, :PROPRIO].astype(np.float32)
 
 
+def _small_frames(frames: np.ndarray, states: np.ndarray, size: int, divide: float) -> np.ndarray:
+    """The frames resized to size x size (INTER_AREA), flattened and divided by `divide`, then the proprioception."""
+    small = np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames])
+    return np.concatenate([small.reshape(len(small), -1).astype(np.float32) / divide, _proprio(states)], axis=1)
+
+
 def _conv_frames(frames: np.ndarray, states: np.ndarray) -> np.ndarray:
-    small = np.stack([cv2.resize(f, (CONV_SIZE, CONV_SIZE), interpolation=cv2.INTER_AREA) for f in frames])
-    return np.concatenate([small.reshape(len(small), -1).astype(np.float32), _proprio(states)], axis=1)
+    return _small_frames(frames, states, CONV_SIZE, 1.0)  # the uint8 values: the ConvNet scales them itself
 
 
 def _pixels(frames: np.ndarray, states: np.ndarray) -> np.ndarray:
-    small = np.stack([cv2.resize(f, (PIXELS_SIZE, PIXELS_SIZE), interpolation=cv2.INTER_AREA) for f in frames])
-    return np.concatenate([small.reshape(len(small), -1).astype(np.float32) / 255.0, _proprio(states)], axis=1)
+    return _small_frames(frames, states, PIXELS_SIZE, 255.0)
