@@ -182,6 +182,7 @@ def synth_robot(
     camera: Annotated[str | None, _robot_opt("camera")] = None,
     size: Annotated[int | None, _robot_opt("size")] = None,
     appearance: Annotated[Literal["default", "random"] | None, _robot_opt("appearance")] = None,
+    render: Annotated[Literal["every", "keyframes"] | None, _robot_opt("render")] = None,
 ) -> None:
     """Write a robot-interaction root in Ego4D format: Meta-World scripted episodes, contact from the physics."""
     args = dict(locals(), root=str(root))

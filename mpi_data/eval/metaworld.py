@@ -199,9 +199,10 @@ class TaskWorld:
             self.unstable += 1
         return state.astype(np.float32), bool(info["success"])
 
-    def frame(self) -> np.ndarray:
+    def frame(self, data=None) -> np.ndarray:
+        """The frame of the simulation now, or of `data` (a copy of this world's `MjData` taken earlier)."""
         try:
-            self.renderer.update_scene(self.env.data, camera=self.camera)
+            self.renderer.update_scene(self.env.data if data is None else data, camera=self.camera)
             if self.look is not None:
                 from mpi_data.eval.appearance import paint
 

@@ -195,7 +195,8 @@ class RobotWorldConfig(BaseModel):
     root: Path = Field(description="output root (laid out like the Ego4D CLI writes it)")
     tasks: tuple[str, ...] = Field(tuple(TASKS), min_length=1, description="Meta-World v3 tasks to record "
                                    "(default: all of the robot world's, none of them an evaluation task)")
-    episodes: int = Field(20, ge=1, le=50, description="episodes per task, from MT1 start positions 0 .. episodes-1")
+    episodes: int = Field(20, ge=1, le=1000, description="episodes per task: episode e starts from MT1 start "
+                          "position e % 50 of MT1 seed `seed` + e // 50 (MT1 makes 50 per seed)")
     noise: float = Field(0.1, ge=0.0, le=1.0, description="standard deviation of the Gaussian noise added to each "
                          "scripted action (actions are clipped to [-1, 1])")
     seed: int = Field(0, ge=0, description="seed of the action noise and of MT1's start positions")
@@ -207,6 +208,9 @@ class RobotWorldConfig(BaseModel):
         "default", description="Meta-World's own look for every episode (default), or random looks (lights, floor, "
         "table and wall colours, a distractor on the table) for about four episodes in five, drawn per episode from "
         "a stream disjoint from the evaluation's (eval/appearance.py)")
+    render: Literal["every", "keyframes"] = Field(
+        "every", description="render every frame (every), or only each clip's pre, pnr and post frame, every other "
+        "frame repeating the last one rendered (keyframes: what ingest reads, for about a tenth of the CPU)")
 
     @field_validator("tasks", mode="before")
     @classmethod

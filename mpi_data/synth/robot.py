@@ -1,8 +1,9 @@
 """A robot-interaction world in Ego4D format: Meta-World v3 scripted episodes as clips and FHO v2 annotations.
 
 `write_robot_world(RobotWorldConfig(root=...))` renders, for every task of `cfg.tasks` and each of `cfg.episodes`
-MT1 start positions, one episode of the task's scripted policy with seeded Gaussian noise on its actions (for
-variety), from the evaluation's camera, and writes a root that `ingest` reads as it reads Ego4D:
+MT1 start positions (episode e: start position e % 50 of MT1 seed `cfg.seed` + e // 50), one episode of the task's
+scripted policy with seeded Gaussian noise on its actions (for variety), from the evaluation's camera, and writes a
+root that `ingest` reads as it reads Ego4D:
 
 - `v2/clips/<clip uid>.mp4`: the episode, one frame per control step (frame k shows the scene after k steps);
 - `v2/annotations/fho_main.json`: one video, clip and interval per episode, holding one narrated action:
@@ -15,7 +16,13 @@ variety), from the evaluation's camera, and writes a root that `ingest` reads as
     rectangle of its visible geoms' bounding boxes projected through the camera;
   - the narration `#C C <verb>s the <noun>` with the structured verb and noun;
 - `ego4d.json` (the videos' metadata) and `robot_truth.json`: per episode the contact, success and keyframe steps,
-  the boxes and its look, for tests.
+  the boxes and its look, for tests;
+- `README.md`: what the root holds, and which frames were rendered.
+
+With `render = "keyframes"` only each clip's pre, pnr and post frame are rendered, from copies of the simulation
+taken at those steps, and every other frame repeats the last one rendered (the first, before it): the frames
+`ingest` reads are those of `render = "every"`, for the CPU of the physics instead of a render per step (about 50 ms
+of a software render against 2 ms of physics and 2 ms for the copy).
 
 With `appearance = "random"` about four episodes in five are drawn with a random look of their own (lights, floor,
 table and wall colours, a distractor on the table: `eval.appearance.pretrain_look`, from a stream disjoint from the
@@ -31,10 +38,12 @@ simulated and rendered the same on the same MuJoCo build.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import uuid
 import warnings
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,8 +60,8 @@ TRUTH_FILE = "robot_truth.json"
 @dataclass
 class Episode:
     task: str
-    position: int
-    frames: list[np.ndarray]  # uint8 RGB [H, W, 3], upright; frame k after k steps
+    position: int  # the episode's index e (its MT1 start: position e % 50 of seed + e // 50)
+    frames: list[np.ndarray]  # uint8 RGB [H, W, 3], upright; frame k after k steps (held ones repeat one rendered)
     hand_boxes: list[tuple[float, float, float, float]]  # (x, y, w, h) per frame, pixels of the upright frame
     object_boxes: list[tuple[float, float, float, float]]
     contact: int | None  # first frame with a gripper-object contact
@@ -128,10 +137,13 @@ Observer = Callable[[str, int, int, object], None]
 
 def record_episode(world, task: str, position: int, cfg: RobotWorldConfig, observer: Observer | None = None
                    ) -> Episode:
-    """One noisy scripted episode of `task` from MT1 start `position`, every step rendered, with the boxes and the
-    first contact of each frame's physics; `observer` sees the world at every frame (tests render masks there)."""
+    """One noisy scripted episode of `task`, the episode of index `position` (`world` is MT1's seed `cfg.seed` +
+    position // 50 and the episode starts from its start position position % 50), rendered as `cfg.render` says,
+    with the boxes and the first contact of each frame's physics; `observer` sees the world at every frame (tests
+    render masks there)."""
     from metaworld.policies import ENV_POLICY_MAP
 
+    from mpi_data.eval.config import POSITIONS
     from mpi_data.eval.metaworld import MAX_STEPS, UPSIDE_DOWN
 
     model, data = world.env.model, world.env.data
@@ -143,19 +155,27 @@ def record_episode(world, task: str, position: int, cfg: RobotWorldConfig, obser
     flip = cfg.camera in UPSIDE_DOWN
     rng = np.random.default_rng([cfg.seed, position, int(hashlib.sha256(task.encode()).hexdigest()[:8], 16)])
     policy = ENV_POLICY_MAP[task]()
-    state = world.reset(position)
+    state = world.reset(position % POSITIONS)
     if cfg.appearance == "random":
         from mpi_data.eval.appearance import pretrain_look
 
         world.look = pretrain_look(cfg.seed, task, position, state, model.nlight)
     ep = Episode(task, position, [], [], [], None, None, world.look is not None)
+    every = cfg.render == "every"
+    recent: deque = deque(maxlen=cfg.pre_steps + 1)  # keyframes: (step, copy of the simulation) of the last steps
+    kept: dict[int, object] = {}  # keyframes: the copies to render, by step
 
     def observe(step: int) -> None:
-        ep.frames.append(world.frame())
+        if every:
+            ep.frames.append(world.frame())
+        else:
+            recent.append((step, copy.copy(data)))
         ep.hand_boxes.append(project_box(model, data, camera, hand_shown, cfg.size, flip))
         ep.object_boxes.append(project_box(model, data, camera, obj_shown, cfg.size, flip))
         if ep.contact is None and in_contact(data, hand_set, obj_set):
             ep.contact = step
+            if not every:
+                kept.update((s, d) for s, d in recent if s in (max(0, step - cfg.pre_steps), step))
         if observer is not None:
             observer(task, position, step, world)
 
@@ -171,16 +191,34 @@ def record_episode(world, task: str, position: int, cfg: RobotWorldConfig, obser
         if success and ep.success is None:
             ep.success = step
             last = min(MAX_STEPS, step + cfg.tail_steps)
+            if not every:
+                kept[step] = recent[-1][1]
         if step >= last:
             break
+    if not every:
+        kept[step] = recent[-1][1]
+        ep.frames = _held_frames(world, kept, step + 1, keyframes(ep, cfg.pre_steps))
     return ep
+
+
+def _held_frames(world, kept: dict[int, object], n: int, frames: dict[str, int] | None) -> list[np.ndarray]:
+    """`n` frames: the keyframes rendered from their copies of the simulation, every other frame the last one
+    rendered before it (the first one, before any); an episode without keyframes is not written, so its frames are
+    its last step held."""
+    steps = sorted(set(frames.values())) if frames is not None else [n - 1]
+    images = {s: world.frame(kept[s]) for s in steps}
+    held, current = [], images[steps[0]]
+    for k in range(n):
+        current = images.get(k, current)
+        held.append(current)
+    return held
 
 
 def keyframes(ep: Episode, pre_steps: int) -> dict[str, int] | None:
     """pre, pnr and post frame of an episode; None when it holds no interaction (no contact, or nothing after)."""
     if ep.contact is None or ep.contact < 1:
         return None
-    post = ep.success if ep.success is not None and ep.success > ep.contact else len(ep.frames) - 1
+    post = ep.success if ep.success is not None and ep.success > ep.contact else len(ep.hand_boxes) - 1
     if post <= ep.contact:
         return None
     return {"pre_frame": max(0, ep.contact - pre_steps), "pnr_frame": ep.contact, "post_frame": post}
@@ -240,6 +278,7 @@ Progress = Callable[[str, int, int], None]
 def write_robot_world(cfg: RobotWorldConfig, progress: Progress | None = None, observer: Observer | None = None
                       ) -> Path:
     """Record and write the root (see the module docstring); returns the path of its truth file."""
+    from mpi_data.eval.config import POSITIONS
     from mpi_data.eval.metaworld import TaskWorld
     from mpi_data.io import write_bytes_atomic, write_json_atomic
     from mpi_data.synth.render import encode
@@ -249,14 +288,15 @@ def write_robot_world(cfg: RobotWorldConfig, progress: Progress | None = None, o
     total, done = len(cfg.tasks) * cfg.episodes, 0
     if progress:
         progress("episodes", 0, total)
-    for task in cfg.tasks:
-        world = TaskWorld(task, cfg.seed, cfg.camera, cfg.size)
+    for task, block in ((t, b) for t in cfg.tasks for b in range(0, cfg.episodes, POSITIONS)):
+        world = TaskWorld(task, cfg.seed + block // POSITIONS, cfg.camera, cfg.size)
         try:
-            for position in range(cfg.episodes):
+            for position in range(block, min(cfg.episodes, block + POSITIONS)):
                 ep = record_episode(world, task, position, cfg, observer)
                 frames = keyframes(ep, cfg.pre_steps)
                 uid = _uid(cfg.seed, task, position)
-                truth.append({"task": task, "position": position, "clip_uid": uid, "contact": ep.contact,
+                truth.append({"task": task, "position": position, "mt1_seed": world.seed,
+                              "start": position % POSITIONS, "clip_uid": uid, "contact": ep.contact,
                               "success": ep.success, "num_frames": len(ep.frames), "keyframes": frames,
                               "look": "random" if ep.looked else "default",
                               "boxes": None if frames is None else {
@@ -296,4 +336,17 @@ def write_robot_world(cfg: RobotWorldConfig, progress: Progress | None = None, o
                     "video_metadata": {**v["video_metadata"], "video_codec": "h264"}} for v in videos],
         "clips": clips}) + "\n").encode())
     write_json_atomic(root / TRUTH_FILE, {"config": settings, "episodes": truth})
+    write_bytes_atomic(root / "README.md", _readme(cfg, len(videos)).encode())
     return root / TRUTH_FILE
+
+
+def _readme(cfg: RobotWorldConfig, clips: int) -> str:
+    frames = ("Every frame of a clip is rendered." if cfg.render == "every" else
+              "Only each clip's pre, pnr and post frame (its `critical_frames`) are rendered; every other frame "
+              "repeats the last one rendered before it (the clip's first rendered frame, before any). The frames "
+              "that `mpi-data ingest` reads are those a full render gives; the clips are not for watching.")
+    return (f"# Meta-World robot-interaction world\n\nWritten by `mpi-data synth-robot` (mpi_data.synth.robot): "
+            f"{clips} clips of {len(cfg.tasks)} task(s) x {cfg.episodes} noisy scripted episode(s), at "
+            f"{cfg.size}x{cfg.size} from camera `{cfg.camera}`, {cfg.appearance} looks, in the layout of the Ego4D "
+            f"CLI (`v2/clips/`, `v2/annotations/fho_main.json`, `ego4d.json`). `{TRUTH_FILE}` holds each episode's "
+            f"physics: contact, success, keyframes and boxes.\n\n{frames}\n")

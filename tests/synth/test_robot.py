@@ -185,3 +185,66 @@ def test_random_looks_change_the_pixels_and_nothing_the_annotations_hold(metawor
             assert differs.max() == 0, e["position"]
     share = np.mean([pretrain_look(0, "push-v3", p, np.zeros(39), 3) is None for p in range(50)])
     assert 0.08 <= share <= 0.35
+
+
+def test_keyframes_render_gives_the_frames_of_a_full_render(metaworld, tmp_path):
+    """`render="keyframes"`: the same episode (boxes, contact, success), its pre, pnr and post frame the very pixels
+    a full render gives (random looks included), every other frame a repeat of the last one rendered; ingest then
+    stores frames as close to the rendered keyframes as a full render's build does."""
+    from mpi_data.eval.metaworld import TaskWorld
+    from mpi_data.synth.robot import keyframes, record_episode
+
+    cfgs = {r: RobotWorldConfig(root=tmp_path / r, tasks=("door-open-v3",), episodes=1, appearance="random",
+                                render=r) for r in ("every", "keyframes")}  # seed 0, position 0: a random look
+    world = TaskWorld("door-open-v3", 0, "corner", 224)
+    try:
+        eps = {r: record_episode(world, "door-open-v3", 0, cfg) for r, cfg in cfgs.items()}
+    finally:
+        world.close()
+    full, held = eps["every"], eps["keyframes"]
+    assert held.looked and (held.contact, held.success, held.hand_boxes, held.object_boxes) == \
+        (full.contact, full.success, full.hand_boxes, full.object_boxes)
+    frames = keyframes(held, 15)
+    assert frames == keyframes(full, 15) and len(held.frames) == len(full.frames)
+    steps = sorted(frames.values())
+    for k in range(len(full.frames)):
+        shown = max([s for s in steps if s <= k], default=steps[0])
+        assert np.array_equal(held.frames[k], full.frames[shown]), k
+    assert not np.array_equal(full.frames[steps[0]], full.frames[steps[1]])
+
+    truths, errors = {}, {}
+    slots = {"init": "pre_frame", "trans": "pnr_frame", "final": "post_frame"}
+    for r, cfg in cfgs.items():
+        truths[r] = json.loads(write_robot_world(cfg).read_text())
+        assert ("repeats the last one rendered" in (cfg.root / "README.md").read_text()) == (r == "keyframes")
+        out = tmp_path / f"{r}-out"
+        ingest(Recipe(ingest=IngestConfig(root=cfg.root, val_fraction=0.0)), out, engine=EngineConfig(workers=1))
+        [(_, images)] = samples_of(out, "parquet")
+        errors[r] = {slot: np.abs(decode(images[slot]).astype(np.float32) - full.frames[frames[kind]]).mean()
+                     for slot, kind in slots.items()}
+    assert truths["every"]["episodes"] == truths["keyframes"]["episodes"]
+    for slot in slots:
+        assert errors["keyframes"][slot] < 4.0 and errors["keyframes"][slot] < errors["every"][slot] + 0.5, errors
+
+
+def test_episodes_past_fifty_start_from_the_next_mt1_seed(metaworld, tmp_path, monkeypatch):
+    """Episode e starts from position e % 50 of MT1 seed `seed` + e // 50 (here with 2 positions per seed)."""
+    import mpi_data.eval.config as config
+    from mpi_data.eval.metaworld import TaskWorld
+
+    monkeypatch.setattr(config, "POSITIONS", 2)
+    starts = []
+    cfg = RobotWorldConfig(root=tmp_path / "r", tasks=("push-v3",), episodes=3, size=64, seed=4,
+                           render="keyframes")
+    truth = json.loads(write_robot_world(cfg, observer=lambda t, p, f, w: f == 0 and starts.append(
+        w.env.data.qpos.copy())).read_text())
+    assert [(e["position"], e["mt1_seed"], e["start"]) for e in truth["episodes"]] == [(0, 4, 0), (1, 4, 1), (2, 5, 0)]
+    assert len({e["clip_uid"] for e in truth["episodes"]}) == 3
+    for seed, position, qpos in ((4, 0, starts[0]), (5, 0, starts[2])):
+        world = TaskWorld("push-v3", seed, "corner", 64)
+        try:
+            world.reset(position)
+            assert np.array_equal(world.env.data.qpos, qpos), (seed, position)
+        finally:
+            world.close()
+    assert not np.array_equal(starts[0], starts[2])
