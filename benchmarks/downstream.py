@@ -3,7 +3,7 @@
     python benchmarks/downstream.py [--world-episodes 40] [--world-tasks T,...] [--steps 1500]
         [--pretrain-seeds 21,22,23] [--ablations] [--hands] [--random-looks] [--tasks assembly-v3,...] [--demos 25]
         [--episodes 25] [--bc-seeds 3] [--horizon 200] [--bc-steps 2000] [--features aggregate|tokens|pcmap]
-        [--shift none|appearance] [--benchmark-seed 0] [--workers N] [--work DIR]
+        [--shift none|appearance] [--benchmark-seed 0] [--gate] [--scale 10,40,160] [--workers N] [--work DIR]
 
 1. `mpi-data synth-robot`: Meta-World scripted episodes of the robot world's tasks (none of them an evaluation
    task), contact from the physics, written as an Ego4D root (with `--random-looks` a second one, `--appearance
@@ -55,18 +55,18 @@ BASELINES = ("state", "random-init", "pixels", "conv")
 """The full model the ablation rows are also compared with (the same seed)."""
 
 
-def build_robot_world(work: Path, episodes: int, tasks: tuple[str, ...] | None = None, appearance: str = "default"
-                      ) -> Path:
+def build_robot_world(work: Path, episodes: int, tasks: tuple[str, ...] | None = None, appearance: str = "default",
+                      render: str = "every") -> Path:
     from mpi_data.ingest import ingest
     from mpi_data.ingest.config import IngestConfig, Recipe
     from mpi_data.synth.robot import TRUTH_FILE, RobotWorldConfig, write_robot_world
 
     name = (f"robot-{episodes}" + (f"-{len(tasks)}tasks" if tasks else "")
-            + ("" if appearance == "default" else f"-{appearance}-looks"))
+            + ("" if appearance == "default" else f"-{appearance}-looks") + ("" if render == "every" else f"-{render}"))
     root, out = work / name, work / f"{name}-build"
     if not (root / TRUTH_FILE).exists():
         t = time.perf_counter()
-        write_robot_world(RobotWorldConfig(root=root, episodes=episodes, appearance=appearance,
+        write_robot_world(RobotWorldConfig(root=root, episodes=episodes, appearance=appearance, render=render,
                                            **({"tasks": tasks} if tasks else {})))
         print(f"synth-robot: {episodes} episodes per task in {time.perf_counter() - t:.0f} s", flush=True)
     if not (out / "index.json").exists():
@@ -138,6 +138,75 @@ def run_the_gate(args: argparse.Namespace, rows: dict[str, str]) -> int:
     return 0
 
 
+def run_the_curve(args: argparse.Namespace, world_tasks: tuple[str, ...] | None) -> int:
+    """The data-scale curve (the paper's "Data Regime" ablation): worlds of each `--scale` size (rendered at their
+    keyframes only, `synth-robot --render keyframes`), each pre-trained (seed: the first of --pretrain-seeds) for
+    --steps steps and for --steps scaled by size / --world-episodes; then, per run and for random init, the gate's
+    numbers (pcmap, MT1 seed 1) and pcmap success under --shift appearance on --benchmark-seed's positions. Writes
+    WORK/data-scale.json and WORK/data-scale.png."""
+    from mpi_data.engines import run_tasks
+    from mpi_data.eval import MetaWorldConfig, evaluate_metaworld
+    from mpi_data.eval.gate import run_gate
+    from mpi_data.eval.report import draw_scale_chart
+    from mpi_data.report.terminal import Bars
+
+    seed = int(args.pretrain_seeds.split(",")[0])
+    sizes = sorted({int(n) for n in args.scale.split(",") if n})
+    jobs = []
+    for n in sizes:
+        shards = build_robot_world(args.work, n, world_tasks, render="keyframes")
+        for regime, steps in (("equal", args.steps), ("scaled", max(1, round(args.steps * n / args.world_episodes)))):
+            run = args.work / f"run-{shards.name.removesuffix('-build')}-{steps}-seed{seed}"
+            jobs.append((n, regime, str(shards), str(run), steps, seed))
+    runs = {run: (f"{n} episodes, {steps} steps", shards, run, steps, seed, {})
+            for n, _, shards, run, steps, seed in jobs}
+    done: dict[str, str] = {}   # the same run serves both regimes where the scaled steps are --steps
+    run_tasks(_pretrain_job, list(runs.values()), lambda job, ckpt: done.__setitem__(job[2], ckpt),
+              workers=args.workers, what="pre-training", name=lambda job: job[0], preload=["mpi_data.train.loop"])
+    random_init = f"random:{RECIPE}"
+    specs = [random_init, *done.values()]
+    common = {"demos": args.demos, "bc": {"steps": args.bc_steps}, "features": "pcmap"}
+    if args.tasks:
+        common["tasks"] = tuple(t for t in args.tasks.split(",") if t)
+    with Bars(every=60) as bars:
+        gate = run_gate(MetaWorldConfig(**common, episodes=args.episodes, benchmark_seed=args.benchmark_seed or 1),
+                        specs, ["pcmap"], args.work / "curve-gate", args.work / "demos", progress=bars.update)
+        cfg = MetaWorldConfig(**common, episodes=args.episodes, seeds=args.bc_seeds, horizon=args.horizon,
+                              benchmark_seed=args.benchmark_seed, shift="appearance")
+        result = evaluate_metaworld(cfg, specs, args.work / "eval", args.work / "demos", progress=bars.update,
+                                    workers=args.workers)
+    gates = {row["encoder"]: row for row in gate["rows"].values()}
+    points = []
+    for n, regime, _, run, steps, _ in jobs:
+        spec = done[run]
+        points.append({"episodes": n, "regime": regime, "steps": steps, "checkpoint": spec,
+                       "success": result["encoders"][spec]["mean"], "gate": _gate_numbers(gates[spec])})
+    reference = {"success": result["encoders"][random_init]["mean"], "gate": _gate_numbers(gates[random_init])}
+    paired = {(p["a"], p["b"]): p for p in result["paired"]}
+    print(f"\n{'world (episodes per task), steps':<36}{'success shifted [95% CI]':>26}{'- random init [95% CI]':>28}"
+          f"{'p':>9}{'action err shifted':>20}{'object R² shifted':>19}{'rank':>7}")
+    for point in points:
+        diff, low, high, p_value = _difference(paired, point["checkpoint"], random_init)
+        point["minus_random_init"] = {"diff": diff, "ci_low": low, "ci_high": high, "p_value": p_value}
+        m, g = point["success"], point["gate"]
+        label = f"{point['episodes']}, {point['regime']} steps ({point['steps']})"
+        print(f"{label:<36}{m['rate']:>8.3f} [{m['ci_low']:.3f}, {m['ci_high']:.3f}]"
+              f"{diff:>+12.3f} [{low:+.3f}, {high:+.3f}]"
+              f"{p_value:>9.3g}{g['action_error']:>20.3f}{g['object_r2']:>19.3f}{g['feature_rank']:>7.1f}")
+    m, g = reference["success"], reference["gate"]
+    print(f"{'random init':<36}{m['rate']:>8.3f} [{m['ci_low']:.3f}, {m['ci_high']:.3f}]{'':>28}{'':>9}"
+          f"{g['action_error']:>20.3f}{g['object_r2']:>19.3f}{g['feature_rank']:>7.1f}")
+    curve = {"config": cfg.model_dump(mode="json"), "gate_seed": gate["config"]["benchmark_seed"], "points": points,
+             "random_init": reference}
+    (args.work / "data-scale.json").write_text(json.dumps(curve, indent=1) + "\n")
+    print(f"\nwrote {draw_scale_chart(curve, args.work / 'data-scale.png')} and {args.work / 'data-scale.json'}")
+    return 0
+
+
+def _gate_numbers(row: dict) -> dict:
+    return {k: row[k] for k in ("action_error", "action_error_clean", "object_r2", "object_r2_clean", "feature_rank")}
+
+
 def main() -> None:
     from mpi_data.eval import MetaWorldConfig, evaluate_metaworld
     from mpi_data.report.terminal import Bars
@@ -168,11 +237,15 @@ def main() -> None:
     ap.add_argument("--gate", action="store_true", help="after pre-training, run the gate (mpi_data/eval/gate.py: "
                     "no rollouts, MT1 seed 1 unless --benchmark-seed names another non-zero one) on random init and "
                     "every pre-trained row, with aggregate and pcmap, print its table and stop")
+    ap.add_argument("--scale", default=None, help="world sizes (episodes per task), comma separated, e.g. 10,40,160: "
+                    "run the data-scale curve instead of the table (see run_the_curve) and stop")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: one per core)")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "mpi-data-bench-downstream")
     args = ap.parse_args()
 
     world_tasks = tuple(t for t in args.world_tasks.split(",") if t) if args.world_tasks else None
+    if args.scale:
+        sys.exit(run_the_curve(args, world_tasks))
     shards = build_robot_world(args.work, args.world_episodes, world_tasks)
     rows = {"state": "state", "pixels": "pixels", "conv": "conv", "random-init": f"random:{RECIPE}"}
     from mpi_data.engines import run_tasks

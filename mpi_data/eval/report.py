@@ -190,3 +190,49 @@ def draw_success_chart(result: dict, path: Path) -> Path:
     success_figure(result).savefig(buf, format="png")
     write_bytes_atomic(path, buf.getvalue())
     return path
+
+
+def scale_figure(curve: dict) -> Figure:
+    """The data-scale curve of `benchmarks/downstream.py --scale` as a matplotlib Figure: shifted success (with its
+    Wilson interval) against the pre-training world's size (log scale), one line per step regime (steps fixed, or
+    scaled with the data), and random init as a band (its interval) with its rate as a dashed line."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 4.4), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ref = curve["random_init"]["success"]
+    ax.axhspan(ref["ci_low"], ref["ci_high"], color="0.9", zorder=0)
+    ax.axhline(ref["rate"], color="0.4", linestyle="--", linewidth=1, label="random init", zorder=1)
+    for i, regime in enumerate(("equal", "scaled")):
+        points = sorted((p for p in curve["points"] if p["regime"] == regime), key=lambda p: p["episodes"])
+        if not points:
+            continue
+        x = [p["episodes"] * (1.03 if i else 0.97) for p in points]   # side by side where both regimes meet
+        rate = [p["success"]["rate"] for p in points]
+        err = [[r - p["success"]["ci_low"] for r, p in zip(rate, points)],
+               [p["success"]["ci_high"] - r for r, p in zip(rate, points)]]
+        label = "steps fixed" if regime == "equal" else "steps scaled with the data"
+        ax.errorbar(x, rate, yerr=err, marker="o", capsize=4, color=CHART_COLOURS[i], label=label, zorder=2)
+    sizes = sorted({p["episodes"] for p in curve["points"]})
+    ax.set_xscale("log")
+    ax.set_xticks(sizes, [str(n) for n in sizes])
+    ax.minorticks_off()
+    ax.set_ylim(0, 1)
+    ax.grid(axis="y", color="0.85")
+    cfg = curve["config"]
+    ax.set_xlabel("pre-training world: episodes per task")
+    ax.set_ylabel("success rate, shifted looks")
+    ax.set_title(f"Meta-World success under unseen looks (pcmap), {cfg['episodes']} episodes x {cfg['seeds']} BC "
+                 f"seed(s) per task, 95 % Wilson intervals", fontsize=9)
+    ax.legend(fontsize=8, frameon=False)
+    return fig
+
+
+def draw_scale_chart(curve: dict, path: Path) -> Path:
+    """`scale_figure(curve)` as a PNG at `path` (written atomically)."""
+    buf = io.BytesIO()
+    scale_figure(curve).savefig(buf, format="png")
+    write_bytes_atomic(path, buf.getvalue())
+    return path

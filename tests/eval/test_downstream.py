@@ -23,6 +23,7 @@ ROWS = ("state", "pixels", "conv", "random-init", "robot-pretrained-seed21")
 
 
 @pytest.mark.long
+@pytest.mark.timeout(1200)  # the table, then the data-scale curve from the same demonstrations
 def test_the_whole_chain_runs_and_prints_the_table_with_paired_differences(metaworld, tmp_path):
     work = tmp_path / "work"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "downstream.py"), "--world-tasks", "button-press-v3,push-v3",
@@ -65,3 +66,26 @@ def test_the_whole_chain_runs_and_prints_the_table_with_paired_differences(metaw
         assert task["positions"] == [47, 48, 49] and row["wall_s"] > 0, spec
     pairs = {(p["a"], p["b"]) for p in saved["result"]["paired"]}
     assert len(pairs) == len(ROWS) * (len(ROWS) - 1) // 2
+
+    # the data-scale curve: worlds of 10 and 20 episodes per task (rendered at their keyframes), each pre-trained for
+    # --steps and for --steps scaled by size / --world-episodes (20: the same run), scored by the gate and shifted
+    # success beside random init
+    curve = subprocess.run([*cmd, "--scale", "10,20", "--world-episodes", "20", "--bc-seeds", "1"], capture_output=True,
+                           text=True, timeout=600, cwd=tmp_path)
+    assert curve.returncode == 0, curve.stdout + curve.stderr
+    out = curve.stdout
+    assert "pre-train run-robot-10-2tasks-keyframes-4-seed21" in out and "run-robot-10-2tasks-keyframes-2-seed21" in out
+    assert out.count("pre-train run-robot-20-2tasks-keyframes-4-seed21") == 1, out
+    assert (work / "robot-20-2tasks-keyframes" / "README.md").is_file() and validate(
+        work / "robot-20-2tasks-keyframes-build").ok
+    saved = json.loads((work / "data-scale.json").read_text())
+    assert [(p["episodes"], p["regime"], p["steps"]) for p in saved["points"]] == [
+        (10, "equal", 4), (10, "scaled", 2), (20, "equal", 4), (20, "scaled", 4)]
+    assert saved["config"]["shift"] == "appearance" and saved["config"]["features"] == "pcmap"
+    for point in saved["points"]:
+        assert point["success"]["trials"] == 3 and 0 <= point["success"]["rate"] <= 1, point
+        assert {"action_error", "object_r2", "feature_rank"} <= set(point["gate"]), point
+        assert any(line.startswith(f"{point['episodes']}, {point['regime']} steps ({point['steps']})")
+                   for line in out.splitlines()), out
+    assert saved["random_init"]["success"]["trials"] == 3
+    assert (work / "data-scale.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

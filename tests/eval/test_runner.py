@@ -157,3 +157,22 @@ def test_unshifted_policies_keep_their_cache_keys_and_shifted_ones_get_their_own
     shifted = _Policy(job.task, job.encoder, 0, job.features, cfg.model_copy(update={"shift": "appearance"}),
                       job.work)
     assert policy_cache(shifted) != policy_cache(job)
+
+
+def test_the_scale_chart_draws_each_regime_against_world_size_beside_random_init():
+    from mpi_data.eval.report import scale_figure
+
+    def rate(r, low, high):
+        return {"rate": r, "ci_low": low, "ci_high": high, "trials": 50}
+
+    curve = {"config": {"episodes": 10, "seeds": 1}, "random_init": {"success": rate(0.4, 0.3, 0.5)}, "points": [
+        {"episodes": 40, "regime": "equal", "success": rate(0.5, 0.4, 0.6)},
+        {"episodes": 10, "regime": "equal", "success": rate(0.2, 0.1, 0.3)},
+        {"episodes": 10, "regime": "scaled", "success": rate(0.1, 0.05, 0.2)},
+        {"episodes": 40, "regime": "scaled", "success": rate(0.5, 0.4, 0.6)}]}
+    ax = scale_figure(curve).axes[0]
+    regimes = {c.get_label(): c.lines[0] for c in ax.containers}
+    assert list(regimes["steps fixed"].get_ydata()) == [0.2, 0.5]
+    assert list(regimes["steps scaled with the data"].get_ydata()) == [0.1, 0.5]
+    assert [line.get_ydata() for line in ax.get_lines() if line.get_label() == "random init"] == [[0.4, 0.4]]
+    assert ax.get_xscale() == "log" and [t.get_text() for t in ax.get_xticklabels()] == ["10", "40"]
