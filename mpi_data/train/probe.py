@@ -128,13 +128,20 @@ def split_features(encoder: Encoder, shards: Path, split: str, cfg: ProbeConfig,
 
 
 def fit_ridge(x: Tensor, y: Tensor, ridge: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Closed-form ridge regression on standardised features: (weights, bias, feature mean, feature std)."""
+    """Closed-form ridge regression on standardised features: (weights, bias, feature mean, feature std).
+
+    With fewer samples than features (a token sequence's thousands of numbers) the same weights come from the n x n
+    system, (Z'Z/n + r I)^-1 Z' = Z' (ZZ'/n + r I)^-1: O(n^3) instead of O(d^3)."""
     mean, std = x.mean(0), x.std(0, unbiased=False).clamp(min=1e-8)
     z = (x - mean) / std
     y_mean = y.mean(0)
     n, d = z.shape
-    gram = z.T @ z / n + ridge * torch.eye(d, dtype=z.dtype)
-    weights = torch.linalg.solve(gram, z.T @ (y - y_mean) / n)
+    if n < d:
+        kernel = z @ z.T / n + ridge * torch.eye(n, dtype=z.dtype)
+        weights = z.T @ torch.linalg.solve(kernel, (y - y_mean) / n)
+    else:
+        gram = z.T @ z / n + ridge * torch.eye(d, dtype=z.dtype)
+        weights = torch.linalg.solve(gram, z.T @ (y - y_mean) / n)
     return weights, y_mean, mean, std
 
 

@@ -39,6 +39,18 @@ def test_ridge_recovers_a_linear_map_and_the_cv_choice_is_deterministic():
     assert choose_ridge(x, y, 5) == choose_ridge(x, y, 5)
 
 
+def test_ridge_with_fewer_samples_than_features_is_the_same_solution():
+    """n < d goes through the n x n system; its weights are those of the d x d normal equations."""
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(30, 120, generator=g, dtype=torch.float64) * 3 + 1
+    y = torch.randn(30, 3, generator=g, dtype=torch.float64)
+    for ridge in (1e-3, 1.0):
+        weights, bias, mean, std = fit_ridge(x, y, ridge)
+        z = (x - mean) / std
+        primal = torch.linalg.solve(z.T @ z / 30 + ridge * torch.eye(120, dtype=z.dtype), z.T @ (y - bias) / 30)
+        torch.testing.assert_close(weights, primal, atol=1e-9, rtol=1e-7)
+
+
 def test_probe_after_training_beats_the_mean_box_baseline(tiny_train, tmp_path):
     shards = make_build(tmp_path / "b", n_train=192, n_val=64, size=32, shard_samples=64, seed=1)
     cfg = tiny_train(max_steps=60, base_lr=0.1, effective_batch=16, log_every=10, weight_decay=0.0,
