@@ -16,9 +16,13 @@ $(UV_DIR)/bin/uv:
 	$(PY) -m pip install --quiet --disable-pip-version-check --target $(UV_DIR) uv==$(UV_VERSION)
 
 setup: $(UV_DIR)/bin/uv
-	# headless rendering for the Meta-World evaluation (libOSMesa), where this user may install Debian packages
-	if ! ldconfig -p | grep -q libOSMesa && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6; fi
+	# Debian packages, where this user may install them: libOSMesa for the Meta-World evaluation's headless rendering,
+	# chromium for the browser test of the FiftyOne App (Playwright drives it; Playwright's own browser download is
+	# not used)
+	missing=""; ldconfig -p | grep -q libOSMesa || missing="libosmesa6"; \
+	command -v chromium >/dev/null || missing="$$missing chromium"; \
+	if [ -n "$$missing" ] && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; fi
 	# the project (editable), every extra and the test tools, at the locked versions; anything else is removed.
 	# Compiled to bytecode once here (a minute, then seconds), so that no command compiles torch's and
 	# transformers' sources at every start where Python may not write its own .pyc files (PYTHONDONTWRITEBYTECODE)
