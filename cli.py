@@ -294,6 +294,95 @@ def inspect(
     console.print(f"wrote {target} ({count} samples)")
 
 
+def _export_opt(name: str):
+    from mpi_data.export.config import FiftyOneExport
+
+    return _opt(FiftyOneExport, name, shown="none" if name == "root" else None)
+
+
+def _fiftyone_export(out: str, name: str | None, root: str | None, media: Path | None, overwrite: bool):
+    """The FiftyOne export of `export` and `view`, with its progress and closing note."""
+    from mpi_data.export.config import FiftyOneExport
+    from mpi_data.export.dataset import export_fiftyone
+    from mpi_data.report.terminal import Bars, export_summary
+
+    cfg = load_config(FiftyOneExport, None, {"out": out, "name": name, "root": root, "media": media,
+                                             "overwrite": overwrite})
+    with Bars() as bars:
+        result = export_fiftyone(cfg, progress=bars.update)
+    export_summary(result)
+    return result
+
+
+@app.command()
+def export(
+    out: Annotated[str, typer.Argument(metavar="OUT", help="a built output folder or URL (s3://bucket/prefix)")],
+    dest: Annotated[Path | None, typer.Argument(metavar="[DEST]", help="with --format coco: the folder for the "
+                                                "COCO files and their images")] = None,
+    format: Annotated[Literal["coco", "fiftyone"], typer.Option(
+        "--format", help="coco: one COCO detection file per split and frame role, in DEST; fiftyone: a FiftyOne "
+                         "grouped dataset (needs the view extra)")] = ...,
+    name: Annotated[str | None, _export_opt("name")] = None,
+    root: Annotated[str | None, _export_opt("root")] = None,
+    media: Annotated[Path | None, _export_opt("media")] = None,
+    overwrite: Annotated[bool, typer.Option(
+        help="coco: replace the split folders an export wrote in DEST; fiftyone: replace a dataset of that name "
+             "that mpi-data did not export")] = False,
+) -> None:
+    """Export a build for the tools of the field: COCO detection files, or a FiftyOne dataset (with its rejects)."""
+    from mpi_data.report.terminal import Bars, coco_summary
+
+    if format == "coco":
+        from mpi_data.export.coco import export_coco
+
+        if dest is None:
+            _fail("--format coco writes its files into DEST: give a folder after OUT")
+        if name or root or media:
+            _fail("--name, --root and --media are settings of --format fiftyone")
+        with Bars() as bars:
+            result = export_coco(out, dest, overwrite=overwrite, progress=bars.update)
+        coco_summary(result)
+        return
+    if dest is not None:
+        _fail(f"--format fiftyone writes a FiftyOne dataset, not files: leave out DEST ({dest}); --media names "
+              "the folder of its images")
+    _fiftyone_export(out, name, root, media, overwrite)
+
+
+@app.command()
+def view(
+    out: Annotated[str, typer.Argument(metavar="OUT", help="a built output folder or URL (s3://bucket/prefix)")],
+    name: Annotated[str | None, _export_opt("name")] = None,
+    root: Annotated[str | None, _export_opt("root")] = None,
+    media: Annotated[Path | None, _export_opt("media")] = None,
+    port: Annotated[int, typer.Option(min=1, max=65535, help="local port of the App (it listens on 127.0.0.1 "
+                                      "only)")] = 5151,
+) -> None:
+    """Open a build in the FiftyOne App: export it first when the dataset is missing or out of date, then serve the
+    App on 127.0.0.1 and print its address; Ctrl-C stops it."""
+    import signal
+
+    from mpi_data.export.app import import_fiftyone, launch
+    from mpi_data.report.terminal import console
+
+    result = _fiftyone_export(out, name, root, media, False)
+    fo = import_fiftyone("mpi-data view")
+    session, url = launch(fo, result.name, port)
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)  # `kill` stops the App as Ctrl-C does
+    console.print(f"the FiftyOne App on {result.name}: {url} (Ctrl-C stops it)", markup=False, highlight=False,
+                  soft_wrap=True)
+    try:
+        session.wait(-1)
+    except KeyboardInterrupt:
+        console.print("stopped the App")
+    finally:
+        session.close()
+
+
 def _label_opt(name: str):
     return _opt(AutolabelConfig, name)
 

@@ -18,7 +18,7 @@ import hashlib
 import io
 import re
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -87,14 +87,29 @@ def _first_error(e: ValidationError) -> tuple[str, str]:
     return _loc(tuple(err["loc"])), f"{err['msg']} (got {describe(err.get('input'))})"
 
 
+@dataclass(frozen=True)
+class RejectedAction:
+    """An action the rules rejected, as it was read: its keyframes (numbers and boxes as annotated, in source
+    pixels) and the video they would be decoded from, so that its frames can be looked at (`mpi-data export`)."""
+
+    reject: dict  # its reject row, the `model_dump(mode="json")` of a `Reject`
+    keyframes: dict[str, KeyFrame]  # slot (init, trans, final) -> the keyframe, for the slots the action has
+    videos: str  # the video kind the frame numbers are read in: "clips" or "full_scale"
+    video_file: str  # under ROOT
+    fps: float
+
+
 class Ego4DReader:
     """Reads annotation files one after another, keeping duplicate-uid state and counts across them."""
 
-    def __init__(self, cfg: IngestConfig, selected: frozenset[str] | None = None):
+    def __init__(self, cfg: IngestConfig, selected: frozenset[str] | None = None,
+                 on_reject: Callable[[RejectedAction], None] | None = None):
         """`selected`: the units to read (`select.choose`: clip uids, or video uids with videos full_scale); the
-        actions of any other are skipped, neither read nor rejected. None: all."""
+        actions of any other are skipped, neither read nor rejected. None: all. `on_reject` is called with every
+        action the rules reject (not with the rejects given while parsing, which have no keyframes)."""
         self.cfg = cfg
         self.selected = selected
+        self.on_reject = on_reject
         self.root = location(cfg.root)
         self.stats = ReadStats()
         self.sources: list[SourceFile] = []
@@ -343,9 +358,14 @@ class Ego4DReader:
         rejection = decide(c, self._history)
         self.stats.warnings.update(c.warnings)
         if rejection is not None:
-            return self._reject(rejection.reason, rejection.detail, dataset=c.dataset,
-                                annotation_file=c.annotation_file, json_path=c.json_path, video_uid=c.video_uid,
-                                clip_uid=c.clip_uid, action_uid=c.action_uid)
+            row = self._reject(rejection.reason, rejection.detail, dataset=c.dataset,
+                               annotation_file=c.annotation_file, json_path=c.json_path, video_uid=c.video_uid,
+                               clip_uid=c.clip_uid, action_uid=c.action_uid)
+            if self.on_reject is not None:
+                kind, video_file = self._source(c)
+                fps = float(c.info.fps or c.fps)
+                self.on_reject(RejectedAction(row[1], dict(c.keyframes), kind, video_file, fps))
+            return row
         caption, actor = clean_narration(c.narration)
         kind, video_file = self._source(c)
         w, h = c.info.width, c.info.height

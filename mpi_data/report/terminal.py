@@ -23,7 +23,8 @@ console = Console(stderr=True, soft_wrap=True)
 
 LABELS = {"plan": "planning videos", "annotation files": "writing annotations", "videos": "encoding videos",
           "episodes": "recording episodes", "annotations": "reading annotations", "frames": "decoding videos",
-          "shards": "writing shards", "upload": "uploading", "autolabel": "labelling samples", "train": "training"}
+          "shards": "writing shards", "upload": "uploading", "autolabel": "labelling samples", "train": "training",
+          "coco": "writing COCO files", "fiftyone": "adding samples", "rejects": "reading rejects"}
 
 
 def error(message: str) -> None:
@@ -273,6 +274,43 @@ def autolabel_summary(out: str, result) -> None:
     console.print(table)
     console.print(f"model answers computed {result.computed}, reused from the cache {result.cached}; "
                   f"boxes written {result.boxes_written}")
+
+
+def coco_summary(result) -> None:
+    """The COCO files of a `CocoResult`: images and boxes per split and role, and the time it took."""
+    table = Table(title=f"COCO → {result.dest}")
+    for column in ("file", "images", "annotations"):
+        table.add_column(column, justify="left" if column == "file" else "right")
+    for name, n in result.files.items():
+        table.add_row(f"{name}/labels.json", str(n["images"]), str(n["annotations"]))
+    console.print(table)
+    console.print(f"exported {result.samples} samples in {result.seconds:.1f} s", highlight=False)
+
+
+def export_summary(result) -> None:
+    """A `FiftyOneResult`: what the dataset holds, which rejects carry no frames and why, and the rate and memory
+    of the export (the closing note)."""
+    if result.up_to_date:
+        console.print(f"FiftyOne dataset {result.name!r} is already this export of the build: nothing to do",
+                      markup=False, highlight=False)
+        return
+    for note in result.notes:
+        console.print(f"[yellow]note:[/] {escape(note)}")
+    r = result.rejects
+    console.print(f"FiftyOne dataset {result.name!r}: {result.groups} samples (groups of init, trans, final) and "
+                  f"{result.rejected_groups} of the {r.total} rejects with their frames, tagged 'rejected'; images "
+                  f"in {result.media}", markup=False, highlight=False)
+    if r.without:
+        console.print(f"{sum(r.without.values())} of the {r.total} rejects carry no frames:", highlight=False)
+        by_why: dict[str, dict[str, int]] = {}
+        for (reason, why), n in sorted(r.without.items()):
+            by_why.setdefault(why, {})[reason] = n
+        for why, reasons in by_why.items():
+            counts = ", ".join(f"{reason} {n}" for reason, n in reasons.items())
+            console.print(f"  {sum(reasons.values())} ({counts}): {why}", markup=False, highlight=False)
+    console.print(f"exported in {result.seconds:.1f} s ({result.start_seconds:.1f} s to start FiftyOne and its "
+                  f"database), {result.rate:.0f} samples/s once started; peak memory (RSS) of this process "
+                  f"{result.peak_rss_mb:.0f} MB", highlight=False)
 
 
 def held_out_line(held) -> str:
