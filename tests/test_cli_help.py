@@ -15,8 +15,8 @@ from tests.train.conftest import tiny_train  # noqa: F401  (a fixture)
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
-COMMANDS = ["synth", "ingest", "validate", "inspect", "autolabel", "train", "ablate", "probe", "schema", "eval",
-            "eval metaworld"]
+COMMANDS = ["synth", "ingest", "validate", "inspect", "export", "view", "autolabel", "train", "ablate", "probe", "schema",
+            "eval", "eval metaworld"]
 
 
 def test_version():

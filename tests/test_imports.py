@@ -135,7 +135,8 @@ def test_model_imports_nothing_from_train():
 
 # ---- what a command imports ------------------------------------------------------------------------------------------
 
-HEAVY = ("torch", "transformers", "ray", "matplotlib", "mujoco", "wandb", "metaworld", "tensorboard")
+HEAVY = ("torch", "transformers", "ray", "matplotlib", "mujoco", "wandb", "metaworld", "tensorboard", "fiftyone",
+         "pycocotools", "playwright")
 """Libraries that cost seconds to import: only a command that runs their code may import them."""
 
 _RUN_COMMANDS = """
@@ -186,18 +187,19 @@ def test_version_help_and_every_commands_help_import_no_heavy_library(tmp_path):
     assert [r for r in report if r["heavy"]] == []
 
 
-def test_synth_ingest_validate_and_inspect_import_no_heavy_library(tmp_path):
+def test_synth_ingest_validate_inspect_and_coco_export_import_no_heavy_library(tmp_path):
     root, build = tmp_path / "root", tmp_path / "build"
     commands = [["synth", str(root), "--num-videos", "2", "--seconds", "40", "--width", "320", "--height", "240"],
                 ["ingest", str(root), str(tmp_path / "manifest"), "--manifest-only"],
                 ["ingest", str(root), str(build), "--workers", "1"],
                 ["validate", str(build)],
-                ["inspect", str(build), "--n", "4", "--out", str(tmp_path / "sheet.png")]]
+                ["inspect", str(build), "--n", "4", "--out", str(tmp_path / "sheet.png")],
+                ["export", str(build), str(tmp_path / "coco"), "--format", "coco"]]
     report = run_commands(commands, tmp_path)
     assert [r["exit"] for r in report] == [0] * len(commands), report
     assert (root / "synth_truth.json").is_file() and (tmp_path / "manifest" / "index.json").is_file()
     assert sorted(p.name for p in (build / "wds").iterdir()) == ["train-000000.tar"]
-    assert (tmp_path / "sheet.png").stat().st_size > 0
+    assert (tmp_path / "sheet.png").stat().st_size > 0 and (tmp_path / "coco" / "train" / "trans" / "labels.json").is_file()
     assert [(r["args"][0], r["heavy"]) for r in report if r["heavy"]] == []
 
 

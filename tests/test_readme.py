@@ -75,6 +75,11 @@ RULES = [
          "wrote; tests/ingest/test_subsets.py runs that round trip"),
     Rule(r"ego4d --output_directory .*", skip="the Ego4D CLI downloads from Ego4D's own S3 bucket, with the "
          "credentials of a signed license"),
+    Rule(r"mpi-data export OUT DEST --format coco"),
+    Rule(r"mpi-data export OUT --format fiftyone .*", skip="starts FiftyOne's database; tests/export/test_fiftyone.py "
+         "runs this export with the database in a temporary folder and reads the dataset back"),
+    Rule(r"mpi-data view OUT.*", skip="serves the App until it is stopped; tests/export/test_app.py runs it on a "
+         "free port and drives it in Chromium"),
     Rule(r"mpi-data autolabel .*"),
     Rule(r"mpi-data train --shards .*"),
     Rule(r"mpi-data train \.\.\. --resume", skip="run by test_resume_command_continues_a_run, after the run it resumes"),
@@ -138,6 +143,8 @@ def _bind(command: str, places: dict, work: Path) -> list[str]:
             a = f"{places['s3://bucket']}/{work.name}/out"  # a new prefix per test, as OUT is a new folder
         elif a.startswith("s3://bucket/"):
             a = places["s3://bucket"] + a.removeprefix("s3://bucket")
+        elif a == "DEST":
+            a = str(work / "coco")
         elif a in ("ROOT", "OUT", "demo/out"):
             a = str(places[a])
         elif a.startswith(("demo/", "runs/")):

@@ -129,7 +129,8 @@ def _reject_samples(fo, r: RejectSample, media: Path) -> list:
             b.x0 / f.width, b.y0 / f.height, (b.x1 - b.x0) / f.width, (b.y1 - b.y0) / f.height]) for b in f.boxes]
         out.append(fo.Sample(filepath=str(path), group=group.element(slot), tags=[REJECTED],
                              metadata=fo.ImageMetadata(width=f.width, height=f.height), frame_number=f.video_frame,
-                             ground_truth=fo.Detections(detections=dets), **fields))
+                             clip_frame=f.clip_frame, decoded=f"{'clip_frame' if r.videos == 'clips' else 'frame_number'} "
+                             f"{f.number} of {r.video_file}", ground_truth=fo.Detections(detections=dets), **fields))
     return out
 
 

@@ -56,6 +56,7 @@ class RejectBox:
 class RejectFrame:
     number: int  # the frame number decoded, in the video kind of `RejectSample.videos`
     video_frame: int  # in the full-scale video
+    clip_frame: int  # in the clip
     boxes: tuple[RejectBox, ...]
     image: bytes | None = None  # JPEG of the whole source frame
     width: int = 0
@@ -100,7 +101,7 @@ def _record_frames(row: dict) -> tuple[str, str, float, dict[str, RejectFrame]]:
         boxes = tuple(RejectBox(b["object_type"], b.get("noun_readable") or b.get("noun"), b["x0"], b["y0"], b["x1"],
                                 b["y1"]) for b in f["boxes"])
         frames[slot] = RejectFrame(f["clip_frame"] if src["videos"] == "clips" else f["video_frame"],
-                                   f["video_frame"], boxes)
+                                   f["video_frame"], f["clip_frame"], boxes)
     return src["videos"], src["video_file"], float(src["fps"]), frames
 
 
@@ -111,7 +112,7 @@ def _action_frames(action) -> dict[str, RejectFrame]:
         boxes = tuple(RejectBox(b.object_type, b.freeform_noun or b.structured_noun, b.bbox.x, b.bbox.y,
                                 b.bbox.x + b.bbox.width, b.bbox.y + b.bbox.height) for b in k.boxes)
         frames[slot] = RejectFrame(k.clip_frame_number if action.videos == "clips" else k.frame_number,
-                                   k.frame_number, boxes)
+                                   k.frame_number, k.clip_frame_number, boxes)
     return frames
 
 
@@ -211,7 +212,8 @@ def _decode(root, samples: list[RejectSample], result: RejectFrames) -> Iterator
                     failed.add(got.reason.value)
                 else:
                     image, shape = got
-                    frames[slot] = RejectFrame(f.number, f.video_frame, f.boxes, image, shape[1], shape[0])
+                    frames[slot] = RejectFrame(f.number, f.video_frame, f.clip_frame, f.boxes, image, shape[1],
+                                               shape[0])
             for slot in FRAME_SLOTS:
                 if slot not in s.frames:
                     s.missing[slot] = "the action has no such keyframe in the annotation"
