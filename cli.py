@@ -297,7 +297,9 @@ def inspect(
 def _export_opt(name: str):
     from mpi_data.export.config import FiftyOneExport
 
-    return _opt(FiftyOneExport, name, shown="none" if name == "root" else None)
+    shown = {"name": "the build folder's name and the first 8 hex digits of its index's sha256",
+             "media": "FiftyOne's default_dataset_dir/mpi-data/NAME"}
+    return _opt(FiftyOneExport, name, shown=shown.get(name))
 
 
 def _fiftyone_export(out: str, name: str | None, root: str | None, media: Path | None, overwrite: bool):

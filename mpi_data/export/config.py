@@ -20,10 +20,8 @@ class FiftyOneExport(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     out: str = Field(description="the build: a folder or a URL (s3://bucket/prefix)")
-    name: str | None = Field(None, min_length=1, description="the FiftyOne dataset's name [default: the build "
-                             "folder's name and the first 8 hex digits of its index's sha256]")
+    name: str | None = Field(None, min_length=1, description="the FiftyOne dataset's name")
     root: str | None = Field(None, description="the Ego4D root the build was made from: its rejects' frames are "
                              "read from there (without it, no reject carries frames)")
-    media: Path | None = Field(None, description="folder for the images FiftyOne shows [default: FiftyOne's "
-                               "default_dataset_dir/mpi-data/NAME]")
+    media: Path | None = Field(None, description="folder for the images FiftyOne shows")
     overwrite: bool = Field(False, description="replace a dataset of that name that mpi-data did not export")
