@@ -23,6 +23,10 @@
    positions, the sign-flip p over (task, BC seed) clusters), with the target: every robot-pretrained seed at least
    random init + 0.10 and above pixels and conv, each interval above 0.
 
+With `--scale 10,40,160` it runs the data-scale curve instead (`run_the_curve`): a world of each size, rendered at
+its keyframes only, pre-trained at --steps and at --steps scaled with the data, each scored by the gate and by
+shifted pcmap success against random init, drawn as WORK/data-scale.png.
+
 Evaluation positions are MT1 benchmark seed 0, and nothing is tuned on them. The defaults are the settings of the
 tables in docs/eval.md (all rows: `--ablations --hands`; intervals of about ±0.06: `--bc-seeds 6`): the world size
 (40 episodes per task rather than 10) and the features (ṽ rather than the tokens) were chosen on `--benchmark-seed
