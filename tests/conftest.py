@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from dataclasses import dataclass
@@ -128,21 +129,14 @@ def tiny_text_encoder(tmp_path_factory) -> str:
 @pytest.fixture(scope="session")
 def s3():
     """A local S3 endpoint (moto server) that s3fs reaches over HTTP, with this process's AWS variables set to it."""
-    import os
-
-    from tests.s3 import apply_env, start_s3
+    from tests.s3 import start_s3
 
     server = start_s3()
-    old = apply_env(server.env)
     try:
-        yield server
+        with environ(server.env):
+            yield server
     finally:
         server.stop()
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 @pytest.fixture(scope="session")
@@ -174,3 +168,18 @@ def metaworld():
         if os.environ.get("CI"):
             raise
         pytest.skip(f"Meta-World cannot render here: {err}")
+
+
+@contextlib.contextmanager
+def environ(env: dict[str, str]):
+    """`env` set in this process's environment for the block; every variable is as it was after."""
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v

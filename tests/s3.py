@@ -6,7 +6,6 @@ child process read them), and stops it at the end. `S3.bucket()` makes a fresh, 
 
 from __future__ import annotations
 
-import os
 import socket
 import subprocess
 import sys
@@ -72,9 +71,3 @@ def upload_folder(local, url: str) -> None:
     fs, path = fsspec.core.url_to_fs(url)
     fs.put(str(local).rstrip("/") + "/", path.rstrip("/") + "/", recursive=True)
 
-
-def apply_env(env: dict[str, str]) -> dict[str, str | None]:
-    """Set `env` in this process; returns what to restore."""
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    return old

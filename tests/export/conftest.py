@@ -4,10 +4,11 @@ a user's ~/.fiftyone), usage tracking off; and the builds the tests export."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
+
+from tests.conftest import environ
 
 FIFTYONE_DIRS = {"FIFTYONE_DATABASE_DIR": "db", "FIFTYONE_CONFIG_DIR": "config",
                  "FIFTYONE_DEFAULT_DATASET_DIR": "media"}
@@ -21,14 +22,8 @@ def fiftyone_env(tmp_path_factory) -> dict[str, str]:
     base = tmp_path_factory.mktemp("fiftyone")
     env = {k: str(base / v) for k, v in FIFTYONE_DIRS.items()}
     env["FIFTYONE_DO_NOT_TRACK"] = "true"
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    yield env
-    for k, v in old.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
+    with environ(env):
+        yield env
 
 
 @pytest.fixture(scope="session")
