@@ -208,7 +208,9 @@ def run_the_curve(args: argparse.Namespace, world_tasks: tuple[str, ...] | None)
 
 
 def _gate_numbers(row: dict) -> dict:
-    return {k: row[k] for k in ("action_error", "action_error_clean", "object_r2", "object_r2_clean", "feature_rank")}
+    from mpi_data.eval.gate import SCORES
+
+    return {k: row[k] for k in SCORES}
 
 
 def main() -> None:

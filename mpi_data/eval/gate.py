@@ -50,6 +50,8 @@ from mpi_data.eval.stats import effective_rank
 from mpi_data.io import write_bytes_atomic
 
 GATE_JSON, GATE_TABLE = "gate.json", "gate.md"
+SCORES = ("action_error", "action_error_clean", "object_r2", "object_r2_clean", "feature_rank")
+"""What a row of the gate holds, each the mean over tasks (see the module docstring)."""
 OBJECT = slice(4, 7)
 """The object's position in Meta-World's state."""
 FOLDS = 5
@@ -89,7 +91,7 @@ def run_gate(cfg: MetaWorldConfig, encoders: Sequence[str], features: Sequence[F
             if progress is not None:
                 progress(f"gate {task}", list(rows).index(name) + 1, len(rows))
     for row in rows.values():
-        for key in ("action_error", "action_error_clean", "object_r2", "object_r2_clean", "feature_rank"):
+        for key in SCORES:
             row[key] = float(np.mean([t[key] for t in row["tasks"].values()]))
     result = {"config": cfg.model_dump(mode="json"), "held_out_positions": held, "rows": rows,
               "wall_s": time.perf_counter() - started}
