@@ -108,3 +108,14 @@ def test_effective_rank_counts_the_directions_features_vary_in():
     assert 19.0 < effective_rank(white) <= 20.0
     # a constant column changes nothing: it is left out, not divided by zero
     assert effective_rank(np.c_[white, np.full(n, 3.0)]) == pytest.approx(effective_rank(white))
+
+
+def test_effective_rank_is_that_of_the_singular_values_for_wide_and_tall_features():
+    rng = np.random.default_rng(1)
+    for shape in ((30, 200), (200, 30)):  # fewer frames than dimensions (token sequences), and more
+        x = rng.standard_normal(shape) * rng.uniform(0.1, 10, shape[1])
+        z = (x - x.mean(axis=0)) / x.std(axis=0)
+        energy = np.linalg.svd(z, compute_uv=False) ** 2
+        energy = energy[energy > energy.max() * 1e-12]  # centring leaves one zero singular value when wide
+        p = energy / energy.sum()
+        assert effective_rank(x) == pytest.approx(float(np.exp(-(p * np.log(p)).sum())), rel=1e-9), shape
