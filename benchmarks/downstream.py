@@ -130,7 +130,7 @@ def run_the_gate(args: argparse.Namespace, rows: dict[str, str]) -> int:
     t = time.perf_counter()
     with Bars(every=60) as bars:
         result = run_gate(MetaWorldConfig(**settings), specs, ["aggregate", "pcmap"], args.work / "gate",
-                          args.work / "demos", progress=bars.update)
+                          args.work / "demos", progress=bars.update, workers=args.workers)
     names = {spec: name for name, spec in rows.items()}
     print(f"\ngate on MT1 seed {seed} in {time.perf_counter() - t:.0f} s\n")
     print(f"{'row (features)':<44}{'action error shifted':>22}{'clean':>8}{'object R² shifted':>19}{'clean':>8}"
@@ -174,7 +174,8 @@ def run_the_curve(args: argparse.Namespace, world_tasks: tuple[str, ...] | None)
         common["tasks"] = tuple(t for t in args.tasks.split(",") if t)
     with Bars(every=60) as bars:
         gate = run_gate(MetaWorldConfig(**common, episodes=args.episodes, benchmark_seed=args.benchmark_seed or 1),
-                        specs, ["pcmap"], args.work / "curve-gate", args.work / "demos", progress=bars.update)
+                        specs, ["pcmap"], args.work / "curve-gate", args.work / "demos", progress=bars.update,
+                        workers=args.workers)
         cfg = MetaWorldConfig(**common, episodes=args.episodes, seeds=args.bc_seeds, horizon=args.horizon,
                               benchmark_seed=args.benchmark_seed, shift="appearance")
         result = evaluate_metaworld(cfg, specs, args.work / "eval", args.work / "demos", progress=bars.update,

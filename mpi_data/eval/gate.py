@@ -26,8 +26,10 @@ Writes OUT/gate.json and OUT/gate.md.
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -61,8 +63,11 @@ Progress = Callable[[str, int, int], None]
 
 
 def run_gate(cfg: MetaWorldConfig, encoders: Sequence[str], features: Sequence[Features], out: Path, cache: Path,
-             progress: Progress | None = None) -> dict:
-    """The gate's numbers for every (encoder, features) pair; see the module docstring."""
+             progress: Progress | None = None, workers: int | None = None) -> dict:
+    """The gate's numbers for every (encoder, features) pair; see the module docstring. Tasks are scored in
+    `workers` processes (`engines.run_tasks`; None: one per core), each on one thread, so the numbers do not depend
+    on `workers`."""
+    from mpi_data.engines import run_tasks
     from mpi_data.eval.metaworld import import_metaworld
 
     if cfg.benchmark_seed == 0:
@@ -74,23 +79,21 @@ def run_gate(cfg: MetaWorldConfig, encoders: Sequence[str], features: Sequence[F
     held = list(range(POSITIONS - cfg.episodes, POSITIONS))
     rows = {f"{spec} ({f})": {"encoder": spec, "features": f, "tasks": {}} for f in features for spec in encoders
             if spec not in REFERENCE or f == features[0]}  # the reference rows have their own features
-    for task in cfg.tasks:
-        demos = {}
-        for shift in ("none", "appearance"):
-            world = TaskWorld(task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality, shift)
-            folder = cache_folder(cache, task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality, shift)
-            try:
-                if shift == "none":
-                    demos["train"] = _good(load_demos(world, folder, range(cfg.demos), _phase(progress, task))[0])
-                demos[shift] = _good(load_demos(world, folder, held, _phase(progress, f"{task} {shift}"))[0])
-            finally:
-                world.close()
-        for name, row in rows.items():
-            observer = make_observer(row["encoder"], out / "encoders", cfg.device, row["features"])
-            row["tasks"][task] = _score(observer, demos, cfg)
-            if progress is not None:
-                progress(f"gate {task}", list(rows).index(name) + 1, len(rows))
-    for row in rows.values():
+    for row in rows.values():  # random-init checkpoints are made here, once, not by two workers at a time
+        make_observer(row["encoder"], out / "encoders", cfg.device, row["features"])
+    specs = tuple((name, row["encoder"], row["features"]) for name, row in rows.items())
+    jobs = [_Task(task, cfg, specs, held, str(out / "encoders"), str(cache)) for task in cfg.tasks]
+    scored: dict[str, dict[str, dict]] = {}
+
+    def done(job: _Task, scores: dict[str, dict]) -> None:
+        scored[job.task] = scores
+        if progress is not None:
+            progress("gate tasks", len(scored), len(jobs))
+
+    run_tasks(_score_task, jobs, done, workers=min(workers or os.cpu_count() or 1, len(jobs)), what="gate",
+              name=lambda job: job.task, preload=["mpi_data.eval.gate"])
+    for name, row in rows.items():
+        row["tasks"] = {task: scored[task][name] for task in cfg.tasks}
         for key in SCORES:
             row[key] = float(np.mean([t[key] for t in row["tasks"].values()]))
     result = {"config": cfg.model_dump(mode="json"), "held_out_positions": held, "rows": rows,
@@ -101,8 +104,33 @@ def run_gate(cfg: MetaWorldConfig, encoders: Sequence[str], features: Sequence[F
     return result
 
 
-def _phase(progress: Progress | None, what: str):
-    return None if progress is None else lambda done, total: progress(f"demos {what}", done, total)
+@dataclass(frozen=True)
+class _Task:
+    """One task of the gate: its demonstrations and replays, scored under every row's (name, encoder, features)."""
+
+    task: str
+    cfg: MetaWorldConfig
+    rows: tuple[tuple[str, str, Features], ...]
+    held: list[int]
+    encoders: str
+    cache: str
+
+
+def _score_task(job: _Task) -> dict[str, dict]:
+    """The scores of every row on one task (run in a worker: `run_gate`)."""
+    cfg, demos = job.cfg, {}
+    for shift in ("none", "appearance"):
+        world = TaskWorld(job.task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality, shift)
+        folder = cache_folder(Path(job.cache), job.task, cfg.benchmark_seed, cfg.camera, cfg.image_size, cfg.quality,
+                              shift)
+        try:
+            if shift == "none":
+                demos["train"] = _good(load_demos(world, folder, range(cfg.demos))[0])
+            demos[shift] = _good(load_demos(world, folder, job.held)[0])
+        finally:
+            world.close()
+    return {name: _score(make_observer(spec, Path(job.encoders), cfg.device, features), demos, cfg)
+            for name, spec, features in job.rows}
 
 
 def _good(demos: list[Demo]) -> list[Demo]:
