@@ -224,8 +224,8 @@ def scale_figure(curve: dict) -> Figure:
     cfg = curve["config"]
     ax.set_xlabel("pre-training world: episodes per task")
     ax.set_ylabel("success rate, shifted looks")
-    ax.set_title(f"Meta-World success under unseen looks (pcmap), {cfg['episodes']} episodes x {cfg['seeds']} BC "
-                 f"seed(s) per task, 95 % Wilson intervals", fontsize=9)
+    ax.set_title(f"Meta-World success under unseen looks (pcmap)\n{cfg['episodes']} episodes x {cfg['seeds']} BC "
+                 f"seed(s) per task, 95 % Wilson intervals", fontsize=9)  # two lines: one is wider than the figure
     ax.legend(fontsize=8, frameon=False)
     return fig
 
