@@ -26,7 +26,6 @@ Writes OUT/gate.json and OUT/gate.md.
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -90,8 +89,8 @@ def run_gate(cfg: MetaWorldConfig, encoders: Sequence[str], features: Sequence[F
         if progress is not None:
             progress("gate tasks", len(scored), len(jobs))
 
-    run_tasks(_score_task, jobs, done, workers=min(workers or os.cpu_count() or 1, len(jobs)), what="gate",
-              name=lambda job: job.task, preload=["mpi_data.eval.gate"])
+    run_tasks(_score_task, jobs, done, workers=workers, what="gate", name=lambda job: job.task,
+              preload=["mpi_data.eval.gate"])
     for name, row in rows.items():
         row["tasks"] = {task: scored[task][name] for task in cfg.tasks}
         for key in SCORES:
